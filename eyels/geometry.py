@@ -280,12 +280,15 @@ def segment_segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1:
     f = np.sum(d2 * r, axis=-1)
     c = np.sum(d1 * r, axis=-1)
     b = np.sum(d1 * d2, axis=-1)
+    e = max(e, 1e-300)
+    a_safe = np.where(a > 1e-300, a, 1.0)  # a degenerate first segment is its start point (s = 0)
     denom = a * e - b * b
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(denom > 1e-12, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
+        s = np.where(denom > 1e-12 * np.maximum(a * e, 1e-300), np.clip((b * f - c * e) / np.where(denom > 0, denom, 1.0), 0.0, 1.0), 0.0)
         t = (b * s + f) / e
-        s = np.where(t < 0.0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a, 0.0, 1.0), s))
-    t = np.clip(t, 0.0, 1.0)
+        s = np.where(t < 0.0, np.clip(-c / a_safe, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a_safe, 0.0, 1.0), s))
+        s = np.where(a > 1e-300, s, 0.0)
+    t = np.clip((b * s + f) / e, 0.0, 1.0)
     cp = p0 + s[..., None] * d1
     cq = q0 + t[..., None] * d2
     return np.linalg.norm(cp - cq, axis=-1)
