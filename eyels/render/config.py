@@ -35,6 +35,7 @@ class RenderConfig:
     light_gain: float = 1.25  #: exposure of the light probe's direct light (peak irradiance on the visible retina)
     light_falloff_power: float = 2.0  #: irradiance ∝ 1 / distance**power
     cone_edge: float = 0.25  #: fraction of the half-angle over which the cone fades to dark at its rim
+    beam_focus: float = 0.6  #: 0 = flat beam; 1 = all light in a Gaussian core about the probe's axis
     shadow_strength: float = 0.93  #: fraction of the direct light a shadow removes
     shadow_softness_mm: float = 0.035  #: penumbra half-width, measured at the occluder (mm)
     target_shadow_strength: float = 0.75  #: a membrane is translucent: its shadow is lighter
@@ -66,6 +67,7 @@ class RenderConfig:
         _check(0.0 <= self.light_gain <= 10.0, "light_gain", self.light_gain, "[0, 10]")
         _check(0.0 <= self.light_falloff_power <= 4.0, "light_falloff_power", self.light_falloff_power, "[0, 4]")
         _check(0.01 <= self.cone_edge <= 1.0, "cone_edge", self.cone_edge, "[0.01, 1]")
+        _check(0.0 <= self.beam_focus <= 1.0, "beam_focus", self.beam_focus, "[0, 1]")
         _check(0.0 <= self.shadow_strength <= 1.0, "shadow_strength", self.shadow_strength, "[0, 1]")
         _check(0.0 <= self.target_shadow_strength <= 1.0, "target_shadow_strength", self.target_shadow_strength,
                "[0, 1]")

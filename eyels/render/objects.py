@@ -132,7 +132,7 @@ def _flap_cached(texture_seed: int, xyz: tuple[float, float, float]) -> Flap:
     width = rng.uniform(0.30, 0.55)
     k = 14
     s = length * (1.0 - np.cos(np.linspace(0.0, math.pi, k + 1))) / 2.0  # denser near both ends
-    prof = np.sin(np.pi * s / length) ** 0.75
+    prof = np.clip(np.sin(np.pi * s / length), 0.0, 1.0) ** 0.75
     prof[-1] = 0.0
     up = width * 0.55 * prof * (1.0 + 0.18 * rng.standard_normal(k + 1)) * np.minimum(1.0, 3.0 * s / length + 0.2)
     lo = -width * 0.45 * prof * (1.0 + 0.18 * rng.standard_normal(k + 1)) * np.minimum(1.0, 3.0 * s / length + 0.2)
@@ -233,12 +233,25 @@ def hidden_by_flap(scene: Scene, p: np.ndarray) -> bool:
     return bool(hit[0])
 
 
+def pixel_retina(scene: Scene, xy: np.ndarray) -> np.ndarray | None:
+    """The retina point behind the centre of the pixel that holds image point ``xy``; None outside."""
+    cam = scene.camera
+    c, r = np.round(np.asarray(xy, float))
+    if not (0 <= c < cam.size and 0 <= r < cam.size):
+        return None
+    P = g.pixel_to_retina(cam, np.array([c, r]), scene.eye_radius)
+    if not np.all(np.isfinite(P)) or not on_visible_retina(scene, P):
+        return None
+    return P
+
+
 def keypoints(scene: Scene) -> dict[str, Keypoint]:
     """The six DESIGN §2 keypoints: exact projections with visibility flags (pure geometry).
 
     visible = inside the circular field of view and not hidden behind the cannula (nor the light probe,
     nor the target's flap). The cannula shadow tip and a floating target's shadow also need to fall on
-    the visible retina inside the light cone. A retinal target's shadow is the target itself.
+    the visible retina inside the light cone; the shadow tip's own pixel must show the shadow too (so
+    a visible shadow tip always lies inside the shadow mask). A retinal target's shadow is the target.
     """
     cam = scene.camera
     tip = scene.tip
@@ -255,10 +268,20 @@ def keypoints(scene: Scene) -> dict[str, Keypoint]:
     def retina_ok(p):
         return bool(on_visible_retina(scene, p) and in_cone(scene, p))
 
+    def unoccluded(p):
+        return not (hidden_by_cannula(scene, p) or hidden_by_probe(scene, p) or hidden_by_flap(scene, p))
+
+    def pixel_shows_shadow_tip(xy_):
+        """The pixel holding the shadow tip is itself labeled cannula shadow (no sub-pixel edge case)."""
+        P = pixel_retina(scene, xy_)
+        if P is None or not retina_ok(P) or not unoccluded(P):
+            return False
+        a, b = cannula_segment(scene)
+        return bool(g.segment_segment_distance(L, P, a, b) <= g.CANNULA_RADIUS_MM)
+
     vis = {
         "cannula_tip": bool(fov[0]) and not hidden_by_probe(scene, tip) and not hidden_by_flap(scene, tip),
-        "cannula_shadow_tip": bool(fov[1]) and retina_ok(CS) and not hidden_by_cannula(scene, CS)
-        and not hidden_by_probe(scene, CS) and not hidden_by_flap(scene, CS),
+        "cannula_shadow_tip": bool(fov[1]) and retina_ok(CS) and unoccluded(CS) and pixel_shows_shadow_tip(xy[1]),
         "target": bool(fov[2]) and not hidden_by_cannula(scene, T) and not hidden_by_probe(scene, T),
         "target_shadow": bool(fov[3]) and not hidden_by_cannula(scene, TS) and not hidden_by_probe(scene, TS)
         and (not floating or (retina_ok(TS) and not hidden_by_flap(scene, TS))),

@@ -215,6 +215,9 @@ class Renderer:
         half = math.radians(scene.light.half_angle_deg)
         inner = half * (1.0 - self.cfg.cone_edge)
         cone = _smoothstep((cos_a - math.cos(half)) / max(math.cos(inner) - math.cos(half), 1e-9))
+        if self.cfg.beam_focus > 0:  # a brighter core: Gaussian beam profile in the angle off the axis
+            ang = np.arccos(np.clip(cos_a, -1.0, 1.0)) / half
+            cone = cone * ((1.0 - self.cfg.beam_focus) + self.cfg.beam_focus * np.exp(-2.0 * ang * ang))
         e = cone / np.maximum(dist, 0.3) ** self.cfg.light_falloff_power
         if normals is not None:
             e = e * np.clip(np.sum(normals * ldir, axis=-1), 0.0, None)
