@@ -1,0 +1,47 @@
+"""Online image-Jacobian estimation for uncalibrated visual servoing: probes, Broyden, damped solves.
+
+The Jacobian maps a tip displacement (mm, in the trocar frame of the robot's joint readings) to an
+image-feature displacement (px). Working in the tip's Cartesian offset rather than in joint space
+keeps the matrix nearly constant over the workspace (it is the microscope's local affine projection),
+so a few probes plus rank-one Broyden corrections track it well.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def jacobian_from_moves(dvs: np.ndarray, dfs: np.ndarray, rcond: float = 1e-6) -> np.ndarray:
+    """Least-squares Jacobian J (m×n) with ``df ≈ J dv`` from k ≥ n moves ``dvs`` (k×n) and ``dfs`` (k×m).
+
+    Raises ``ValueError`` when the moves do not span the n directions.
+    """
+    dvs = np.atleast_2d(np.asarray(dvs, dtype=float))
+    dfs = np.atleast_2d(np.asarray(dfs, dtype=float))
+    if dvs.shape[0] != dfs.shape[0]:
+        raise ValueError(f"jacobian_from_moves: {dvs.shape[0]} moves but {dfs.shape[0]} feature changes")
+    if np.linalg.matrix_rank(dvs, tol=rcond * max(1.0, float(np.abs(dvs).max()))) < dvs.shape[1]:
+        raise ValueError(f"jacobian_from_moves: the {dvs.shape[0]} moves do not span {dvs.shape[1]} directions")
+    sol, *_ = np.linalg.lstsq(dvs, dfs, rcond=None)
+    return sol.T
+
+
+def broyden_update(J: np.ndarray, dv: np.ndarray, df: np.ndarray, gain: float = 1.0,
+                   min_step: float = 1e-6) -> np.ndarray:
+    """Broyden's rank-one correction: the new J satisfies ``df = J dv`` along ``dv`` (``gain`` = 1).
+
+    Moves shorter than ``min_step`` leave J unchanged (they carry mostly noise).
+    """
+    dv = np.asarray(dv, dtype=float)
+    n2 = float(dv @ dv)
+    if n2 < min_step * min_step:
+        return J
+    r = np.asarray(df, dtype=float) - J @ dv
+    return J + gain * np.outer(r, dv) / n2
+
+
+def damped_solve(J: np.ndarray, rhs: np.ndarray, damping: float = 0.0) -> np.ndarray:
+    """Damped least squares x = argmin ‖J x − rhs‖² + damping²‖x‖² (Levenberg–Marquardt step)."""
+    J = np.asarray(J, dtype=float)
+    n = J.shape[1]
+    return np.linalg.solve(J.T @ J + damping * damping * np.eye(n), J.T @ np.asarray(rhs, dtype=float))

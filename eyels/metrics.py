@@ -1,0 +1,88 @@
+"""Episode metrics (DESIGN §3) and their summaries over a run.
+
+Per episode, at the arrival step (or the last step): ``dz`` = tip_z − target_z (signed mm),
+``clearance`` = tip_z − retina_z(tip_x, tip_y), ``dxy`` lateral and ``d3`` 3-D tip–target distance;
+``min_clearance`` and ``min_shaft_clearance`` over every step. Scalar float versions of the
+geometry functions keep the per-step cost in microseconds (tests check them against
+:mod:`eyels.geometry`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from eyels import geometry as g
+
+OUTCOMES = ("success", "stuck", "contact", "lost")
+KINDS = ("floating", "retinal")
+
+#: The paper's Table III: mean relative altitude (mm) of the tip to the target and to the retina.
+PAPER_TABLE_III = {"floating": {"target": 0.0127, "retina": 2.6161}, "retinal": {"target": 0.3473, "retina": 0.3628}}
+#: The paper's outcome report (§IV-A-2): one failure and three stuck cases of 1926 targets.
+PAPER_OUTCOMES = {"n": 1926, "failure": 1, "stuck": 3}
+
+
+def tip_clearance_f(x: float, y: float, z: float, radius: float = g.EYE_RADIUS_MM) -> float:
+    """Scalar :func:`eyels.geometry.tip_clearance` (mm); −inf outside the sphere's footprint."""
+    h = radius * radius - x * x - y * y
+    return z + math.sqrt(h) if h >= 0.0 else -math.inf
+
+
+def shaft_clearance_f(rcm, tip, radius: float = g.EYE_RADIUS_MM,
+                      shaft_radius: float = g.CANNULA_RADIUS_MM) -> float:
+    """Scalar :func:`eyels.geometry.shaft_clearance` (mm): cannula surface to the lower hemisphere."""
+    m = radius - math.sqrt(tip[0] * tip[0] + tip[1] * tip[1] + tip[2] * tip[2])
+    if rcm[2] > 0.0 > tip[2]:
+        s = rcm[2] / (rcm[2] - tip[2])
+        e = [rcm[i] + s * (tip[i] - rcm[i]) for i in range(3)]
+        m = min(m, radius - math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]))
+    return m - shaft_radius
+
+
+def final_metrics(tip, target, radius: float = g.EYE_RADIUS_MM) -> dict:
+    """dz, dxy, d3 and clearance of a tip (mm) against a target (mm)."""
+    dx, dy, dz = tip[0] - target[0], tip[1] - target[1], tip[2] - target[2]
+    return {"dz": dz, "dxy": math.hypot(dx, dy), "d3": math.sqrt(dx * dx + dy * dy + dz * dz),
+            "clearance": tip_clearance_f(tip[0], tip[1], tip[2], radius)}
+
+
+def _stats(rows: Sequence[dict]) -> dict:
+    n = len(rows)
+    if n == 0:
+        return {k: None for k in ("mean_dz", "mean_abs_dz", "median_abs_dz", "p95_abs_dz", "mean_dxy", "mean_d3",
+                                  "mean_clearance", "min_clearance", "median_steps")}
+    dz = np.array([r["dz"] for r in rows], float)
+    return {
+        "mean_dz": float(dz.mean()),
+        "mean_abs_dz": float(np.abs(dz).mean()),
+        "median_abs_dz": float(np.median(np.abs(dz))),
+        "p95_abs_dz": float(np.percentile(np.abs(dz), 95)),
+        "mean_dxy": float(np.mean([r["dxy"] for r in rows])),
+        "mean_d3": float(np.mean([r["d3"] for r in rows])),
+        "mean_clearance": float(np.mean([r["clearance"] for r in rows])),
+        "min_clearance": float(np.min([r["min_clearance"] for r in rows])),
+        "median_steps": float(np.median([r["steps"] for r in rows])),
+    }
+
+
+def summarize(rows: Iterable[dict]) -> dict:
+    """Per ``floating`` / ``retinal`` / ``all``: n, outcome counts and the metric statistics.
+
+    The statistics describe the *successful* episodes (the paper's Table III reports the altitude
+    "after approaching"); ``over_all_episodes`` repeats them over every episode at its last step, so
+    failures are not hidden.
+    """
+    rows = list(rows)
+    out = {}
+    for group in (*KINDS, "all"):
+        sel = [r for r in rows if group == "all" or r["kind"] == group]
+        d = {"n": len(sel)}
+        for o in OUTCOMES:
+            d[o] = sum(1 for r in sel if r["outcome"] == o)
+        d.update(_stats([r for r in sel if r["outcome"] == "success"]))
+        d["over_all_episodes"] = _stats(sel)
+        out[group] = d
+    return out

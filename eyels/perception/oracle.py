@@ -1,0 +1,199 @@
+"""Oracle perception: the Observation built from the scene's exact projections (the paper's simulator).
+
+- cannula: tip = project(tip); tip_dir = image direction of the shaft towards the tip; visible while
+  the tip's image lies inside the circular field of view.
+- cannula shadow: shadow tip = project(shadow_point(L, tip)); shadow_dir = image direction of the
+  shadow curve at its tip (from the shadow of the point ``shadow_dir_back_mm`` back along the shaft).
+  Visible only if the shadow tip lies on the visible retina (x² + y² ≤ visible_radius²), inside the
+  light cone and — with ``occlusion`` — its camera ray does not pass behind the cannula capsule.
+- hand marks (target, target shadow, light tip, trocar) from :func:`eyels.perception.marks.hand_marks`.
+
+Only pixels go into the Observation; the 3-D truth stays in the scene. ``trocar: estimated`` tells the
+closed loop to replace the hand-marked trocar by a least-squares estimate from a probing routine
+(:func:`eyels.control.trocar.probe_trocar`). Hot path in plain floats (≈ 10 µs per frame).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from eyels import geometry as g
+from eyels.perception.marks import hand_marks
+from eyels.perception.observation import Observation
+from eyels.scene import Scene
+
+TROCAR_MODES = ("given", "estimated")
+
+
+class OraclePerceptionError(ValueError):
+    """An oracle-perception option out of range."""
+
+
+def _sub(a, b):
+    return a[0] - b[0], a[1] - b[1], a[2] - b[2]
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def shadow_point_f(L, P, radius: float) -> tuple[float, float, float]:
+    """Scalar :func:`eyels.geometry.shadow_point`: far exit of the ray L→P from the sphere (mm)."""
+    d = _sub(P, L)
+    a = _dot(d, d)
+    b = 2.0 * _dot(L, d)
+    c = _dot(L, L) - radius * radius
+    t = (-b + math.sqrt(max(b * b - 4.0 * a * c, 0.0))) / (2.0 * a)
+    return L[0] + t * d[0], L[1] + t * d[1], L[2] + t * d[2]
+
+
+def segment_segment_distance_f(p0, p1, q0, q1) -> float:
+    """Scalar :func:`eyels.geometry.segment_segment_distance` (Ericson §5.1.9), mm."""
+    d1, d2, r = _sub(p1, p0), _sub(q1, q0), _sub(p0, q0)
+    a, e, f = _dot(d1, d1), _dot(d2, d2), _dot(d2, r)
+    c, b = _dot(d1, r), _dot(d1, d2)
+    denom = a * e - b * b
+    s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-12 else 0.0
+    t = (b * s + f) / e
+    if t < 0.0:
+        t, s = 0.0, min(max(-c / a, 0.0), 1.0)
+    elif t > 1.0:
+        t, s = 1.0, min(max((b - c) / a, 0.0), 1.0)
+    dx = p0[0] + s * d1[0] - q0[0] - t * d2[0]
+    dy = p0[1] + s * d1[1] - q0[1] - t * d2[1]
+    dz = p0[2] + s * d1[2] - q0[2] - t * d2[2]
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+class OraclePerception:
+    """Exact image-space measurements of a scene (implements :class:`eyels.perception.base.Perception`).
+
+    ``render_cfg`` is accepted so every perception is built the same way, and ignored.
+    ``mark_error_px`` adds Gaussian error to the hand marks (drawn once per episode at ``reset``).
+    """
+
+    def __init__(self, trocar: str = "given", occlusion: bool = True, shadow_dir_back_mm: float = 0.5,
+                 tip_dir_back_mm: float = 1.0, mark_error_px: float = 0.0,
+                 cannula_radius_mm: float = g.CANNULA_RADIUS_MM, probe_span_deg: float = 1.0,
+                 render_cfg=None, **_ignored):
+        if _ignored:
+            raise OraclePerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: trocar, "
+                                        "occlusion, shadow_dir_back_mm, tip_dir_back_mm, mark_error_px, "
+                                        "cannula_radius_mm, probe_span_deg")
+        if trocar not in TROCAR_MODES:
+            raise OraclePerceptionError(f"perception.trocar = {trocar!r}: allowed {list(TROCAR_MODES)}")
+        if not 0.0 < shadow_dir_back_mm <= 5.0:
+            raise OraclePerceptionError(f"perception.shadow_dir_back_mm = {shadow_dir_back_mm}: allowed (0, 5] mm")
+        if not 0.0 < tip_dir_back_mm <= 5.0:
+            raise OraclePerceptionError(f"perception.tip_dir_back_mm = {tip_dir_back_mm}: allowed (0, 5] mm")
+        if not 0.0 <= mark_error_px <= 50.0:
+            raise OraclePerceptionError(f"perception.mark_error_px = {mark_error_px}: allowed [0, 50] px")
+        if not 0.0 <= cannula_radius_mm <= 1.0:
+            raise OraclePerceptionError(f"perception.cannula_radius_mm = {cannula_radius_mm}: allowed [0, 1] mm")
+        if not 0.0 < probe_span_deg <= 10.0:
+            raise OraclePerceptionError(f"perception.probe_span_deg = {probe_span_deg}: allowed (0, 10] deg")
+        self.trocar = trocar
+        self.occlusion = bool(occlusion)
+        self.shadow_dir_back_mm = float(shadow_dir_back_mm)
+        self.tip_dir_back_mm = float(tip_dir_back_mm)
+        self.mark_error_px = float(mark_error_px)
+        self.cannula_radius_mm = float(cannula_radius_mm)
+        self.probe_span_deg = float(probe_span_deg)
+        self._scene_key = None
+
+    # ------------------------------------------------------------------ episode set-up
+    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+        """Take the hand marks and cache the episode's constants (camera, light, trocar)."""
+        marks = hand_marks(scene, rng if self.mark_error_px > 0 else None, self.mark_error_px)
+        self._marks = tuple(np.array(m, dtype=float) for m in
+                            (marks.target, marks.target_shadow, marks.light_tip, marks.trocar))
+        self.trocar_override: np.ndarray | None = None
+        cam = scene.camera
+        self._cam = (float(cam.z_mm), float(cam.focal_px), float(cam.center), int(cam.size))
+        self._fov2 = g.fov_radius_px(cam, scene.visible_radius, scene.eye_radius) ** 2
+        self._L = tuple(float(v) for v in scene.light.position)
+        ax = scene.light.axis
+        n = math.sqrt(_dot(ax, ax))
+        self._axis = tuple(float(v) / n for v in ax)
+        self._cos_cone = math.cos(math.radians(scene.light.half_angle_deg))
+        self._R = float(scene.eye_radius)
+        self._vis2 = float(scene.visible_radius) ** 2
+        self._rcm = tuple(float(v) for v in scene.rcm)
+        self._scene_key = (scene.camera, scene.light, scene.rcm, scene.target)
+
+    def set_trocar(self, trocar_px) -> None:
+        """Report ``trocar_px`` (e.g. a least-squares estimate) as the trocar from now on."""
+        self.trocar_override = np.array([float(trocar_px[0]), float(trocar_px[1])])
+
+    # ------------------------------------------------------------------ per frame
+    def _project(self, p) -> tuple[float, float]:
+        zc, f, c, _ = self._cam
+        depth = zc - p[2]
+        return c + f * p[0] / depth, c - f * p[1] / depth
+
+    def observe(self, scene: Scene, rng: np.random.Generator | None = None) -> Observation:
+        """The Observation at ``scene``'s current cannula pose."""
+        k = self._scene_key
+        if k is None or not (scene.camera is k[0] and scene.light is k[1] and scene.rcm is k[2]
+                             and scene.target is k[3]):
+            if k != (scene.camera, scene.light, scene.rcm, scene.target):
+                self.reset(scene, rng)  # a new episode's scene: take its marks (keeps a trocar estimate otherwise)
+            else:
+                self._scene_key = (scene.camera, scene.light, scene.rcm, scene.target)
+        pose = scene.pose
+        th, ph = math.radians(pose.azimuth_deg), math.radians(pose.polar_deg)
+        cp = math.cos(ph)
+        u = (cp * math.cos(th), cp * math.sin(th), -math.sin(ph))
+        rcm, r = self._rcm, pose.r_mm
+        tip = (rcm[0] + r * u[0], rcm[1] + r * u[1], rcm[2] + r * u[2])
+        return self.observe_tip(tip, u)
+
+    def observe_tip(self, tip, u) -> Observation:
+        """The Observation for a cannula tip (mm) with unit shaft direction ``u`` (trocar → tip)."""
+        size = self._cam[3]
+        c = self._cam[2]
+        tp = self._project(tip)
+        t_vis = (tp[0] - c) ** 2 + (tp[1] - c) ** 2 <= self._fov2
+        tip_px = tip_dir = None
+        if t_vis:
+            b = self.tip_dir_back_mm
+            bp = self._project((tip[0] - b * u[0], tip[1] - b * u[1], tip[2] - b * u[2]))
+            dx, dy = tp[0] - bp[0], tp[1] - bp[1]
+            n = math.hypot(dx, dy)
+            if n > 1e-9:
+                tip_px, tip_dir = np.array(tp), np.array((dx / n, dy / n))
+        L = self._L
+        S = shadow_point_f(L, tip, self._R)
+        reason = self._shadow_hidden(S, tip)
+        s_px = s_dir = None
+        if reason is None:
+            b = self.shadow_dir_back_mm
+            Sb = shadow_point_f(L, (tip[0] - b * u[0], tip[1] - b * u[1], tip[2] - b * u[2]), self._R)
+            sp, sbp = self._project(S), self._project(Sb)
+            dx, dy = sp[0] - sbp[0], sp[1] - sbp[1]
+            n = math.hypot(dx, dy)
+            if n > 1e-9:
+                s_px, s_dir = np.array(sp), np.array((dx / n, dy / n))
+            else:
+                reason = "degenerate"  # shaft points at the light: its shadow is a point
+        target, target_shadow, light_tip, trocar = self._marks
+        if self.trocar_override is not None:
+            trocar = self.trocar_override
+        return Observation(size=size, tip=tip_px, tip_dir=tip_dir, shadow_tip=s_px, shadow_dir=s_dir,
+                           target=target, target_shadow=target_shadow, light_tip=light_tip, trocar=trocar,
+                           info={"shadow_hidden": reason} if reason else {})
+
+    def _shadow_hidden(self, S, tip) -> str | None:
+        """Why the shadow tip at S (mm) is not visible, or None when it is."""
+        if S[0] * S[0] + S[1] * S[1] > self._vis2:
+            return "outside visible range"
+        v = _sub(S, self._L)
+        if _dot(v, self._axis) < self._cos_cone * math.sqrt(_dot(v, v)):
+            return "outside light cone"
+        if self.occlusion and self.cannula_radius_mm > 0.0:
+            cam = (0.0, 0.0, self._cam[0])
+            if segment_segment_distance_f(cam, S, self._rcm, tip) <= self.cannula_radius_mm:
+                return "occluded by cannula"
+        return None

@@ -1,0 +1,104 @@
+"""Closed-loop report files: results.csv, summary.json, episodes.jsonl and table.md (atomic writes)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+from eyels.io import write_json, write_text
+from eyels.metrics import OUTCOMES, PAPER_OUTCOMES, PAPER_TABLE_III
+
+
+def results_csv(rows: list[dict]) -> str:
+    """results.csv text; floats as ``repr`` so a rerun with the same seed is byte-identical."""
+    from eyels.closed_loop import RESULT_COLUMNS
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(RESULT_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (repr(float(v)) if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def read_results_csv(path: str | Path) -> list[dict]:
+    """results.csv back into rows (numbers as float/int where they parse)."""
+    out = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            d = {}
+            for k, v in r.items():
+                try:
+                    d[k] = int(v)
+                except ValueError:
+                    try:
+                        d[k] = float(v)
+                    except ValueError:
+                        d[k] = v
+            out.append(d)
+    return out
+
+
+def _f(v, nd: int = 4) -> str:
+    return "—" if v is None else f"{v:.{nd}f}"
+
+
+def table_md(summary: dict) -> str:
+    """Table III's layout with the paper's numbers beside ours, plus |dz| spread and outcome counts."""
+    fl, rt, al = summary["floating"], summary["retinal"], summary["all"]
+    P = PAPER_TABLE_III
+    lines = [
+        "# Closed-loop results beside the paper's Table III",
+        "",
+        f"controller `{summary['controller'].get('name')}`, perception "
+        f"`{summary['perception'].get('_target_', '?').rsplit('.', 1)[-1]}`, "
+        f"{al['n']} episodes (seed {summary['seed']}{', benchmark set' if summary['benchmark'] else ''}), "
+        f"step budget {summary['max_steps']}.",
+        "",
+        "Cannula tip's relative altitude (mm), mean over the successful episodes (Table III layout):",
+        "",
+        "| | floating: target (dz) | floating: retina (clearance) | retinal: target (dz) | retinal: retina (clearance) |",
+        "|---|---|---|---|---|",
+        f"| paper (1926 targets) | {P['floating']['target']:.4f} | {P['floating']['retina']:.4f} | "
+        f"{P['retinal']['target']:.4f} | {P['retinal']['retina']:.4f} |",
+        f"| ours, mean | {_f(fl['mean_dz'])} | {_f(fl['mean_clearance'])} | {_f(rt['mean_dz'])} | "
+        f"{_f(rt['mean_clearance'])} |",
+        f"| ours, mean \\|dz\\| | {_f(fl['mean_abs_dz'])} | | {_f(rt['mean_abs_dz'])} | |",
+        f"| ours, median \\|dz\\| | {_f(fl['median_abs_dz'])} | | {_f(rt['median_abs_dz'])} | |",
+        f"| ours, p95 \\|dz\\| | {_f(fl['p95_abs_dz'])} | | {_f(rt['p95_abs_dz'])} | |",
+        f"| ours, min clearance (any step) | | {_f(fl['min_clearance'])} | | {_f(rt['min_clearance'])} |",
+        "",
+        "Outcomes (paper: 1926 targets, 1 failure and 3 stuck cases):",
+        "",
+        "| | n | " + " | ".join(OUTCOMES) + " | mean dxy (mm) | median steps |",
+        "|---|---|" + "---|" * len(OUTCOMES) + "---|---|",
+    ]
+    for name, d in (("floating", fl), ("retinal", rt), ("all", al)):
+        lines.append(f"| {name} | {d['n']} | " + " | ".join(str(d[o]) for o in OUTCOMES)
+                     + f" | {_f(d['mean_dxy'], 3)} | {_f(d['median_steps'], 0)} |")
+    ao = al["over_all_episodes"]
+    lines += [
+        "",
+        f"Over all {al['n']} episodes at their last step (failures included): mean dz {_f(ao['mean_dz'])}, "
+        f"mean |dz| {_f(ao['mean_abs_dz'])}, p95 |dz| {_f(ao['p95_abs_dz'])}, mean clearance "
+        f"{_f(ao['mean_clearance'])} mm.",
+        "",
+        f"Wall time {summary['wall_s']:.1f} s on {summary['n_jobs']} job(s), "
+        f"{summary['steps_per_s']:.0f} steps/s." if summary.get("steps_per_s") else "",
+        "",
+        f"(paper reference counts: {PAPER_OUTCOMES})",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_outputs(out_dir: Path, rows: list[dict], scenes: list[dict], summary: dict) -> None:
+    """results.csv, summary.json, episodes.jsonl and table.md in ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_text(out_dir / "results.csv", results_csv(rows))
+    write_json(out_dir / "summary.json", summary)
+    write_text(out_dir / "episodes.jsonl", "".join(json.dumps(s) + "\n" for s in scenes))
+    write_text(out_dir / "table.md", table_md(summary))
