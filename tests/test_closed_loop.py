@@ -1,0 +1,194 @@
+"""Closed loop: smoke run with every output, determinism, reruns, outcomes, configs, the joblib sweep."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eyels import geometry as g
+from eyels.closed_loop import (RESULT_COLUMNS, ClosedLoopConfigError, EpisodeConfig, benchmark, compose_config, run,
+                               run_episode, run_rng)
+from eyels.control import make_controller
+from eyels.control.command import Command
+from eyels.metrics import shaft_clearance_f, tip_clearance_f
+from eyels.perception.oracle import OraclePerception
+from eyels.scene import SceneConfig, episode_rng, sample_scene
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = ["eval.num_targets=4", "eval.progress=false", "eval.gif_max_frames=4", "eval.gif_size=128"]
+
+
+def _csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke")
+    summary = run(compose_config(SMALL), out)
+    return out, summary
+
+
+def test_smoke_run_writes_every_output(smoke):
+    out, summary = smoke
+    for name in ("results.csv", "summary.json", "episodes.jsonl", "table.md", "fig7_altitude.png",
+                 "fig8_depth.png", "episode.gif"):
+        assert (out / name).stat().st_size > 0, name
+    rows = _csv(out / "results.csv")
+    assert [r["episode"] for r in rows] == ["0", "1", "2", "3"]
+    assert list(rows[0]) == list(RESULT_COLUMNS)
+    assert {r["outcome"] for r in rows} <= {"success", "stuck", "contact", "lost"}
+    s = json.loads((out / "summary.json").read_text())
+    for group in ("floating", "retinal", "all"):
+        for k in ("n", "success", "stuck", "contact", "lost", "mean_dz", "mean_abs_dz", "median_abs_dz",
+                  "p95_abs_dz", "mean_dxy", "mean_clearance", "min_clearance", "median_steps"):
+            assert k in s[group], (group, k)
+    assert s["all"]["n"] == 4 == sum(s["all"][o] for o in ("success", "stuck", "contact", "lost"))
+    assert s["wall_s"] > 0 and s["steps_per_s"] > 0
+    table = (out / "table.md").read_text()
+    assert "0.0127" in table and "2.6161" in table and "0.3473" in table and "0.3628" in table
+    assert "mean \\|dz\\|" in table and "p95" in table
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 4 and json.loads(lines[2])["episode"] == 2
+
+
+def test_row_metrics_are_consistent(smoke):
+    out, _ = smoke
+    for r in _csv(out / "results.csv"):
+        tip = np.array([float(r["tip_x"]), float(r["tip_y"]), float(r["tip_z"])])
+        t = np.array([float(r["target_x"]), float(r["target_y"]), float(r["target_z"])])
+        assert float(r["dz"]) == pytest.approx(tip[2] - t[2])
+        assert float(r["d3"]) == pytest.approx(np.linalg.norm(tip - t))
+        assert float(r["clearance"]) == pytest.approx(g.tip_clearance(tip))
+        assert float(r["min_clearance"]) <= float(r["clearance"]) + 1e-12
+
+
+def test_same_seed_same_results_and_independent_of_n_jobs(smoke, tmp_path):
+    out, _ = smoke
+    run(compose_config(SMALL + ["eval.n_jobs=2", "eval.chunk_size=1", "eval.plots=false", "eval.gif=false"]),
+        tmp_path)
+    assert (tmp_path / "results.csv").read_bytes() == (out / "results.csv").read_bytes()
+    other = tmp_path / "other"
+    run(compose_config(SMALL + ["eval.seed=1", "eval.plots=false", "eval.gif=false"]), other)
+    assert (other / "results.csv").read_bytes() != (out / "results.csv").read_bytes()
+
+
+def test_rerun_one_episode_alone_and_from_jsonl(smoke, tmp_path):
+    out, _ = smoke
+    full = _csv(out / "results.csv")
+    run(compose_config(SMALL + ["eval.episode=2", "eval.plots=false", "eval.gif=false"]), tmp_path / "a")
+    assert _csv(tmp_path / "a" / "results.csv") == [full[2]]
+    run(compose_config(SMALL + [f"eval.scenes_file={out / 'episodes.jsonl'}", "eval.episode=3", "eval.plots=false",
+                                "eval.gif=false"]), tmp_path / "b")
+    assert _csv(tmp_path / "b" / "results.csv") == [full[3]]
+
+
+class _AlwaysDown:
+    name = "down"
+
+    def init_memory(self, obs):
+        return 0
+
+    def decide(self, obs, mem):
+        return Command(d_polar_deg=0.5, d_r_mm=0.067, phase="test"), mem + 1
+
+
+def _scene(j=0):
+    return sample_scene(episode_rng(31, j), SceneConfig())
+
+
+def test_contact_stops_the_episode():
+    s = _scene(0)
+    res = run_episode(s, _AlwaysDown(), OraclePerception(), EpisodeConfig(max_steps=1500, record=True))
+    assert res.outcome == "contact" and res.metrics["min_clearance"] <= 0.0
+    assert res.metrics["clearance"] <= 0.0 < res.trajectory[-1].clearance
+    assert res.steps == len(res.trajectory) < 1500
+
+
+def test_step_budget_gives_stuck():
+    s = _scene(1)
+    res = run_episode(s, make_controller({"name": "paper"}), OraclePerception(), EpisodeConfig(max_steps=5))
+    assert res.outcome == "stuck" and res.steps == 5 and "budget" in res.reason
+
+
+def test_estimated_trocar_episode():
+    s = _scene(2)
+    per = OraclePerception(trocar="estimated")
+    res = run_episode(s, make_controller({"name": "paper"}), per, EpisodeConfig(max_steps=300), run_rng(0, 2))
+    assert res.extra["probe_steps"] == 8 and res.extra["trocar_err_px"] < 1e-6
+    assert res.outcome in ("success", "stuck", "contact", "lost")
+
+
+def test_noisy_robot_is_deterministic_per_seed():
+    s = _scene(3)
+    cfg = EpisodeConfig(max_steps=400, robot=EpisodeConfig().robot.__class__(noise_frac=0.2, backlash_deg=0.1))
+    ctrl = make_controller({"name": "paper"})
+    a = run_episode(s, ctrl, OraclePerception(), cfg, run_rng(4, 3))
+    b = run_episode(s, ctrl, OraclePerception(), cfg, run_rng(4, 3))
+    c = run_episode(s, ctrl, OraclePerception(), EpisodeConfig(max_steps=400), run_rng(4, 3))
+    assert a.row() == b.row() and a.row() != c.row()
+
+
+def test_scalar_clearances_match_geometry():
+    rng = np.random.default_rng(0)
+    rcm = np.array([-10.392304845413264, 0.0, 6.0])
+    for _ in range(100):
+        tip = rng.uniform([-5, -5, -11], [5, 5, 0])
+        if np.linalg.norm(tip) >= 12:
+            continue
+        assert tip_clearance_f(*tip) == pytest.approx(g.tip_clearance(tip))
+        assert shaft_clearance_f(tuple(rcm), tuple(tip)) == pytest.approx(g.shaft_clearance(rcm, tip))
+
+
+def test_every_config_composes():
+    for ov in ([], ["eval=benchmark"], ["experiment=paper_oracle"], ["experiment=paper_oracle_no_occlusion"],
+               ["experiment=paper_oracle_trocar_estimated"]):
+        cfg = compose_config(ov)
+        assert cfg.controller.name == "paper" and cfg.perception._target_.endswith("OraclePerception")
+        assert "render" in cfg
+    b = compose_config(["experiment=paper_oracle"])
+    assert b.eval.num_targets == 1926 and b.eval.seed == 1926 and b.eval.benchmark
+    assert compose_config(["experiment=paper_oracle_no_occlusion"]).perception.occlusion is False
+
+
+def test_bad_eval_config_fails_early(tmp_path):
+    with pytest.raises(ClosedLoopConfigError, match="eval.seed"):
+        run(compose_config(["eval=benchmark", "eval.seed=3"]), tmp_path)
+    with pytest.raises(ClosedLoopConfigError, match="eval.num_targets"):
+        run(compose_config(["eval.num_targets=0"]), tmp_path)
+    with pytest.raises(ClosedLoopConfigError, match="eval.episode"):
+        run(compose_config(["eval.num_targets=3", "eval.episode=3"]), tmp_path)
+    with pytest.raises(ClosedLoopConfigError, match="unknown eval"):
+        run(compose_config(["+eval.nmu_targets=3"]), tmp_path)
+    assert not (tmp_path / "results.csv").exists()
+
+
+def test_benchmark_function_reports_speed():
+    m = benchmark(n_targets=2, n_jobs=1)
+    assert m["wall_s"] > 0 and m["steps_per_s"] > 0 and m["n_targets"] == 2
+    assert sum(m["outcomes"].values()) == 2
+
+
+def test_joblib_sweep_writes_sweep_table(tmp_path):
+    env = dict(os.environ, NO_ALBUMENTATIONS_UPDATE="1", MPLBACKEND="Agg")
+    cmd = [sys.executable, "-m", "eyels.closed_loop", "-m", "controller.sigma_app=10,20", "hydra/launcher=joblib",
+           "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={tmp_path}", "eval.num_targets=2", "eval.plots=false",
+           "eval.gif=false", "eval.progress=false"]
+    p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "Joblib" in p.stdout + p.stderr
+    for job in ("0", "1"):
+        assert (tmp_path / job / "results.csv").is_file()
+    sigma = [json.loads((tmp_path / j / "summary.json").read_text())["controller"]["sigma_app"] for j in ("0", "1")]
+    assert sigma == [10.0, 20.0]
+    table = (tmp_path / "sweep.md").read_text()
+    assert "controller.sigma_app=10" in table and "controller.sigma_app=20" in table
+    assert len([ln for ln in table.splitlines() if ln.startswith("| 0 ") or ln.startswith("| 1 ")]) == 2
