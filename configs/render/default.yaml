@@ -18,7 +18,7 @@ color_jitter: 0.04
 brightness_jitter: 0.06
 render_light_probe: true
 glow_px: 18.0
-cannula_albedo: [0.62, 0.63, 0.66]
+cannula_albedo: [0.50, 0.51, 0.54]
 cannula_specular: 1.6
 cannula_shininess: 40.0
 texture_cache: 6

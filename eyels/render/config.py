@@ -48,7 +48,7 @@ class RenderConfig:
     # --- objects
     render_light_probe: bool = True
     glow_px: float = 18.0  #: radius of the light-probe tip's glow at 1024 px
-    cannula_albedo: tuple[float, float, float] = (0.62, 0.63, 0.66)
+    cannula_albedo: tuple[float, float, float] = (0.50, 0.51, 0.54)
     cannula_specular: float = 1.6
     cannula_shininess: float = 40.0
     # --- caching

@@ -72,6 +72,13 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
 
 
+def _tone(x: np.ndarray, knee: float = 0.72) -> np.ndarray:
+    """Soft highlight roll-off above ``knee`` (display units 0..1), like a camera's shoulder."""
+    x = np.asarray(x, np.float32)
+    over = np.maximum(x - knee, 0.0)
+    return np.minimum(x, knee) + (1.0 - knee) * (1.0 - np.exp(-over / (1.0 - knee)))
+
+
 def _smoothstep(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -241,8 +248,9 @@ class Renderer:
             cone_ok[f] = ob.in_cone(scene, Pf)
             vig = cc.vignette[:, None]
             amb = self.cfg.ambient
-            full = np.clip(alb * (amb + direct[:, None]) * vig * 255.0, 0, 255)
-            shadow = np.clip(alb * (amb + (1.0 - self.cfg.shadow_strength) * direct[:, None]) * vig * 255.0, 0, 255)
+            full = np.clip(_tone(alb * (amb + direct[:, None]) * vig) * 255.0, 0, 255)
+            shadow = np.clip(_tone(alb * (amb + (1.0 - self.cfg.shadow_strength) * direct[:, None]) * vig) * 255.0,
+                             0, 255)
             return {"full": full.astype(np.uint8), "shadow": shadow.astype(np.uint8),
                     "full_f": full.astype(np.float32), "shadow_f": shadow.astype(np.float32),
                     "cone_ok": cone_ok, "knorm": knorm, "mean_albedo": mean_c}
@@ -359,6 +367,7 @@ class Renderer:
         depth = np.linalg.norm(X - C, axis=1)
         v = -d
         irr = self._irradiance(scene, X, None) * lit["knorm"]
+        irr = 2.5 * irr / (2.5 + irr)  # instruments close to the light: compress (the camera's exposure)
         ldir = _unit(scene.L - X)
         ndl = np.clip(np.sum(n * ldir, axis=1), 0.0, None)
         hv = _unit(ldir + v)
@@ -366,8 +375,10 @@ class Renderer:
         ndv = np.clip(np.sum(n * v, axis=1), 0.0, 1.0)
         amb = self.cfg.ambient
         alb = np.asarray(albedo, np.float32)
-        col = alb[None, :] * ((amb * 1.1 + ndl * irr) * (0.45 + 0.55 * ndv))[:, None]
+        col = alb[None, :] * ((amb * 1.6 + ndl * irr) * (0.45 + 0.55 * ndv))[:, None]
         col = col + (spec * irr * ndh**shininess * (ndl > 0))[:, None] * np.array([1.0, 0.98, 0.95])
+        # the microscope's coaxial light: a faint streak along the middle of the shaft
+        col = col + (0.35 * spec * amb * ndv ** (shininess * 0.5))[:, None] * np.array([0.95, 0.97, 1.0])
         # the metal mirrors the lit fundus below it: an orange sheen on the downward-facing side
         refl = 2.0 * ndv[:, None] * n - v
         down = np.clip(-refl[:, 2], 0.0, 1.0)
@@ -375,7 +386,7 @@ class Renderer:
             * lit["mean_albedo"][None, :]
         if emissive is not None:
             col = col + emissive(X)
-        col = col * cc.vignette[idx][:, None] * 255.0
+        col = _tone(col * cc.vignette[idx][:, None]) * 255.0
         return idx, depth, np.clip(col, 0, 255).astype(np.float32)
 
     def _flap_fragments(self, scene, cc, lit, flap: ob.Flap):
@@ -399,7 +410,7 @@ class Renderer:
         base = np.array([0.86, 0.80, 0.74], np.float32)
         col = base[None, :] * (self.cfg.ambient * 1.4 + irr * (0.35 + 0.65 * ndl))[:, None]
         col = col + (rim * 0.35 * (self.cfg.ambient + irr))[:, None] * np.array([1.0, 0.95, 0.9])
-        col = col * cc.vignette[idx][:, None] * 255.0
+        col = _tone(col * cc.vignette[idx][:, None]) * 255.0
         alpha = np.clip(0.55 + 0.35 * rim, 0.0, 0.95).astype(np.float32)
         return idx, depth, np.clip(col, 0, 255).astype(np.float32), alpha
 
