@@ -297,3 +297,15 @@ def test_command_label_and_signs():
     assert Command(phase="hold").label() == "hold [hold]"
     assert Command(arrive=True).label().startswith("StartiOCT")
     assert not Command().is_motion
+
+
+def test_blind_retreat_under_the_cannula_is_bounded():
+    cfg = PaperConfig(on_shadow_lost="reenable", lost_patience=4)
+    o = _synthetic(tip=(200.0, 250.0), tip_dir=(1.0, 0.0), cs=None, cs_dir=None, target=(260.0, 250.0),
+                   ts=(262.0, 300.0), lp=(300.0, 20.0), trocar=(-200.0, 250.0))
+    mem = replace(ALG1, last_shadow_gap_px=5.0)
+    phases = []
+    for _ in range(4):
+        c, mem = decide(cfg, o, mem)
+        phases.append(c.phase)
+    assert phases == ["safety"] * 3 + ["lost"] and "under the cannula" in c.abort

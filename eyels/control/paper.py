@@ -22,7 +22,8 @@ Phases, in order (each frame's command names its branch in ``Command.phase``):
    the controller aborts (outcome ``lost``, with the reason). ``on_shadow_lost: reenable`` instead
    maintains the enabling shadow (the paper's Fig. 3), or runs the safety action when the shadow was
    last seen within σ_merge of the cannula's image (it vanished under the cannula: tip and shadow
-   overlap, which is what the safety check guards against).
+   overlap, which is what the safety check guards against) — for at most ``lost_patience`` frames in a
+   row, then ``lost``.
 
 Known trap kept on purpose (DESIGN §6): a 0.5° ΔH step moves the cannula line by more than σ_align^dis,
 so the distance test dithers ±ΔH near the target. ``PaperMemory.h_flips`` counts the sign changes.
@@ -200,8 +201,13 @@ def decide(cfg: PaperConfig, obs: Observation, mem: PaperMemory) -> tuple[Comman
             if cfg.on_shadow_lost == "hold":
                 return _hold(cfg, mem, "cannula shadow lost")
             if mem.last_shadow_gap_px is not None and mem.last_shadow_gap_px <= th.merge:
+                # vanished under the cannula: back away (the safety action) for at most lost_patience frames
+                n = mem.lost_frames + 1
+                if n >= cfg.lost_patience:
+                    return (Command(abort=f"cannula shadow lost under the cannula for {n} frames", phase="lost"),
+                            replace(mem, lost_frames=n))
                 return (Command(d_r_mm=-cfg.delta_r_mm, d_polar_deg=-cfg.delta_v_deg, d_azimuth_deg=dh,
-                                phase="safety"), _track_h(mem, h, 1))
+                                phase="safety"), _track_h(replace(mem, lost_frames=n), h, 1))
         # 2. enabling shadow: rotate down, insert while the tip falls short of the target
         ref = mem.enable_ref_px if mem.enable_ref_px is not None else d_rcm_tip
         dr = cfg.delta_r_mm if d_rcm_tip < d_rcm_t else 0.0
