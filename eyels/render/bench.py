@@ -32,7 +32,8 @@ def bench_scenes(size: int, n: int, seed: int = 0) -> list:
 def measure(size: int, n_frames: int, seed: int = 0, cfg: RenderConfig | None = None) -> dict:
     """Render ``n_frames`` frames (with labels and keypoints) at ``size`` px on one thread.
 
-    Returns {"size", "frames", "seconds", "fps"}.
+    Returns {"size", "frames", "seconds", "fps"} (wall clock) plus "cpu_seconds" and "cpu_fps"
+    (this process's CPU time: the fair figure on a busy machine).
     """
     prev = cv2.getNumThreads()
     cv2.setNumThreads(1)
@@ -41,13 +42,14 @@ def measure(size: int, n_frames: int, seed: int = 0, cfg: RenderConfig | None = 
         r = Renderer(cfg or RenderConfig())
         r.render(scenes[0], np.random.default_rng(seed))  # warm the static caches
         rngs = [episode_rng(seed + 1, k) for k in range(n_frames)]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for sc, rng in zip(scenes, rngs):
             r.render(sc, rng)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         cv2.setNumThreads(prev)
-    return {"size": int(size), "frames": int(n_frames), "seconds": float(dt), "fps": float(n_frames / dt)}
+    return {"size": int(size), "frames": int(n_frames), "seconds": float(dt), "fps": float(n_frames / dt),
+            "cpu_seconds": float(cpu), "cpu_fps": float(n_frames / max(cpu, 1e-9))}
 
 
 def main(argv=None) -> None:

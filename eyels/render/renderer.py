@@ -43,33 +43,42 @@ class Frame:
 # --------------------------------------------------------------------------- small vector helpers
 
 
-def _closest(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray):
-    """Closest points of segments p0–p1 (p1: (N, 3)) and q0–q1: (distance, s on p, t on q).
+def _closest(p0: np.ndarray, P: tuple[np.ndarray, np.ndarray, np.ndarray], q0: np.ndarray, q1: np.ndarray):
+    """Closest points of the segments p0–P (P per pixel, as x, y, z component arrays) and q0–q1.
 
-    The same clamped method and arithmetic as :func:`eyels.geometry.segment_segment_distance`
-    (Ericson §5.1.9), so the distances agree with it exactly; the parameters drive shading.
+    Returns (distance, s on p0–P, t on q0–q1). The same clamped method and the same arithmetic, in
+    the same order, as :func:`eyels.geometry.segment_segment_distance` (Ericson §5.1.9), so the
+    distances agree with it to the last bit; component arrays just avoid (N, 3) reductions.
     """
-    d1 = p1 - p0
+    px, py, pz = P
+    d1x, d1y, d1z = px - p0[0], py - p0[1], pz - p0[2]
     d2 = q1 - q0
     r = p0 - q0
-    a = np.sum(d1 * d1, axis=-1)
+    a = d1x * d1x + d1y * d1y + d1z * d1z
     e = float(d2 @ d2)
-    f = np.sum(d2 * r, axis=-1)
-    c = np.sum(d1 * r, axis=-1)
-    b = np.sum(d1 * d2, axis=-1)
+    f = float(np.sum(d2 * r, axis=-1))
+    c = d1x * r[0] + d1y * r[1] + d1z * r[2]
+    b = d1x * d2[0] + d1y * d2[1] + d1z * d2[2]
     denom = a * e - b * b
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.where(denom > 1e-12, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
         t = (b * s + f) / e
         s = np.where(t < 0.0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a, 0.0, 1.0), s))
     t = np.clip(t, 0.0, 1.0)
-    cp = p0 + s[..., None] * d1
-    cq = q0 + t[..., None] * d2
-    return np.linalg.norm(cp - cq, axis=-1), s, t
+    wx = (p0[0] + s * d1x) - (q0[0] + t * d2[0])
+    wy = (p0[1] + s * d1y) - (q0[1] + t * d2[1])
+    wz = (p0[2] + s * d1z) - (q0[2] + t * d2[2])
+    return np.sqrt(wx * wx + wy * wy + wz * wz), s, t
+
+
+def _dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", u, v)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    if v.ndim == 2:
+        return v / np.maximum(np.sqrt(_dot(v, v)), 1e-12)[:, None]
+    return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
 def _tone(x: np.ndarray, knee: float = 0.72) -> np.ndarray:
@@ -99,6 +108,7 @@ class _CameraCache:
         fov = np.isfinite(P[:, 0]) & (P[:, 2] < 0.0) & g.in_visible_range(P, visible_radius)
         P[~fov] = np.nan
         self.P = P
+        self.Px, self.Py, self.Pz = (np.ascontiguousarray(P[:, i]) for i in range(3))
         self.fov = fov
         self.fov_u8 = fov.reshape(n, n).astype(np.uint8) * 255
         self.fov3 = np.repeat(self.fov_u8[..., None], 3, axis=2)
@@ -107,6 +117,10 @@ class _CameraCache:
         self.vignette = np.clip(1.0 - vignetting * rho**2.2, 0.0, 1.0).astype(np.float32).reshape(-1)
         self.canvas = np.zeros((n, n), np.uint8)  # scratch for footprints (kept zero between uses)
         self.rpx = rpx
+
+    def comps(self, idx: np.ndarray):
+        """Retina points of pixels ``idx`` as (x, y, z) component arrays."""
+        return self.Px[idx], self.Py[idx], self.Pz[idx]
 
     def footprint(self, draw) -> np.ndarray:
         """Flat pixel indices (inside the FOV) of what ``draw(canvas) -> bbox`` paints; clears it again."""
@@ -215,7 +229,7 @@ class Renderer:
         """
         L = scene.L
         d = L - X
-        dist = np.linalg.norm(d, axis=-1)
+        dist = np.sqrt(_dot(d, d))
         ldir = d / np.maximum(dist, 1e-9)[:, None]
         ax = np.asarray(scene.light.axis, float)
         cos_a = -(ldir @ ax)
@@ -227,7 +241,7 @@ class Renderer:
             cone = cone * ((1.0 - self.cfg.beam_focus) + self.cfg.beam_focus * np.exp(-2.0 * ang * ang))
         e = cone / np.maximum(dist, 0.3) ** self.cfg.light_falloff_power
         if normals is not None:
-            e = e * np.clip(np.sum(normals * ldir, axis=-1), 0.0, None)
+            e = e * np.clip(_dot(normals, ldir), 0.0, None)
         return e
 
     def _lit_for(self, scene: Scene, cc: _CameraCache):
@@ -306,7 +320,7 @@ class Renderer:
 
     def _capsule_footprint(self, cc: _CameraCache, a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
         cam = cc.cam
-        k = np.linspace(0.0, 1.0, 24)[:, None]
+        k = np.linspace(0.0, 1.0, 4)[:, None]  # a 3-D segment projects to a straight line
         X = a + k * (b - a)
         xy = g.project(cam, X)
         hw = cam.focal_px * radius / (cam.z_mm - X[:, 2]) + 2.0
@@ -316,7 +330,7 @@ class Renderer:
                           radius: float) -> np.ndarray:
         cam = cc.cam
         L = scene.L
-        k = (1.0 - np.cos(np.linspace(0.0, math.pi / 2, 48)))[:, None]  # denser towards the tip (b)
+        k = (1.0 - np.cos(np.linspace(0.0, math.pi / 2, 28)))[:, None]  # denser towards the tip (b)
         X = a + k * (b - a)
         S = g.shadow_point(L, X, scene.eye_radius)
         vis = S[:, 2] < 0.0
@@ -339,12 +353,12 @@ class Renderer:
     def _shade_capsule(self, scene, cc, lit, idx, a, b, radius, albedo, spec, shininess, emissive=None):
         """Camera-ray hits of a capsule at pixels ``idx``: (hit idx, depth, rgb 0..255)."""
         C = cc.cam.position
-        P = cc.P[idx]
-        dist, s, t = _closest(C, P, a, b)
+        dist, s, t = _closest(C, cc.comps(idx), a, b)
         hit = dist <= radius
         if not hit.any():
             return idx[:0], np.zeros(0), np.zeros((0, 3), np.float32)
-        idx, P, dist, s, t = idx[hit], P[hit], dist[hit], s[hit], t[hit]
+        idx, dist, s, t = idx[hit], dist[hit], s[hit], t[hit]
+        P = cc.P[idx]
         d = _unit(P - C)
         ax = b - a
         e = ax / np.linalg.norm(ax)
@@ -352,27 +366,29 @@ class Renderer:
         # cylinder body: normal from the perpendicular offset and the side facing the camera
         w = (C + s[:, None] * (P - C)) - Xa
         h = np.clip(dist / radius, 0.0, 1.0)
-        m = -(d - (d @ e)[:, None] * e)
-        m = _unit(m)
+        m = _unit(-(d - (d @ e)[:, None] * e))
         wu = _unit(w - (w @ e)[:, None] * e)
         n_cyl = h[:, None] * wu + np.sqrt(1.0 - h * h)[:, None] * m
         # end caps: the sphere about the clamped end point
-        oc = Xa - C
-        tc = np.sum(oc * d, axis=1) - np.sqrt(np.clip(radius**2 - dist**2, 0.0, None))
-        Xs = C + tc[:, None] * d
-        n_sph = _unit(Xs - Xa)
         cap = (t <= 0.0) | (t >= 1.0)
-        n = np.where(cap[:, None], n_sph, n_cyl)
-        X = np.where(cap[:, None], Xs, Xa + radius * n_cyl)
-        depth = np.linalg.norm(X - C, axis=1)
+        n = n_cyl
+        X = Xa + radius * n_cyl
+        if cap.any():
+            oc = Xa[cap] - C
+            tc = _dot(oc, d[cap]) - np.sqrt(np.clip(radius**2 - dist[cap] ** 2, 0.0, None))
+            Xs = C + tc[:, None] * d[cap]
+            n = n.copy()
+            n[cap] = _unit(Xs - Xa[cap])
+            X[cap] = Xs
+        depth = np.sqrt(_dot(X - C, X - C))
         v = -d
         irr = self._irradiance(scene, X, None) * lit["knorm"]
         irr = 2.5 * irr / (2.5 + irr)  # instruments close to the light: compress (the camera's exposure)
         ldir = _unit(scene.L - X)
-        ndl = np.clip(np.sum(n * ldir, axis=1), 0.0, None)
+        ndl = np.clip(_dot(n, ldir), 0.0, None)
         hv = _unit(ldir + v)
-        ndh = np.clip(np.sum(n * hv, axis=1), 0.0, None)
-        ndv = np.clip(np.sum(n * v, axis=1), 0.0, 1.0)
+        ndh = np.clip(_dot(n, hv), 0.0, None)
+        ndv = np.clip(_dot(n, v), 0.0, 1.0)
         amb = self.cfg.ambient
         alb = np.asarray(albedo, np.float32)
         col = alb[None, :] * ((amb * 1.6 + ndl * irr) * (0.45 + 0.55 * ndv))[:, None]
@@ -400,12 +416,12 @@ class Renderer:
         hit, t = flap.hit(C, P)
         idx, P, t = idx[hit], P[hit], t[hit]
         X = C + t[:, None] * (P - C)
-        depth = t * np.linalg.norm(P - C, axis=1)
+        depth = t * np.sqrt(_dot(P - C, P - C))
         n = np.where((flap.normal @ (C - X).T)[:, None] >= 0, flap.normal, -flap.normal)
         irr = self._irradiance(scene, X, None) * lit["knorm"]
         ldir = _unit(scene.L - X)
         # a thin membrane is lit from either side (light passes through it)
-        ndl = np.abs(np.sum(n * ldir, axis=1))
+        ndl = np.abs(_dot(n, ldir))
         rim = flap.rim_weight(C, P)
         base = np.array([0.86, 0.80, 0.74], np.float32)
         col = base[None, :] * (self.cfg.ambient * 1.4 + irr * (0.35 + 0.65 * ndl))[:, None]
@@ -442,8 +458,7 @@ class Renderer:
         touched = []
         idx_cs = self._shadow_footprint(cc, scene, a, b, r_c)
         if len(idx_cs):
-            P = cc.P[idx_cs]
-            dist, s, _ = _closest(L, P, a, b)
+            dist, s, _ = _closest(L, cc.comps(idx_cs), a, b)
             lab = (dist <= r_c) & lit["cone_ok"][idx_cs]
             # penumbra from an extended light: grows with the occluder-retina distance
             soft = cfg.shadow_softness_mm * np.clip(1.0 - s, 0.05, 1.0) * 2.0
@@ -469,7 +484,12 @@ class Renderer:
                 shadow_alpha[ts_lab] = 1.0 - (1.0 - prev) * (1.0 - min(k, 1.0))
                 touched.append(ts_lab)
         if touched:
-            U = np.unique(np.concatenate(touched))
+            if len(touched) == 1:
+                U = touched[0]
+            else:  # the union of two index sets, each without repeats
+                flag = np.zeros(N, bool)
+                flag[touched[0]] = True
+                U = np.concatenate([touched[0], touched[1][~flag[touched[1]]]])
             al = shadow_alpha[U][:, None]
             img[U] = (full_f[U] + (shadow_f[U] - full_f[U]) * al + 0.5).astype(np.uint8)
 
@@ -563,7 +583,8 @@ class Renderer:
             img = cv2.GaussianBlur(img, (0, 0), sig)
         gain = float(1.0 + cfg.brightness_jitter * rng.standard_normal())
         cg = gain * (1.0 + cfg.color_jitter * rng.standard_normal(3))
-        img = cv2.multiply(img, (float(cg[0]), float(cg[1]), float(cg[2]), 0.0))
+        lut = np.clip(np.arange(256, dtype=np.float32)[:, None] * cg[None, :].astype(np.float32) + 0.5, 0, 255)
+        img = cv2.LUT(img, lut.astype(np.uint8).reshape(1, 256, 3))
         pos, neg, pad = self._noise_tiles(n)
         oy, ox = (int(v) for v in rng.integers(0, pad, 2))
         if cfg.noise_sigma > 0:
