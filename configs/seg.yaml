@@ -1,0 +1,31 @@
+# python train/seg.py [mode=train|eval] — segmenter training / evaluation (eyels.perception.seg_train).
+defaults:
+  - _self_                        # first, so that train=smoke (a _global_ file) can override data / val
+  - model: unet
+  - train: default
+  - scene: default
+  - optional render: default
+
+mode: train                       # train | eval
+checkpoint: checkpoints/segmenter.pt   # train: written here (+ .md model card); eval: read from here
+out_dir: null                     # where log.csv / last.pt / metrics.json go (null: the Hydra run folder)
+seed: 0                           # weights init and batch order
+threads: 2                        # torch.set_num_threads (the machine has 2 cores)
+backend: torch                    # eval: torch | onnx
+
+data:                             # train: the training frames; eval: the frames evaluated
+  source: render                  # render | synthetic (toy frames for tests)
+  seed: 1
+  num_frames: 1200
+  cache_dir: data/seg             # rendered frames are cached here (.npz); null = no cache
+  frames_per_texture: 20          # frames sharing one procedural fundus texture
+  synthetic_size: 128
+val:                              # held-out frames (another seed), evaluated during and after training
+  seed: 90001
+  num_frames: 64
+
+hydra:
+  run:
+    dir: outputs/seg/${mode}-${train.name}
+  job:
+    chdir: false

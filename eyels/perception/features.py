@@ -1,0 +1,247 @@
+"""Masks → image features → :class:`Observation` (single frame, sub-pixel, pixels (col, row)).
+
+A *line object* (the cannula, its shadow) is a band of half-width ``hw`` ending in a rounded cap.
+The cannula's cap is a half disc of radius ``hw`` centred on the tip point; the shadow's cap is the
+shadow of that hemisphere, an (elongated, possibly sheared) half ellipse centred on the shadow tip.
+In the frame of the object's centre line (u along the line towards the tip, v across it) both caps
+have the front boundary
+
+    u(v) = u0 + k·v + a·sqrt(1 − (v / hw)²),   |v| < hw,
+
+with the tip at (u0, 0) (``a`` = hw and ``k`` = 0 for the cannula). The estimator:
+
+1. largest connected component of the class (small spurious blobs are ignored);
+2. centre line by PCA of the component's pixels, refitted on the part near the tip end; the tip end
+   is the end farther from the trocar (for the shadow too: the trocar lies on the retina, so it is
+   its own shadow);
+3. ``hw`` from the band's area per unit length just behind the cap;
+4. sub-pixel boundary points (the 0.5 crossing between a pixel of the class and a background pixel;
+   edges against an occluder, e.g. the cannula lying on its shadow, are not used) on the front cap,
+   and a linear least-squares fit of (u0, k, a) — (u0 only for the cannula).
+
+A class that is missing, too small, cut by the frame or the field-of-view rim at its tip end, or whose
+cap fit is implausible gives ``None`` ("not visible"), never a guess.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from eyels.perception.marks import HandMarks
+from eyels.perception.observation import Observation
+
+CANNULA, CANNULA_SHADOW, TARGET, TARGET_SHADOW = 1, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Thresholds of the extraction, in pixels **at 1024 px** (scaled to the frame by ``scale``)."""
+
+    min_line_area: float = 400.0  # px² at 1024; smaller components are "not visible"
+    min_blob_area: float = 20.0
+    band_to_hw: float = 3.0  # centre line from the band [tip - band_to_hw·hw, tip] behind the cap
+    cap_half_angle_deg: float = 75.0  # cap boundary points used: within this angle of the line's direction
+    rim_margin: float = 4.0  # front end this close to the frame / FOV rim ⇒ the tip is cut off
+    max_cap_residual: float = 3.0  # rms px (at 1024) of the cap's circle fit; worse ⇒ not a tip
+    min_cap_points: int = 12
+
+    def validate(self) -> "FeatureConfig":
+        for name in ("min_line_area", "min_blob_area", "band_to_hw", "cap_half_angle_deg", "rim_margin",
+                     "max_cap_residual"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v >= 0):
+                raise ValueError(f"features.{name} = {v!r}; allowed: a number ≥ 0")
+        if not 10 <= self.cap_half_angle_deg <= 90:
+            raise ValueError(f"features.cap_half_angle_deg = {self.cap_half_angle_deg}; allowed: [10, 90]")
+        return self
+
+
+@dataclass(frozen=True)
+class LineFeature:
+    """A line object's tip (col, row) px, unit direction towards the tip, half-width px, cap fit."""
+
+    tip: np.ndarray
+    direction: np.ndarray
+    half_width: float
+    area: int
+    residual: float
+
+
+@dataclass(frozen=True)
+class Features:
+    """Everything one label mask gives (px, (col, row)); ``None`` = not visible."""
+
+    tip: LineFeature | None
+    shadow: LineFeature | None
+    target: np.ndarray | None
+    target_shadow: np.ndarray | None
+    info: dict = field(default_factory=dict)
+
+
+def largest_component(mask: np.ndarray, min_area: float = 1.0) -> np.ndarray | None:
+    """Boolean mask of the largest 8-connected component of ``mask``, or None if below ``min_area``."""
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if stats[k, cv2.CC_STAT_AREA] < min_area:
+        return None
+    return lab == k
+
+
+def blob_centroid(mask: np.ndarray, min_area: float) -> np.ndarray | None:
+    """Area centroid (col, row) of the largest component, or None."""
+    comp = largest_component(mask, min_area)
+    if comp is None:
+        return None
+    rows, cols = np.nonzero(comp)
+    return np.array([cols.mean(), rows.mean()])
+
+
+def boundary_points(inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
+    """Sub-pixel boundary samples (col, row): midpoints between 4-neighbour pixel pairs (inside, outside)."""
+    pts = []
+    for axis in (0, 1):
+        a = [slice(None), slice(None)]
+        b = [slice(None), slice(None)]
+        a[axis] = slice(None, -1)
+        b[axis] = slice(1, None)
+        a, b = tuple(a), tuple(b)
+        hit = (inside[a] & outside[b]) | (outside[a] & inside[b])
+        r, c = np.nonzero(hit)
+        if axis == 0:
+            pts.append(np.stack([c, r + 0.5], 1))
+        else:
+            pts.append(np.stack([c + 0.5, r], 1))
+    return np.concatenate(pts, 0).astype(float) if pts else np.zeros((0, 2))
+
+
+def _pca(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c = xy.mean(0)
+    d = xy - c
+    w, v = np.linalg.eigh(d.T @ d)
+    return c, v[:, np.argmax(w)]
+
+
+def fit_circle(pts: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares circle through points (N, 2): centre, radius, rms radial residual (px).
+
+    Algebraic (Kåsa) fit, refined by a few Gauss-Newton steps on the geometric distance.
+    """
+    x, y = pts[:, 0], pts[:, 1]
+    A = np.stack([x, y, np.ones_like(x)], 1)
+    sol, *_ = np.linalg.lstsq(A, x * x + y * y, rcond=None)
+    c = np.array([sol[0] / 2, sol[1] / 2])
+    r = math.sqrt(max(sol[2] + c @ c, 1e-9))
+    for _ in range(5):
+        d = pts - c
+        rho = np.hypot(d[:, 0], d[:, 1])
+        rho = np.where(rho > 1e-9, rho, 1e-9)
+        J = np.stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones_like(rho)], 1)
+        res = rho - r
+        step, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        c = c + step[:2]
+        r = r + step[2]
+        if np.abs(step).max() < 1e-4:
+            break
+    d = pts - c
+    res = np.hypot(d[:, 0], d[:, 1]) - r
+    return c, float(abs(r)), float(np.sqrt(np.mean(res**2)))
+
+
+def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray | None = None,
+                 fov: tuple[float, float, float] | None = None, cfg: FeatureConfig = FeatureConfig(),
+                 scale: float = 0.5) -> LineFeature | None:
+    """Tip and direction of the line object in boolean ``mask`` (see the module docstring).
+
+    ``trocar``: image point (col, row) the object comes from. ``occluder``: pixels that may hide the
+    object (their edges are not used). ``fov``: (col, row, radius) px of the field-of-view circle.
+    ``scale``: frame size / 1024 (the thresholds in ``cfg`` are given at 1024 px).
+    """
+    H, W = mask.shape
+    comp = largest_component(mask, cfg.min_line_area * scale * scale)
+    if comp is None:
+        return None
+    rows, cols = np.nonzero(comp)
+    xy = np.stack([cols, rows], 1).astype(float)
+    c, u = _pca(xy)
+    s = (xy - c) @ u
+    # orient u from the trocar to the far end: the end farther from the trocar is the tip end
+    if np.linalg.norm(c + s.min() * u - trocar) > np.linalg.norm(c + s.max() * u - trocar):
+        u, s = -u, -s
+    front = float(s.max())
+    # half-width near the front: area per unit length of the last stretch of the band
+    near = s > front - cfg.band_to_hw * 2 * max(len(xy) / max(front - float(s.min()), 1.0) / 2.0, 1.0)
+    L = float(front - s[near].min())
+    r = max(near.sum() / max(L, 1.0) / 2.0, 1.0)
+    centre = c + (front - r) * u
+    margin = cfg.rim_margin * scale
+    # boundary of the object against visible background (not against an occluder), near the tip
+    reach = int(4 * r + 4)
+    x0, x1 = int(max(centre[0] - reach, 0)), int(min(centre[0] + reach + 1, W))
+    y0, y1 = int(max(centre[1] - reach, 0)), int(min(centre[1] + reach + 1, H))
+    if x1 - x0 < 3 or y1 - y0 < 3:
+        return None
+    inside = comp[y0:y1, x0:x1]
+    outside = ~inside
+    if occluder is not None:
+        outside &= ~occluder[y0:y1, x0:x1]
+    bp_all = boundary_points(inside, outside) + np.array([x0, y0])
+    res = float("inf")
+    for _ in range(3):
+        # local centre line from the band just behind the cap
+        sb = (xy - centre) @ u
+        db = np.abs((xy - centre) @ np.array([-u[1], u[0]]))
+        band = (sb < -0.3 * r) & (sb > -cfg.band_to_hw * r) & (db < 2 * r)
+        if band.sum() >= 10:
+            c_b, u_b = _pca(xy[band])
+            u = u_b if u_b @ u > 0 else -u_b
+            centre = c_b + float((centre - c_b) @ u) * u
+        d = bp_all - centre
+        rho = np.hypot(d[:, 0], d[:, 1])
+        cosang = (d @ u) / np.maximum(rho, 1e-9)
+        sel = (rho > 0.5 * r) & (rho < 1.5 * r) & (cosang > math.cos(math.radians(cfg.cap_half_angle_deg)))
+        if sel.sum() < cfg.min_cap_points:
+            return None
+        centre, r, res = fit_circle(bp_all[sel])
+    tip_end = centre + r * u
+    if not (margin <= tip_end[0] <= W - 1 - margin and margin <= tip_end[1] <= H - 1 - margin):
+        return None
+    if fov is not None and math.hypot(tip_end[0] - fov[0], tip_end[1] - fov[1]) > fov[2] - margin:
+        return None
+    if res > cfg.max_cap_residual * max(scale * 2, 0.5):
+        return None
+    return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(comp.sum()), residual=res)
+
+
+def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, float, float] | None = None,
+                     cfg: FeatureConfig = FeatureConfig()) -> Features:
+    """All features of a (H, W) label mask (DESIGN §2 classes); ``trocar`` (col, row) px."""
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise ValueError(f"labels must be a (H, W) label mask; got shape {labels.shape}")
+    scale = labels.shape[0] / 1024.0
+    trocar = np.asarray(trocar, float)
+    can = labels == CANNULA
+    tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale)
+    sh = extract_line(labels == CANNULA_SHADOW, trocar, occluder=can, fov=fov, cfg=cfg, scale=scale)
+    amin = cfg.min_blob_area * scale * scale
+    tgt = blob_centroid(labels == TARGET, amin)
+    tsh = blob_centroid(labels == TARGET_SHADOW, amin)
+    return Features(tip, sh, tgt, tsh)
+
+
+def observation_from_features(f: Features, marks: HandMarks, size: int, **info) -> Observation:
+    """The controller's Observation: measured cannula / shadow tips, hand-marked static points."""
+    return Observation(
+        size=size,
+        tip=None if f.tip is None else f.tip.tip, tip_dir=None if f.tip is None else f.tip.direction,
+        shadow_tip=None if f.shadow is None else f.shadow.tip,
+        shadow_dir=None if f.shadow is None else f.shadow.direction,
+        target=marks.target, target_shadow=marks.target_shadow, light_tip=marks.light_tip, trocar=marks.trocar,
+        info={"seg_target": f.target, "seg_target_shadow": f.target_shadow, **info})

@@ -1,0 +1,63 @@
+"""ONNX export of the segmenter (fixed spatial size, dynamic batch) and a parity check against torch.
+
+``python -m eyels.perception.onnx_export CHECKPOINT OUT.onnx`` writes the file and prints the
+max |logit difference| on random frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import warnings
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+import torch
+
+OPSET = 17
+
+
+def export_onnx(model: torch.nn.Module, input_size: int, out: str | Path | BinaryIO) -> None:
+    """Export ``model`` (eval mode) for (N, 3, S, S) float32 input named ``image``, output ``logits``."""
+    model = model.eval()
+    x = torch.zeros(1, 3, input_size, input_size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        # the TorchScript exporter: no onnxscript/dynamo graph capture needed for this plain conv net
+        torch.onnx.export(model, (x,), out, dynamo=False, input_names=["image"], output_names=["logits"],
+                          opset_version=OPSET, dynamic_axes={"image": {0: "batch"}, "logits": {0: "batch"}},
+                          do_constant_folding=True)
+
+
+def max_logit_diff(model: torch.nn.Module, onnx_bytes: bytes, input_size: int, n: int = 2, seed: int = 0) -> float:
+    """Max |torch − ONNX Runtime| logit difference on ``n`` random inputs."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 3, input_size, input_size, generator=g)
+    with torch.inference_mode():
+        ref = model.eval()(x).numpy()
+    got = sess.run(None, {"image": x.numpy()})[0]
+    return float(np.max(np.abs(ref - got)))
+
+
+def main(argv: list[str] | None = None) -> None:
+    from eyels.io import write_bytes
+    from eyels.perception.segmenter import load_checkpoint, model_from_checkpoint
+
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("checkpoint")
+    ap.add_argument("out")
+    a = ap.parse_args(argv)
+    blob = load_checkpoint(a.checkpoint)
+    model = model_from_checkpoint(blob, a.checkpoint)
+    buf = io.BytesIO()
+    export_onnx(model, int(blob["input_size"]), buf)
+    write_bytes(a.out, buf.getvalue())
+    print(f"wrote {a.out}; max |logit diff| vs torch = {max_logit_diff(model, buf.getvalue(), int(blob['input_size'])):.2e}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,379 @@
+"""Segmenter training and evaluation (the work behind ``python train/seg.py``, Hydra).
+
+``train_segmenter(cfg, out_dir)``: render (or load cached) frames → augment → train CE + Dice
+against soft labels at the net's resolution (area-averaged full-frame masks) → validate on a
+held-out seed → write ``cfg.checkpoint`` and its model card. A CSV log of loss and validation
+metrics and a resumable ``last.pt`` live in ``out_dir``.
+
+``evaluate_checkpoint(cfg, out_dir)``: the checkpoint on frames of ``data.seed`` → ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from eyels.io import write_json, write_text, write_with
+from eyels.perception.features import FeatureConfig, extract_features
+from eyels.perception.model import CLASS_NAMES, NUM_CLASSES, build_model, count_parameters
+from eyels.perception.seg_data import KEYPOINT_ORDER, FrameSet, build_augment, frame_set
+from eyels.perception.seg_metrics import SegMetrics, keypoint_summary
+from eyels.perception.segmenter import Segmenter, library_versions, preprocess, save_checkpoint, upsample_logits
+
+TIP, SHADOW_TIP, TROCAR = KEYPOINT_ORDER.index("cannula_tip"), KEYPOINT_ORDER.index("cannula_shadow_tip"), \
+    KEYPOINT_ORDER.index("trocar")
+
+
+def _model_cfg(cfg: DictConfig) -> tuple[dict, int]:
+    m = OmegaConf.to_container(cfg.model, resolve=True)
+    size = int(m.pop("input_size"))
+    if size < 32:
+        raise ValueError(f"model.input_size = {size}; allowed: an integer ≥ 32")
+    return m, size
+
+
+def _frames(cfg: DictConfig, seed: int, n: int, progress: bool = True) -> FrameSet:
+    scene = OmegaConf.to_container(cfg.scene, resolve=True) if "scene" in cfg else {}
+    render = OmegaConf.to_container(cfg.render, resolve=True) if cfg.get("render") else {}
+    return frame_set(cfg.data.source, int(seed), int(n), scene, render, cfg.data.get("cache_dir"),
+                     size=int(scene.get("image_size", 512)) if cfg.data.source == "render"
+                     else int(cfg.data.get("synthetic_size", 128)), progress=progress,
+                     frames_per_texture=int(cfg.data.get("frames_per_texture", 20)))
+
+
+def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
+    """1 − soft Dice averaged over the foreground classes (pooled over the batch).
+
+    ``target``: (B, C, S, S) class fractions, or (B, S, S) labels.
+    """
+    p = logits.softmax(1)[:, 1:]
+    if target.ndim == 3:
+        target = F.one_hot(target, NUM_CLASSES).permute(0, 3, 1, 2).float()
+    t = target[:, 1:]
+    inter = (p * t).sum((0, 2, 3))
+    den = p.sum((0, 2, 3)) + t.sum((0, 2, 3))
+    return 1.0 - ((2 * inter + eps) / (den + eps)).mean()
+
+
+def soft_target(mask: np.ndarray, size: int) -> np.ndarray:
+    """(H, W) labels → (C, S, S) class fractions per net pixel (area average of the one-hot mask).
+
+    The net is supervised at its own resolution with these soft labels: they keep the sub-pixel
+    position of every boundary at a quarter of the cost of a full-frame loss.
+    """
+    onehot = (mask[..., None] == np.arange(NUM_CLASSES, dtype=mask.dtype)).astype(np.float32)
+    if mask.shape != (size, size):
+        onehot = cv2.resize(onehot, (size, size), interpolation=cv2.INTER_AREA)
+    return onehot.transpose(2, 0, 1)
+
+
+def make_batch(fs: FrameSet, idx: np.ndarray, size: int, aug, rng: np.random.Generator):
+    """Augmented (x (B,3,S,S) float, y (B,C,S,S) soft labels) for frames ``idx``."""
+    xs, ys = [], []
+    for i in idx:
+        img, msk = fs.images[i], fs.masks[i]
+        if aug is not None:
+            # albumentations draws from its own seeded generator; reseed it from ours for determinism
+            aug.set_random_seed(int(rng.integers(0, 2**31 - 1)))
+            out = aug(image=img, mask=msk)
+            img, msk = out["image"], out["mask"]
+        xs.append(preprocess(img, size)[0])
+        ys.append(soft_target(msk, size))
+    return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys))
+
+
+def evaluate_frames(seg_fn, fs: FrameSet, fcfg: FeatureConfig = FeatureConfig(), full: bool = True,
+                    progress: bool = False) -> dict:
+    """Metrics of ``seg_fn(image) -> (H, W, C) logits`` on ``fs``: IoU/Dice/mAP, tip and shadow-tip errors.
+
+    The trocar for the tip orientation is the ground-truth trocar keypoint (it is hand-marked in use).
+    ``full=False`` skips mAP (cheaper, for validation during training).
+    """
+    sm = SegMetrics()
+    errs = {"tip": [], "shadow": [], "gt_tip": [], "gt_shadow": []}
+    nvis = {"tip": 0, "shadow": 0}
+    false_pos = {"tip": 0, "shadow": 0}
+    for k in tqdm(range(len(fs)), desc="eval", disable=not progress, leave=False):
+        logits = seg_fn(fs.images[k])
+        pred = np.argmax(logits, axis=2).astype(np.uint8)
+        if full:
+            e = np.exp(logits - logits.max(2, keepdims=True))
+            probs = e / e.sum(2, keepdims=True)
+        else:
+            probs = None
+        if full:
+            sm.update(pred, fs.masks[k], probs)
+        else:
+            sm.iou.update(torch.from_numpy(pred.astype(np.int64))[None],
+                          torch.from_numpy(fs.masks[k].astype(np.int64))[None])
+        kp = fs.keypoints[k]
+        fov = tuple(float(v) for v in fs.fov[k])
+        fp = extract_features(pred, kp[TROCAR, :2], fov=fov, cfg=fcfg)
+        fg = extract_features(fs.masks[k], kp[TROCAR, :2], fov=fov, cfg=fcfg) if full else None
+        for name, j, attr in (("tip", TIP, "tip"), ("shadow", SHADOW_TIP, "shadow")):
+            gt_xy, vis = kp[j, :2], kp[j, 2] > 0.5
+            got = getattr(fp, attr)
+            if vis:
+                nvis[name] += 1
+                if got is not None:
+                    errs[name].append(float(np.linalg.norm(got.tip - gt_xy)))
+                if fg is not None and getattr(fg, attr) is not None:
+                    errs["gt_" + name].append(float(np.linalg.norm(getattr(fg, attr).tip - gt_xy)))
+            elif got is not None:
+                false_pos[name] += 1
+    if full:
+        out = sm.compute()
+    else:
+        out = {"iou": dict(zip(CLASS_NAMES, map(float, sm.iou.compute().tolist())))}
+    out["tip_px"] = keypoint_summary(errs["tip"], nvis["tip"])
+    out["shadow_tip_px"] = keypoint_summary(errs["shadow"], nvis["shadow"])
+    out["tip_px"]["false_positives"] = false_pos["tip"]
+    out["shadow_tip_px"]["false_positives"] = false_pos["shadow"]
+    if full:
+        out["gt_mask_tip_px"] = keypoint_summary(errs["gt_tip"], nvis["tip"])
+        out["gt_mask_shadow_tip_px"] = keypoint_summary(errs["gt_shadow"], nvis["shadow"])
+    out["num_frames"] = len(fs)
+    return out
+
+
+def _torch_seg_fn(model: torch.nn.Module, size: int):
+    def fn(image: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            lg = model(torch.from_numpy(preprocess(image, size)))[0].numpy()
+        return upsample_logits(lg, image.shape[:2])
+    return fn
+
+
+def measure_fps(seg: Segmenter, n: int = 50, batch: int = 1) -> float:
+    """Frames per second of the net alone at its input size (after a warm-up)."""
+    x = np.random.default_rng(0).random((batch, 3, seg.input_size, seg.input_size), dtype=np.float32)
+    for _ in range(3):
+        seg.run(x)
+    t = time.perf_counter()
+    for _ in range(n):
+        seg.run(x)
+    return float(n * batch / (time.perf_counter() - t))
+
+
+def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
+    """Train per ``cfg`` (see configs/seg.yaml); returns the held-out metrics."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tc = cfg.train
+    torch.set_num_threads(int(cfg.threads))
+    model_cfg, size = _model_cfg(cfg)
+    for key, lo in (("steps", 1), ("batch_size", 1), ("val_every", 1), ("save_every", 1), ("log_every", 1)):
+        if int(tc[key]) < lo:
+            raise ValueError(f"train.{key} = {tc[key]}; allowed: an integer ≥ {lo}")
+    if not float(tc.lr) > 0:
+        raise ValueError(f"train.lr = {tc.lr}; allowed: > 0")
+    t_data = time.perf_counter()
+    train_fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
+    val_fs = _frames(cfg, cfg.val.seed, cfg.val.num_frames)
+    data_s = time.perf_counter() - t_data
+    torch.manual_seed(int(cfg.seed))
+    model = build_model(**model_cfg)
+    model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=float(tc.lr), weight_decay=float(tc.weight_decay))
+    steps = int(tc.steps)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=float(tc.lr), total_steps=steps,
+                                                pct_start=float(tc.get("warmup", 0.1)))
+    aug = build_augment(OmegaConf.to_container(tc.augment, resolve=True) if tc.get("augment") else None, size)
+    cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+    last = out_dir / "last.pt"
+    step, elapsed, best = 0, 0.0, None
+    if bool(tc.resume) and last.is_file():
+        st = torch.load(last, map_location="cpu", weights_only=False)
+        if st.get("cfg_yaml") == cfg_yaml:
+            model.load_state_dict(st["model"])
+            opt.load_state_dict(st["opt"])
+            sched.load_state_dict(st["sched"])
+            step, elapsed = int(st["step"]), float(st["elapsed"])
+            print(f"resumed from {last} at step {step}")
+        else:
+            print(f"{last} was written with another config: starting afresh")
+    log_path = out_dir / "log.csv"
+    fields = ["step", "elapsed_s", "lr", "loss", "ce", "dice"] + [f"val_iou_{c}" for c in CLASS_NAMES[1:]] + \
+        ["val_tip_median", "val_tip_p95", "val_shadow_median", "val_shadow_p95"]
+    if step == 0 or not log_path.is_file():
+        with open(log_path, "w", newline="") as f:
+            csv.writer(f).writerow(fields)
+
+    def log(row: dict) -> None:
+        with open(log_path, "a", newline="") as f:
+            csv.writer(f).writerow([row.get(k, "") for k in fields])
+
+    def save_state() -> None:
+        st = {"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
+              "elapsed": elapsed + (time.perf_counter() - t0), "cfg_yaml": cfg_yaml}
+        write_with(last, lambda tmp: torch.save(st, tmp))
+
+    def validate() -> dict:
+        model.eval()
+        m = evaluate_frames(_torch_seg_fn(model, size), val_fs, full=False)
+        model.train()
+        return m
+
+    model.train()
+    t0 = time.perf_counter()
+    bs = int(tc.batch_size)
+    run_ce = run_dice = None
+    bar = tqdm(total=steps, initial=step, desc="train seg", dynamic_ncols=True)
+    while step < steps:
+        rng = np.random.default_rng([int(cfg.seed), step])
+        idx = rng.integers(0, len(train_fs), bs)
+        x, y = make_batch(train_fs, idx, size, aug, rng)
+        x = x.contiguous(memory_format=torch.channels_last)
+        logits = model(x)
+        ce = F.cross_entropy(logits, y)
+        dl = dice_loss(logits, y)
+        loss = ce + float(tc.dice_weight) * dl
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        step += 1
+        run_ce = ce.item() if run_ce is None else 0.9 * run_ce + 0.1 * ce.item()
+        run_dice = dl.item() if run_dice is None else 0.9 * run_dice + 0.1 * dl.item()
+        bar.update(1)
+        bar.set_postfix(ce=f"{run_ce:.3f}", dice=f"{run_dice:.3f}")
+        row = None
+        if step % int(tc.log_every) == 0 or step == steps:
+            row = {"step": step, "elapsed_s": f"{elapsed + time.perf_counter() - t0:.1f}",
+                   "lr": f"{sched.get_last_lr()[0]:.3g}", "loss": f"{run_ce + float(tc.dice_weight) * run_dice:.4f}",
+                   "ce": f"{run_ce:.4f}", "dice": f"{run_dice:.4f}"}
+        if step % int(tc.val_every) == 0 or step == steps:
+            m = validate()
+            row = row or {"step": step, "elapsed_s": f"{elapsed + time.perf_counter() - t0:.1f}"}
+            for c in CLASS_NAMES[1:]:
+                row[f"val_iou_{c}"] = f"{m['iou'][c]:.4f}"
+            for key, name in (("tip_px", "val_tip"), ("shadow_tip_px", "val_shadow")):
+                row[f"{name}_median"] = m[key]["median"]
+                row[f"{name}_p95"] = m[key]["p95"]
+            tqdm.write(f"step {step}: IoU " + " ".join(f"{c}={m['iou'][c]:.3f}" for c in CLASS_NAMES[1:]) +
+                       f" | tip med {m['tip_px']['median']} shadow med {m['shadow_tip_px']['median']}")
+        if row is not None:
+            log(row)
+        if step % int(tc.save_every) == 0 or step == steps:
+            save_state()
+        max_min = tc.get("max_minutes")
+        if max_min is not None and (elapsed + time.perf_counter() - t0) > 60 * float(max_min):
+            tqdm.write(f"train.max_minutes = {max_min} reached at step {step}: stopping early")
+            save_state()
+            break
+    bar.close()
+    train_s = elapsed + time.perf_counter() - t0
+    model.eval()
+    t_eval = time.perf_counter()
+    metrics = evaluate_frames(_torch_seg_fn(model, size), val_fs, full=True)
+    eval_s = time.perf_counter() - t_eval
+    meta = {"train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1), "eval_seconds": round(eval_s, 1),
+            "steps_done": step, "steps": steps, "parameters": count_parameters(model),
+            "data": {"source": cfg.data.source, "seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)},
+            "val": {"seed": int(cfg.val.seed), "num_frames": int(cfg.val.num_frames)}, "threads": int(cfg.threads)}
+    ckpt = Path(cfg.checkpoint)
+    model = model.to(memory_format=torch.contiguous_format)
+    save_checkpoint(ckpt, model, model_cfg, size, metrics=metrics, train_meta=meta, train_cfg=cfg_yaml)
+    write_json(out_dir / "metrics.json", {**metrics, **meta})
+    write_text(ckpt.with_suffix(".md"), model_card(metrics, meta, cfg_yaml, ckpt, model_cfg, size))
+    print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.2f} MB) and {ckpt.with_suffix('.md')} "
+          f"after {train_s / 60:.1f} min of training")
+    return {**metrics, **meta}
+
+
+def _fmt(v, nd: int = 3) -> str:
+    return "—" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+
+def model_card(metrics: dict, meta: dict, cfg_yaml: str, ckpt: Path, model_cfg: dict, size: int,
+               eval_note: str = "") -> str:
+    """Markdown model card: metrics, config, data seeds, training time, library versions."""
+    v = library_versions()
+    rows = "\n".join(f"| {c} | {_fmt(metrics['iou'][c])} | {_fmt(metrics.get('dice', {}).get(c))} |"
+                     for c in CLASS_NAMES)
+    kp = "\n".join(
+        f"| {name} | {_fmt(metrics[k]['median'], 2)} | {_fmt(metrics[k]['p95'], 2)} | {_fmt(metrics[k].get('found_rate'))} "
+        f"| {_fmt(metrics.get('gt_mask_' + k, {}).get('median'), 2)} | {_fmt(metrics.get('gt_mask_' + k, {}).get('p95'), 2)} |"
+        for name, k in (("cannula tip", "tip_px"), ("shadow tip", "shadow_tip_px")))
+    return f"""# Segmenter model card (`{ckpt.name}`)
+
+A compact U-Net (`eyels.perception.model.UNet`, {meta['parameters']:,} parameters, no pretrained weights) for the
+five DESIGN §2 classes, run on the frame area-resized to {size}×{size}; its logits are upsampled bilinearly to the
+frame. Tips come from the masks (`eyels.perception.features`), not from a keypoint head.
+
+Model config: `{json.dumps(model_cfg)}`
+
+## Held-out metrics (seed {meta['val']['seed']}, {meta['val']['num_frames']} frames, {metrics.get('num_frames')} evaluated) {eval_note}
+
+| class | IoU | Dice |
+|---|---|---|
+{rows}
+
+mask mAP50 = {_fmt(metrics.get('map50'))}, mAP50-95 = {_fmt(metrics.get('map50_95'))} (pycocotools segm, one instance per class
+per frame, mean over the 4 foreground classes).
+
+| keypoint (px at the frame size) | median | p95 | found | GT-mask median | GT-mask p95 |
+|---|---|---|---|---|---|
+{kp}
+
+## Training
+
+- data: {meta['data']['source']} frames, seed {meta['data']['seed']}, {meta['data']['num_frames']} frames
+  (rendering / cache load took {meta['data_seconds']} s)
+- training: {meta['steps_done']} of {meta['steps']} steps in **{meta['train_seconds'] / 60:.1f} min** wall time on
+  {meta['threads']} threads (shared machine), final evaluation {meta['eval_seconds']} s
+- libraries: {', '.join(f'{k} {val}' for k, val in v.items())}
+
+<details><summary>full config</summary>
+
+```yaml
+{cfg_yaml}```
+</details>
+"""
+
+
+def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
+    """``mode=eval``: the checkpoint on ``data.num_frames`` frames of ``data.seed`` → ``out_dir/metrics.json``."""
+    out_dir = Path(out_dir)
+    torch.set_num_threads(int(cfg.threads))
+    seg = Segmenter(cfg.checkpoint, backend=str(cfg.backend), threads=int(cfg.threads))
+    fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
+    t = time.perf_counter()
+    m = evaluate_frames(seg.frame_logits, fs, full=True, progress=True)
+    m["eval_seconds"] = round(time.perf_counter() - t, 1)
+    m["frames_per_s"] = measure_fps(seg)
+    m["frames_per_s_batch8"] = measure_fps(seg, n=10, batch=8)
+    # per-frame cost of the whole perception step: preprocess + net + upsample + argmax + features
+    kp = fs.keypoints[0]
+    t = time.perf_counter()
+    n = min(len(fs), 30)
+    for k in range(n):
+        lab = seg.predict(fs.images[k])
+        extract_features(lab, kp[TROCAR, :2], fov=tuple(float(v) for v in fs.fov[k]))
+    m["perception_frames_per_s"] = float(n / (time.perf_counter() - t))
+    m.update({"checkpoint": str(cfg.checkpoint), "backend": str(cfg.backend), "threads": int(cfg.threads),
+              "data": {"source": cfg.data.source, "seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)},
+              "input_size": seg.input_size, "versions": library_versions()})
+    write_json(out_dir / "metrics.json", m)
+    print(json.dumps({k: m[k] for k in ("iou", "map50", "map50_95", "tip_px", "shadow_tip_px", "frames_per_s")},
+                     indent=1))
+    return m
+
+
+def run(cfg: DictConfig, out_dir: str | Path) -> dict:
+    if cfg.mode == "train":
+        return train_segmenter(cfg, out_dir)
+    if cfg.mode == "eval":
+        return evaluate_checkpoint(cfg, out_dir)
+    raise ValueError(f"mode = {cfg.mode!r}; allowed: 'train', 'eval'")
+

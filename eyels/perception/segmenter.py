@@ -1,0 +1,171 @@
+"""Segmenter inference: checkpoint load (with clear errors), torch and ONNX Runtime backends.
+
+A frame (H, W, 3) uint8 RGB is resized (area) to the net's ``input_size``, segmented, and the logits
+are upsampled bilinearly (half-pixel centres, as ``F.interpolate(..., align_corners=False)``) to the
+frame, so masks and features live in full-frame pixel coordinates (col, row).
+"""
+
+from __future__ import annotations
+
+import io
+import platform
+from collections.abc import Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from eyels.io import write_with
+from eyels.perception.model import CLASS_NAMES, build_model
+
+CHECKPOINT_FORMAT = "eyels-segmenter/1"
+BACKENDS = ("torch", "onnx")
+
+
+class SegmenterError(RuntimeError):
+    """A missing, corrupt or incompatible segmenter checkpoint (or a bad inference setting)."""
+
+
+def library_versions() -> dict:
+    import albumentations
+    import onnxruntime
+    import torchmetrics
+
+    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
+            "opencv": cv2.__version__, "onnxruntime": onnxruntime.__version__,
+            "albumentations": albumentations.__version__, "torchmetrics": torchmetrics.__version__}
+
+
+def save_checkpoint(path: str | Path, model: torch.nn.Module, model_cfg: Mapping, input_size: int,
+                    **extra) -> None:
+    """Write a self-describing checkpoint atomically: weights + model config + classes + input size + versions."""
+    blob = {"format": CHECKPOINT_FORMAT, "model_cfg": dict(model_cfg), "input_size": int(input_size),
+            "class_names": list(CLASS_NAMES), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "versions": library_versions(), **extra}
+    write_with(path, lambda tmp: torch.save(blob, tmp))
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Read and check a checkpoint; :class:`SegmenterError` names the file and what is wrong."""
+    p = Path(path)
+    if not p.is_file():
+        raise SegmenterError(f"segmenter checkpoint {str(p)!r} not found: train one with `python train/seg.py` "
+                             "or point perception.checkpoint at an existing file")
+    try:
+        blob = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, not a torch file, ...
+        raise SegmenterError(f"segmenter checkpoint {str(p)!r} is corrupt or not a torch file: "
+                             f"{type(e).__name__}: {e}") from e
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
+        raise SegmenterError(f"segmenter checkpoint {str(p)!r} has format {got!r}; expected {CHECKPOINT_FORMAT!r}")
+    for key in ("model_cfg", "input_size", "class_names", "state_dict"):
+        if key not in blob:
+            raise SegmenterError(f"segmenter checkpoint {str(p)!r} lacks the field {key!r}")
+    if tuple(blob["class_names"]) != CLASS_NAMES:
+        raise SegmenterError(f"segmenter checkpoint {str(p)!r} has classes {blob['class_names']}; "
+                             f"this code expects {list(CLASS_NAMES)}")
+    return blob
+
+
+def model_from_checkpoint(blob: dict, path: str | Path = "<checkpoint>") -> torch.nn.Module:
+    cfg = dict(blob["model_cfg"])
+    try:
+        model = build_model(cfg.pop("name", "unet"), **cfg)
+        model.load_state_dict(blob["state_dict"])
+    except (RuntimeError, TypeError, ValueError) as e:
+        raise SegmenterError(f"segmenter checkpoint {str(path)!r} does not fit its model config "
+                             f"{blob['model_cfg']}: {e}") from e
+    return model.eval()
+
+
+def preprocess(image: np.ndarray, input_size: int) -> np.ndarray:
+    """(H, W, 3) uint8 RGB → (1, 3, S, S) float32 in [0, 1] (area resize)."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8 RGB; got shape {image.shape} dtype {image.dtype}")
+    if image.shape[:2] != (input_size, input_size):
+        image = cv2.resize(image, (input_size, input_size), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(image.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(1.0 / 255.0)
+
+
+def upsample_logits(logits: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(C, S, S) logits → (H, W, C) bilinear with half-pixel centres (matches align_corners=False)."""
+    hwc = np.ascontiguousarray(logits.transpose(1, 2, 0))
+    if hwc.shape[:2] == tuple(size):
+        return hwc
+    return cv2.resize(hwc, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+
+
+class Segmenter:
+    """Runs a checkpoint with ``backend`` 'torch' or 'onnx' (ONNX Runtime) on ``threads`` CPU threads.
+
+    The ONNX model is exported from the checkpoint on first use (or read from ``onnx_path`` if it
+    exists and is newer than the checkpoint).
+    """
+
+    def __init__(self, checkpoint: str | Path, backend: str = "torch", threads: int = 2,
+                 onnx_path: str | Path | None = None):
+        if backend not in BACKENDS:
+            raise SegmenterError(f"perception.backend = {backend!r}; allowed: {list(BACKENDS)}")
+        if not (isinstance(threads, int) and threads >= 1):
+            raise SegmenterError(f"perception.threads = {threads!r}; allowed: an integer ≥ 1")
+        self.checkpoint = Path(checkpoint)
+        blob = load_checkpoint(self.checkpoint)
+        self.input_size = int(blob["input_size"])
+        self.model_cfg = dict(blob["model_cfg"])
+        self.meta = {k: blob.get(k) for k in ("versions", "metrics", "train_cfg") if k in blob}
+        self.backend = backend
+        self.threads = threads
+        self.model = model_from_checkpoint(blob, self.checkpoint)
+        self._session = None
+        if backend == "torch":
+            torch.set_num_threads(threads)
+            self.model = self.model.to(memory_format=torch.channels_last)
+        else:
+            import onnxruntime as ort
+
+            from eyels.perception.onnx_export import export_onnx
+
+            data = None
+            if onnx_path is not None and Path(onnx_path).is_file() and \
+                    Path(onnx_path).stat().st_mtime >= self.checkpoint.stat().st_mtime:
+                data = Path(onnx_path).read_bytes()
+            if data is None:
+                buf = io.BytesIO()
+                export_onnx(self.model, self.input_size, buf)
+                data = buf.getvalue()
+                if onnx_path is not None:
+                    from eyels.io import write_bytes
+
+                    write_bytes(onnx_path, data)
+            so = ort.SessionOptions()
+            so.intra_op_num_threads = threads
+            so.inter_op_num_threads = 1
+            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            try:
+                self._session = ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+            except Exception as e:
+                raise SegmenterError(f"ONNX model for {str(self.checkpoint)!r} could not be loaded: {e}") from e
+            self._input_name = self._session.get_inputs()[0].name
+
+    def run(self, x: np.ndarray) -> np.ndarray:
+        """(N, 3, S, S) float32 → (N, C, S, S) float32 logits at the net's input size."""
+        if self._session is not None:
+            return self._session.run(None, {self._input_name: np.ascontiguousarray(x, np.float32)})[0]
+        with torch.inference_mode():
+            t = torch.from_numpy(np.ascontiguousarray(x, np.float32)).contiguous(memory_format=torch.channels_last)
+            return self.model(t).float().contiguous().numpy()
+
+    def logits(self, image: np.ndarray) -> np.ndarray:
+        """(C, S, S) logits of one frame at the net's input size."""
+        return self.run(preprocess(image, self.input_size))[0]
+
+    def frame_logits(self, image: np.ndarray) -> np.ndarray:
+        """(H, W, C) logits upsampled to the frame."""
+        return upsample_logits(self.logits(image), image.shape[:2])
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        """(H, W) uint8 label mask (DESIGN §2 classes) at the frame's size."""
+        return np.argmax(self.frame_logits(image), axis=2).astype(np.uint8)

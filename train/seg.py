@@ -1,0 +1,28 @@
+"""Train or evaluate the segmenter (Hydra): ``python train/seg.py [mode=eval checkpoint=PATH ...]``.
+
+Config: configs/seg.yaml (groups model/, train/, scene/, render/). The work is in
+:mod:`eyels.perception.seg_train`.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("NO_ALBUMENTATIONS_UPDATE", "1")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
+
+
+@hydra.main(version_base="1.3", config_path="../configs", config_name="seg")
+def main(cfg: DictConfig) -> None:
+    from eyels.perception.seg_train import run
+
+    out_dir = cfg.out_dir if cfg.get("out_dir") else HydraConfig.get().runtime.output_dir
+    run(cfg, out_dir)
+
+
+if __name__ == "__main__":
+    main()
