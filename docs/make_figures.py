@@ -32,9 +32,28 @@ CASES = [
 ]
 
 
+def _quant(img: np.ndarray, colors: int = 256) -> np.ndarray:
+    method = Image.Quantize.MEDIANCUT if colors == 256 else Image.Quantize.FASTOCTREE
+    return np.asarray(Image.fromarray(img).quantize(colors=colors, method=method,
+                                                    dither=Image.Dither.NONE).convert("RGB"))
+
+
 def _save(img: np.ndarray, path: Path, colors: int = 256) -> int:
-    im = Image.fromarray(img).quantize(colors=colors, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
-    im.save(path, optimize=True)
+    Image.fromarray(img).quantize(colors=colors, method=Image.Quantize.MEDIANCUT,
+                                  dither=Image.Dither.NONE).save(path, optimize=True)
+    return path.stat().st_size
+
+
+def _save_pair(left: np.ndarray, right: np.ndarray, path: Path) -> int:
+    """Side by side, each half with its own palette (the overlay colours do not tint the frame)."""
+    gap = np.full((left.shape[0], 6, 3), 255, np.uint8)
+    pair = np.hstack([_quant(left), gap, _quant(right, 255)])
+    im = Image.fromarray(pair)
+    q = im.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+    # keep the palette version only if it is faithful enough (it usually is not for two palettes)
+    Image.fromarray(pair).save(path, optimize=True)
+    if path.stat().st_size > 290 * 1024:
+        q.save(path, optimize=True)
     return path.stat().st_size
 
 
@@ -68,8 +87,7 @@ def main(argv=None) -> None:
     r = Renderer(RenderConfig())
     for name, kind, shadow in CASES:
         k, f = find_frame(r, a.size, kind, shadow)
-        pair = np.hstack([f.image, np.full((a.size, 6, 3), 255, np.uint8), overlay(f.image, f.mask, f.keypoints)])
-        n = _save(pair, out / f"{name}.png")
+        n = _save_pair(f.image, overlay(f.image, f.mask, f.keypoints), out / f"{name}.png")
         print(f"{name}: frame {k}, {n / 1024:.0f} kB")
     # contact sheet: 3×2 dataset frames at 256 px
     cfg = SceneConfig(image_size=256, trocar_azimuth_jitter_deg=35.0, light_jitter_mm=0.6)

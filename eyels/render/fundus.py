@@ -43,7 +43,7 @@ def _grow_vessels(rng: np.random.Generator, seeds: list, mac: tuple[float, float
         jit = rng.normal(0.0, 0.035, 500)
         br = rng.random(500)
         j = 0
-        while w > 0.014 and abs(x) < extent and abs(y) < extent and j < 500 and steps < max_steps:
+        while w > 0.018 and abs(x) < extent and abs(y) < extent and j < 500 and steps < max_steps:
             rx, ry = x - mx, y - my
             rm = math.hypot(rx, ry)
             if rm < 0.55:  # the foveal avascular zone
@@ -154,8 +154,8 @@ def fundus_texture(seed: int, size: int, extent_mm: float = EXTENT_MM) -> np.nda
             j = min(len(q), i + 8)
             wpx = ws[i] * ppm
             th = max(1, int(round(wpx)))
-            cv2.polylines(canv[kind], [q[i:j]], False, 255 if wpx >= 1 else int(255 * wpx), th,
-                          lineType=cv2.LINE_AA, shift=4)
+            inten = 255.0 * min(1.0, 0.3 + 0.7 * ws[i] / 0.08) * min(1.0, wpx)  # thin vessels: faint
+            cv2.polylines(canv[kind], [q[i:j]], False, int(inten), th, lineType=cv2.LINE_AA, shift=4)
             if wpx >= 3.5:
                 cv2.polylines(refl, [q[i:j]], False, 255, max(1, th // 4), lineType=cv2.LINE_AA, shift=4)
             i = j - 1

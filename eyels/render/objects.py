@@ -166,7 +166,7 @@ def target_flap(scene: Scene) -> Flap | None:
 
 def lesion_radius_mm(scene: Scene) -> float:
     """Radius of a retinal target's lesion/marker, mm (deterministic in the scene)."""
-    return float(_shape_rng(scene).uniform(0.20, 0.34))
+    return float(_shape_rng(scene).uniform(0.24, 0.38))
 
 
 # --------------------------------------------------------------------------- points and occlusion

@@ -195,11 +195,12 @@ class Renderer:
             if len(self._cams) >= 4:
                 self._cams.pop(next(iter(self._cams)))
             cc = _CameraCache(cam, scene.eye_radius, scene.visible_radius, self.cfg.vignetting)
+            cc.key = key
             self._cams[key] = cc
         return cc
 
     def _albedo_for(self, scene: Scene, cc: _CameraCache):
-        key = (id(cc), None if self._photo is not None else int(scene.texture_seed))
+        key = (cc.key, None if self._photo is not None else int(scene.texture_seed))
 
         def make():
             P = cc.P
@@ -246,7 +247,7 @@ class Renderer:
 
     def _lit_for(self, scene: Scene, cc: _CameraCache):
         lkey = (tuple(scene.light.position), tuple(scene.light.axis), scene.light.half_angle_deg)
-        key = (id(cc), None if self._photo is not None else int(scene.texture_seed), lkey)
+        key = (cc.key, None if self._photo is not None else int(scene.texture_seed), lkey)
 
         def make():
             alb, mean_c = self._albedo_for(scene, cc)
@@ -510,9 +511,9 @@ class Renderer:
                 les_lab = idx_l[inside]
                 sel = idx_l[rho < 1.0]
                 rs = rho[rho < 1.0]
-                core = 1.0 - _smoothstep((rs - 0.45) / 0.25)
-                ring = np.exp(-((rs - 0.78) ** 2) / (2 * 0.1**2))
-                fac = 1.0 + core[:, None] * np.array([0.35, 1.1, 1.6]) - ring[:, None] * np.array([0.45, 0.55, 0.5])
+                core = 1.0 - _smoothstep((rs - 0.4) / 0.3)
+                ring = np.exp(-((rs - 0.8) ** 2) / (2 * 0.11**2)) * (1.0 - _smoothstep((rs - 0.93) / 0.07))
+                fac = 1.0 + core[:, None] * np.array([0.45, 1.35, 1.9]) - ring[:, None] * np.array([0.55, 0.6, 0.55])
                 img[sel] = np.clip(img[sel] * fac + 0.5, 0, 255).astype(np.uint8)
 
         # labels on the retina surface: later wins (cannula shadow over target shadow / lesion)
