@@ -6,7 +6,7 @@ texture_fill: 0.92
 ambient: 0.20
 light_gain: 1.25
 light_falloff_power: 2.0
-cone_edge: 0.25
+cone_edge: 0.12
 beam_focus: 0.6
 shadow_strength: 0.93
 shadow_softness_mm: 0.035

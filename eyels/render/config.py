@@ -34,7 +34,7 @@ class RenderConfig:
     ambient: float = 0.20  #: diffuse light reaching everything (scattered / microscope), relative to the spot
     light_gain: float = 1.25  #: exposure of the light probe's direct light (peak irradiance on the visible retina)
     light_falloff_power: float = 2.0  #: irradiance ∝ 1 / distance**power
-    cone_edge: float = 0.25  #: fraction of the half-angle over which the cone fades to dark at its rim
+    cone_edge: float = 0.12  #: fraction of the half-angle over which the cone fades to dark at its rim
     beam_focus: float = 0.6  #: 0 = flat beam; 1 = all light in a Gaussian core about the probe's axis
     shadow_strength: float = 0.93  #: fraction of the direct light a shadow removes
     shadow_softness_mm: float = 0.035  #: penumbra half-width, measured at the occluder (mm)
