@@ -264,28 +264,29 @@ def keypoints(scene: Scene) -> dict[str, Keypoint]:
     xy = g.project(cam, pts)
     fov = in_fov_px(scene, xy)
     floating = scene.target.kind == "floating"
-
-    def retina_ok(p):
-        return bool(on_visible_retina(scene, p) and in_cone(scene, p))
-
-    def unoccluded(p):
-        return not (hidden_by_cannula(scene, p) or hidden_by_probe(scene, p) or hidden_by_flap(scene, p))
-
-    def pixel_shows_shadow_tip(xy_):
-        """The pixel holding the shadow tip is itself labeled cannula shadow (no sub-pixel edge case)."""
-        P = pixel_retina(scene, xy_)
-        if P is None or not retina_ok(P) or not unoccluded(P):
-            return False
-        a, b = cannula_segment(scene)
-        return bool(g.segment_segment_distance(L, P, a, b) <= g.CANNULA_RADIUS_MM)
-
+    # the pixel that holds the shadow tip: its own retina point must show the shadow as well
+    P = pixel_retina(scene, xy[1])
+    allp = np.vstack([pts, P[None] if P is not None else np.zeros((1, 3))])
+    # every occlusion test at once: is the line of sight from the camera to each point blocked?
+    C = cam.position
+    a, b = cannula_segment(scene)
+    pa, pb = probe_segment(scene)
+    hid_c = g.segment_segment_distance(C, allp, a, b) <= g.CANNULA_RADIUS_MM
+    hid_p = g.segment_segment_distance(C, allp, pa, pb) <= LIGHT_PROBE_RADIUS_MM
+    flap = target_flap(scene)
+    hid_f = flap.hit(C, allp, t_max=1.0 - 1e-9)[0] if flap is not None else np.zeros(len(allp), bool)
+    lit = on_visible_retina(scene, allp) & in_cone(scene, allp)
+    free = ~(hid_c | hid_p | hid_f)
+    TIP, SH, TG, TSH, LT, TR, PIX = range(7)
+    pix_ok = (P is not None and bool(lit[PIX] and free[PIX])
+              and bool(g.segment_segment_distance(L, P, a, b) <= g.CANNULA_RADIUS_MM))
     vis = {
-        "cannula_tip": bool(fov[0]) and not hidden_by_probe(scene, tip) and not hidden_by_flap(scene, tip),
-        "cannula_shadow_tip": bool(fov[1]) and retina_ok(CS) and unoccluded(CS) and pixel_shows_shadow_tip(xy[1]),
-        "target": bool(fov[2]) and not hidden_by_cannula(scene, T) and not hidden_by_probe(scene, T),
-        "target_shadow": bool(fov[3]) and not hidden_by_cannula(scene, TS) and not hidden_by_probe(scene, TS)
-        and (not floating or (retina_ok(TS) and not hidden_by_flap(scene, TS))),
-        "light_tip": bool(fov[4]) and not hidden_by_cannula(scene, L),
-        "trocar": bool(fov[5]) and not hidden_by_cannula(scene, rcm) and not hidden_by_probe(scene, rcm),
+        "cannula_tip": bool(fov[TIP] and not hid_p[TIP] and not hid_f[TIP]),
+        "cannula_shadow_tip": bool(fov[SH] and lit[SH] and free[SH]) and pix_ok,
+        "target": bool(fov[TG] and not hid_c[TG] and not hid_p[TG]),
+        "target_shadow": bool(fov[TSH] and not hid_c[TSH] and not hid_p[TSH]
+                              and (not floating or (lit[TSH] and not hid_f[TSH]))),
+        "light_tip": bool(fov[LT] and not hid_c[LT]),
+        "trocar": bool(fov[TR] and not hid_c[TR] and not hid_p[TR]),
     }
     return {name: Keypoint(xy[i].copy(), vis[name]) for i, name in enumerate(KEYPOINT_NAMES)}

@@ -134,9 +134,12 @@ class _CameraCache:
             self.canvas[:] = 0
             return np.zeros(0, np.int64)
         sub = self.canvas[r0:r1, c0:c1]
-        rr, cc = np.nonzero(sub)
+        nz = cv2.findNonZero(sub)
         sub[:] = 0
-        idx = (rr + r0).astype(np.int64) * self.n + (cc + c0)
+        if nz is None:
+            return np.zeros(0, np.int64)
+        nz = nz.reshape(-1, 2)
+        idx = (nz[:, 1].astype(np.int64) + r0) * self.n + (nz[:, 0] + c0)
         return idx[self.fov[idx]]
 
 
@@ -367,8 +370,10 @@ class Renderer:
         # cylinder body: normal from the perpendicular offset and the side facing the camera
         w = (C + s[:, None] * (P - C)) - Xa
         h = np.clip(dist / radius, 0.0, 1.0)
-        m = _unit(-(d - (d @ e)[:, None] * e))
-        wu = _unit(w - (w @ e)[:, None] * e)
+        # the camera is far away: one "towards the camera" direction across the shaft serves all pixels
+        d0 = _unit(P.mean(axis=0) - C)
+        m = _unit(-(d0 - (d0 @ e) * e))
+        wu = w / np.maximum(dist, 1e-12)[:, None]
         n_cyl = h[:, None] * wu + np.sqrt(1.0 - h * h)[:, None] * m
         # end caps: the sphere about the clamped end point
         cap = (t <= 0.0) | (t >= 1.0)
@@ -392,18 +397,18 @@ class Renderer:
         ndv = np.clip(_dot(n, v), 0.0, 1.0)
         amb = self.cfg.ambient
         alb = np.asarray(albedo, np.float32)
-        col = alb[None, :] * ((amb * 1.6 + ndl * irr) * (0.45 + 0.55 * ndv))[:, None]
-        col = col + (spec * irr * ndh**shininess * (ndl > 0))[:, None] * np.array([1.0, 0.98, 0.95])
-        # the microscope's coaxial light: a faint streak along the middle of the shaft
-        col = col + (0.35 * spec * amb * ndv ** (shininess * 0.5))[:, None] * np.array([0.95, 0.97, 1.0])
+        vig = cc.vignette[idx]
+        diffuse = (amb * 1.6 + ndl * irr) * (0.45 + 0.55 * ndv) * vig
+        # highlight from the probe, plus the microscope's coaxial light: a faint streak mid-shaft
+        shine = (spec * irr * ndh**shininess * (ndl > 0) + 0.35 * spec * amb * ndv ** (shininess * 0.5)) * vig
         # the metal mirrors the lit fundus below it: an orange sheen on the downward-facing side
-        refl = 2.0 * ndv[:, None] * n - v
-        down = np.clip(-refl[:, 2], 0.0, 1.0)
-        col = col + (0.55 * (amb + 0.5 * self.cfg.light_gain) * down * (0.3 + 0.7 * (1 - ndv)))[:, None] \
-            * lit["mean_albedo"][None, :]
+        down = np.clip(-(2.0 * ndv * n[:, 2] - v[:, 2]), 0.0, 1.0)
+        sheen = 0.55 * (amb + 0.5 * self.cfg.light_gain) * down * (0.3 + 0.7 * (1 - ndv)) * vig
+        basis = np.stack([alb, np.array([1.0, 0.98, 0.95], np.float32), lit["mean_albedo"].astype(np.float32)])
+        col = np.stack([diffuse, shine, sheen], 1).astype(np.float32) @ basis
         if emissive is not None:
-            col = col + emissive(X)
-        col = _tone(col * cc.vignette[idx][:, None]) * 255.0
+            col = col + emissive(X) * vig[:, None]
+        col = _tone(col) * 255.0
         return idx, depth, np.clip(col, 0, 255).astype(np.float32)
 
     def _flap_fragments(self, scene, cc, lit, flap: ob.Flap):
