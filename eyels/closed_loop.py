@@ -206,7 +206,9 @@ def run_episode(scene: Scene, controller, perception, cfg=None, rng: np.random.G
     min_shaft = math.inf
 
     def observe():
-        return perception.observe(replace(scene, pose=robot.pose), rng)
+        obs = perception.observe(replace(scene, pose=robot.pose), rng)
+        # the robot's own joint readings (never scene truth); controllers may use them (servo, metric)
+        return obs if obs.joints is not None else replace(obs, joints=robot.joints())
 
     def contact_check() -> bool:
         nonlocal min_cl, min_shaft

@@ -90,3 +90,73 @@ def fit_gap_height(z, gap, weights=None, pole_prior_mm: float = 10.0, pole_prior
         return None
     rms = math.sqrt(float(sse[k]) / z.size)
     return GapFit(float(a[k]), z0, float(b[k]), int(z.size), float(z.max() - zmin), rms)
+
+
+@dataclass(frozen=True)
+class RayFit:
+    """A 3-D path fitted against an image coordinate: P(d) = end + d·w1 + d²·w2 (mm, d in px).
+
+    ``end`` is the point the path reaches at d = 0 (mm); ``n`` samples spanning ``span_px``;
+    ``rms_mm`` the weighted residual; ``quadratic`` whether the d² term was fitted.
+    """
+
+    end: np.ndarray
+    w1: np.ndarray
+    w2: np.ndarray
+    n: int
+    span_px: float
+    rms_mm: float
+    quadratic: bool
+    beta: float = 0.0
+
+    def at(self, d: float) -> np.ndarray:
+        return self.end + d * self.w1 + d * d * self.w2
+
+
+def fit_ray_end(points, d, weights=None, quadratic_min_n: int = 4, quadratic_min_span_px: float = 20.0,
+                offsets=None, beta_prior: float = 0.0, beta_prior_weight: float = 0.0) -> RayFit | None:
+    """Fit tip positions ``points`` (n×3, mm) against their image distance ``d`` (px) to the goal.
+
+    Along the light ray through a target, the tip's 3-D position is an affine function of its image
+    distance to the target (exactly, for a distant camera; a d² term absorbs the perspective), so the
+    intercept is the target's position in the frame of ``points`` — even where d < the distance at
+    which the shadow hides under the cannula. ``offsets`` (n×3, optional) are per-sample directions
+    of a known shape but unknown common scale β (how far off the ray a sample lies per unit of its
+    measured shadow error): the model is points = end + d·w1 + d²·w2 + β·offsets, β fitted with a
+    ridge towards ``beta_prior`` of weight ``beta_prior_weight``. None with fewer than 2 samples or
+    no spread in d.
+    """
+    P = np.asarray(points, dtype=float)
+    d = np.asarray(d, dtype=float)
+    if P.ndim != 2 or P.shape[1] != 3 or d.shape != (P.shape[0],):
+        raise ValueError(f"fit_ray_end: points {P.shape} must be (n, 3) and d {d.shape} must be (n,)")
+    w = np.ones_like(d) if weights is None else np.asarray(weights, dtype=float)
+    if d.size < 2 or float(d.max() - d.min()) < 1e-6:
+        return None
+    span = float(d.max() - d.min())
+    quad = d.size >= quadratic_min_n and span >= quadratic_min_span_px
+    basis = [np.ones_like(d), d] + ([d * d] if quad else [])
+    k = len(basis)
+    n = d.size
+    # unknowns: k coefficient vectors (3 each), then β; rows: 3 per sample
+    X = np.zeros((3 * n, 3 * k + 1))
+    for j, b in enumerate(basis):
+        for ax in range(3):
+            X[ax::3, 3 * j + ax] = b
+    y = P.reshape(-1).copy()
+    if offsets is not None:
+        O = np.asarray(offsets, dtype=float)
+        if O.shape != P.shape:
+            raise ValueError(f"fit_ray_end: offsets {O.shape} must match points {P.shape}")
+        X[:, -1] = O.reshape(-1)
+    sw = np.repeat(np.sqrt(w), 3)
+    Xw, yw = X * sw[:, None], y * sw
+    reg = np.zeros((1, X.shape[1]))
+    reg[0, -1] = math.sqrt(beta_prior_weight * float(w.sum())) if offsets is not None else 1.0
+    rhs = np.array([reg[0, -1] * beta_prior if offsets is not None else 0.0])
+    coef, *_ = np.linalg.lstsq(np.vstack([Xw, reg]), np.concatenate([yw, rhs]), rcond=None)
+    C = coef[:-1].reshape(k, 3)
+    res = (y - X @ coef).reshape(n, 3)
+    rms = math.sqrt(float(np.sum(w[:, None] * res**2)) / float(w.sum()))
+    w2 = C[2] if quad else np.zeros(3)
+    return RayFit(C[0].copy(), C[1].copy(), np.asarray(w2).copy(), int(n), span, rms, quad, float(coef[-1]))

@@ -45,3 +45,17 @@ def damped_solve(J: np.ndarray, rhs: np.ndarray, damping: float = 0.0) -> np.nda
     J = np.asarray(J, dtype=float)
     n = J.shape[1]
     return np.linalg.solve(J.T @ J + damping * damping * np.eye(n), J.T @ np.asarray(rhs, dtype=float))
+
+
+def null_direction(B: np.ndarray) -> np.ndarray:
+    """Unit vector spanning the null space of a rank-2 2×3 matrix (the cross product of its rows)."""
+    n = np.cross(np.asarray(B[0], dtype=float), np.asarray(B[1], dtype=float))
+    norm = float(np.linalg.norm(n))
+    if norm < 1e-12:
+        raise ValueError("null_direction: the rows are parallel (rank < 2)")
+    return n / norm
+
+
+def pinv_solve(J: np.ndarray, rhs: np.ndarray, rcond: float = 1e-6) -> np.ndarray:
+    """Minimum-norm least-squares solution of J x = rhs."""
+    return np.linalg.lstsq(np.asarray(J, dtype=float), np.asarray(rhs, dtype=float), rcond=rcond)[0]

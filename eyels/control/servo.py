@@ -1,38 +1,41 @@
-"""``controller=servo``: uncalibrated visual servoing on the tip and the tip–shadow gap.
+"""``controller=servo``: uncalibrated visual servoing on the tip and its shadow, landing along the light ray.
 
-Inputs per frame: the Observation's pixels (tip, shadow tip, the hand marks) and the robot's own
-joint readings (``obs.joints``). Never 3-D scene truth, never the camera or the light position.
+Inputs per frame: the Observation's pixels (tip, shadow tip, hand marks) and the robot's own joint
+readings (``obs.joints``): never 3-D scene truth, the camera or the light position.
 
-Features. The tip error e = tip − target (px) fixes the camera ray through the target; along that
-ray L, tip and shadow stay collinear in the image, so the shadow error reduces to one number, the
-signed gap g = (shadow_tip − tip)·u along the light line u (px). The target's own gap
-g_t = (target_shadow − target)·u is 0 for a retinal target and positive for a floating one.
+Features: e_tip = tip − target and e_sh = shadow_tip − target_shadow (px). Their image Jacobians
+A and B (2×3 each, px per mm of tip displacement in the trocar frame of the joint readings) are
+estimated online: three probing moves for A at the start (down, then towards the target along x and
+y), three for B when the shadow first shows, then Broyden updates on every move. Working in the
+tip's Cartesian offset keeps both nearly constant; exact RCM inverse kinematics turns a planned tip
+displacement into (ΔR, ΔV, ΔH).
 
-Motion is planned as a tip displacement dv (mm, trocar frame, from the joint readings) and turned
-into (ΔR, ΔV, ΔH) by exact RCM inverse kinematics:
+The idea (the paper's theorem, used uncalibrated): e_sh = 0 puts the tip on the light ray through
+the target (its shadow sits on the target's shadow); B's null direction is that ray. The primary
+task drives e_sh → 0; the secondary slides the tip along the ray until e_tip → 0, where the tip is
+at the target. Along the ray the tip's 3-D position (from the joints) is an affine function of its
+image distance d to the target, so :func:`eyels.control.depth.fit_ray_end` extrapolates the ray's
+end — the target — even after the shadow hides under the cannula (a retinal target's shadow always
+does, ~13 px at 512 before contact). Retinal targets then stop ``standoff_mm`` above that end.
 
-- lateral: A[:, :2]·dxy = −(e + A[:, 2]·dz), with A (2×3, px per mm) the image Jacobian of the tip,
-  initialised by three productive probing moves (down, then towards the target along x and y) and
-  refined by Broyden updates on every move;
-- vertical: dz towards z_goal, the height where the fitted gap history g(z) (see
-  :mod:`eyels.control.depth`, samples taken on the target ray only) reaches g_t, plus
-  ``standoff_mm`` for a retinal target. The fit extrapolates below the ~13 px (at 512) where the
-  shadow hides under the cannula, so a 0.10 mm standoff can be reached although it is never seen.
+Phases (``Command.phase``): ``probe`` → ``enable_shadow`` (tip servo + certified descent until the
+shadow shows) → ``probe_shadow`` → ``slide`` (two-task servo) → ``endgame`` (the shadow hidden near the
+end: descend on the joint readings to the extrapolated goal while the tip image stays on the target)
+→ ``arrive``. ``hold`` when the cannula is missing (no blind motion; ``lost`` after ``lost_patience``).
 
-Safety, in priority order: (1) the retina guard — never below the fitted retina + ``min_clearance_mm``,
-and never descend more than ``descent_frac`` of the certified height margin per frame, where the
-certified height is gap / ``k_max`` (an upper bound on gap px per mm of height) while the shadow is
-visible, and, before it was ever seen, d_exit / ``k_max`` with d_exit the distance from the tip to
-the field-of-view rim along the light line (a shadow closer than that would be visible);
-(2) no descent while low and still far from the target ray; (3) every step ≤ ``max_step_mm``.
-A missing cannula holds (no blind motion) and aborts after ``lost_patience`` frames. Pixel
-thresholds are given at 1024 px and scaled by :func:`eyels.control.base.scale_px`.
+Safety, by priority: (1) the retina guard — never below the extrapolated retina + ``min_clearance_mm``
+(retinal targets), and never descend more than ``descent_frac`` of the certified height margin: gap /
+``k_max`` while the shadow shows (``k_max`` bounds the gap's px per mm of height), d_exit / ``k_max``
+before it first shows (d_exit = distance from the tip to the field-of-view rim along the light line:
+a shadow nearer than that would be visible); (2) no descent while low and off the target's ray;
+(3) every step ≤ ``max_step_mm``; a joint that stops following commands (a limit) aborts.
+Pixel thresholds are given at 1024 px and scaled by :func:`eyels.control.base.scale_px`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -48,71 +51,91 @@ class ServoConfig:
 
     standoff_mm: float = 0.10  # retinal targets: stop this far above the retina
     max_step_mm: float = 0.5  # bound on the tip displacement per frame
-    probe_mm: float = 0.3  # length of each of the three probing moves
-    descent_frac: float = 0.5  # descend at most this fraction of the certified height margin per frame
-    k_max_px_per_mm: float = 120.0  # upper bound on d(gap)/d(height), px per mm at 1024 (safety prior)
+    probe_mm: float = 0.3  # the three probing moves for the tip's Jacobian
+    shadow_probe_mm: float = 0.2  # the three probing moves for the shadow's Jacobian
+    gain: float = 1.0  # fraction of the feature error corrected per frame
+    slide_frac: float = 0.4  # along the light ray, close this fraction of the remaining image distance per frame
+    waypoint_frac: float = 0.3  # before the shadow shows, aim this image fraction from the target towards the light
+    waypoint_min_px: float = 100.0  # ... but at least this far (px at 1024), so steep light rays are sampled too
+    descent_frac: float = 0.5  # descend at most this fraction of the height margin per frame
+    k_max_px_per_mm: float = 120.0  # upper bound on the gap's px per mm of height, at 1024 px (safety prior)
     fov_radius_frac: float = 0.95  # image field-of-view circle radius / half frame
-    occlusion_px: float = 34.0  # gaps below this may hide under the cannula (its radius ≈ 26 px at 1024)
-    on_ray_px: float = 2.0  # tip error below which a gap sample feeds the depth fit
-    tol_px: float = 0.25  # arrival: tip error (and gap error, floating targets seen to the end)
-    tol_mm: float = 0.004  # arrival: |z − z_goal| and the goal's change over the last frame
-    min_clearance_mm: float = 0.05  # retina guard: floor above the fitted retina
-    retinal_px: float = 1.0  # hand-marked target and target shadow closer than this: a retinal target
-    gap_noise_px: float = 0.05  # expected gap noise (px at 1024): how strongly the depth-fit prior holds
-    pole_prior_mm: float = 10.0  # depth-fit prior: light height above the samples
-    fit_weight_px: float = 10.0  # depth-fit weights 1/(|g − g_t| + this)², px at 1024
-    low_mm: float = 1.5  # "low": certified/estimated height below this
-    lateral_slack_mm: float = 0.15  # while low, no descent with a larger lateral error than this
-    max_blind_descent_mm: float = 10.0  # total descent allowed before any shadow was ever seen
+    occlusion_px: float = 34.0  # gaps below this may hide under the cannula tip (radius ≈ 26 px at 1024)
+    on_ray_px: float = 12.0  # |e_sh| below which a frame is a sample of the light ray (corrected onto it by B)
+    tol_px: float = 0.25  # arrival: |e_tip| (and |e_sh| while the shadow shows)
+    tol_mm: float = 0.004  # arrival on the joint readings: |z − z_goal|
+    min_clearance_mm: float = 0.05  # retina guard: floor above the extrapolated retina
+    retinal_px: float = 1.0  # target and target shadow marked closer than this: a retinal target
+    fit_weight_px: float = 20.0  # ray-fit weights 1/(|d| + this)², px at 1024
+    low_mm: float = 1.0  # endgame: "low" below this height above the goal ...
+    lateral_slack_mm: float = 0.1  # ... where no descent happens with a larger lateral error
+    max_blind_descent_mm: float = 10.0  # total descent allowed before any shadow was seen
+    shadow_patience: int = 30  # frames with the shadow lost mid-approach before giving up
+    limit_patience: int = 4  # frames a joint ignores its command before giving up (joint limit)
     max_samples: int = 48
+    beta_prior_weight: float = 1e-4  # ridge (mm² per (mm/px)² of β) holding the refitted 1/k_z near B's value
+    widen_ratio: float = 2.0  # ... when the samples span less than this × the distance still to extrapolate
+    max_widen: int = 2  # times the controller may back up the light ray to widen its samples
     lost_patience: int = 5  # frames with no cannula before giving up
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
         check(0.01 <= self.max_step_mm <= 2.0, "controller.max_step_mm", self.max_step_mm, "[0.01, 2] mm")
-        check(0.01 <= self.probe_mm <= 1.0, "controller.probe_mm", self.probe_mm, "[0.01, 1] mm")
+        for k in ("probe_mm", "shadow_probe_mm"):
+            check(0.01 <= getattr(self, k) <= 1.0, f"controller.{k}", getattr(self, k), "[0.01, 1] mm")
+        check(0.05 <= self.gain <= 1.0, "controller.gain", self.gain, "[0.05, 1]")
+        check(0.05 <= self.slide_frac <= 1.0, "controller.slide_frac", self.slide_frac, "[0.05, 1]")
+        check(0.0 <= self.waypoint_frac <= 0.8, "controller.waypoint_frac", self.waypoint_frac, "[0, 0.8]")
         check(0.05 <= self.descent_frac <= 0.95, "controller.descent_frac", self.descent_frac, "[0.05, 0.95]")
         check(1.0 <= self.k_max_px_per_mm <= 2000.0, "controller.k_max_px_per_mm", self.k_max_px_per_mm,
               "[1, 2000] px/mm at 1024 px")
         check(0.1 <= self.fov_radius_frac <= 1.5, "controller.fov_radius_frac", self.fov_radius_frac, "[0.1, 1.5]")
-        for k in ("occlusion_px", "on_ray_px", "tol_px", "retinal_px", "fit_weight_px"):
+        for k in ("occlusion_px", "on_ray_px", "tol_px", "retinal_px", "fit_weight_px", "waypoint_min_px"):
             v = getattr(self, k)
             check(0.0 < v <= 200.0, f"controller.{k}", v, "(0, 200] px at 1024 px")
-        check(0.0 <= self.gap_noise_px <= 20.0, "controller.gap_noise_px", self.gap_noise_px, "[0, 20] px")
         check(0.0 < self.tol_mm <= 0.5, "controller.tol_mm", self.tol_mm, "(0, 0.5] mm")
-        check(0.0 <= self.min_clearance_mm < max(self.standoff_mm, 0.01) + 1e-12 or self.min_clearance_mm <= 0.05,
-              "controller.min_clearance_mm", self.min_clearance_mm, "[0, standoff_mm)")
-        check(1.0 <= self.pole_prior_mm <= 100.0, "controller.pole_prior_mm", self.pole_prior_mm, "[1, 100] mm")
+        check(0.0 <= self.min_clearance_mm <= self.standoff_mm or self.min_clearance_mm == 0.0,
+              "controller.min_clearance_mm", self.min_clearance_mm, "[0, standoff_mm]")
         check(0.0 < self.low_mm <= 10.0, "controller.low_mm", self.low_mm, "(0, 10] mm")
         check(0.0 < self.lateral_slack_mm <= 5.0, "controller.lateral_slack_mm", self.lateral_slack_mm, "(0, 5] mm")
         check(0.0 < self.max_blind_descent_mm <= 20.0, "controller.max_blind_descent_mm",
               self.max_blind_descent_mm, "(0, 20] mm")
+        for k in ("shadow_patience", "limit_patience", "lost_patience"):
+            check(1 <= getattr(self, k) <= 10_000, f"controller.{k}", getattr(self, k), "[1, 10000] frames")
         check(4 <= self.max_samples <= 1000, "controller.max_samples", self.max_samples, "[4, 1000]")
-        check(1 <= self.lost_patience <= 10_000, "controller.lost_patience", self.lost_patience, "[1, 10000] frames")
         return self
 
 
 @dataclass(frozen=True)
 class ServoMemory:
-    """State between frames (tuples only, so it is hashable and safe to replay).
+    """State between frames (tuples only: hashable, safe to replay).
 
-    ``A`` the tip's image Jacobian (2×3 row-major, px/mm) once probed; ``probes`` the probing moves
-    so far as (dv, dpx); ``prev`` the last frame's (tip px, v mm); ``samples`` on-ray gap samples
-    (z mm, gap px); ``last_gap`` the last visible gap (px) and the height it was seen at.
+    ``A``/``B`` the tip's / shadow's image Jacobians (2×3 row-major, px per mm) once probed;
+    ``probes_a``/``probes_b`` the probing moves so far as (dv, dpx); ``prev`` the last frame's
+    (tip px, shadow px or None, v mm) and ``prev_dv`` the displacement commanded then; ``samples``
+    light-ray samples (x, y, z mm, d px); ``goal`` the extrapolated goal (mm, trocar frame).
     """
 
     frame: int = 0
     A: tuple | None = None
-    probes: tuple = ()
+    B: tuple | None = None
+    probes_a: tuple = ()
+    probes_b: tuple = ()
     prev: tuple | None = None
+    prev_dv: tuple | None = None
     samples: tuple = ()
     shadow_seen: bool = False
-    last_gap: tuple | None = None
+    near_end: bool = False  # the last visible frame was on the light ray close to the target
+    last_gap: float | None = None  # the last visible tip–shadow gap (px)
+    last_vis: tuple | None = None  # (gap px, z mm, tip px) of the last frame with the shadow visible
+    k_local: float | None = None  # measured d(gap)/dz (px per mm) from a vertical move with the shadow visible
     blind_descent_mm: float = 0.0
-    z_goal: float | None = None
+    goal: tuple | None = None
     lost_frames: int = 0
+    widen: int = 0
+    shadow_lost_frames: int = 0
+    stalled_frames: int = 0
     phase: str = "probe"
-    log: dict = field(default_factory=dict, compare=False)
 
 
 @dataclass(frozen=True)
@@ -122,15 +145,14 @@ class _Px:
     on_ray: float
     tol: float
     retinal: float
-    noise: float
     wfit: float
     fov: float
 
 
 def _thresholds(cfg: ServoConfig, size: int) -> _Px:
     return _Px(scale_px(cfg.k_max_px_per_mm, size), scale_px(cfg.occlusion_px, size), scale_px(cfg.on_ray_px, size),
-               scale_px(cfg.tol_px, size), scale_px(cfg.retinal_px, size), scale_px(cfg.gap_noise_px, size),
-               scale_px(cfg.fit_weight_px, size), cfg.fov_radius_frac * size / 2.0)
+               scale_px(cfg.tol_px, size), scale_px(cfg.retinal_px, size), scale_px(cfg.fit_weight_px, size),
+               cfg.fov_radius_frac * size / 2.0)
 
 
 def _unit(v: np.ndarray) -> np.ndarray | None:
@@ -139,7 +161,7 @@ def _unit(v: np.ndarray) -> np.ndarray | None:
 
 
 def ray_exit_distance(p: np.ndarray, u: np.ndarray, center: float, radius: float) -> float:
-    """Distance (px) from image point p along unit u to the circle (center, center) of ``radius``; 0 outside."""
+    """Distance (px) from image point p along unit u to the circle about (center, center); 0 outside it."""
     w = p - center
     b = float(w @ u)
     c = float(w @ w) - radius * radius
@@ -151,8 +173,8 @@ def ray_exit_distance(p: np.ndarray, u: np.ndarray, center: float, radius: float
 def hidden_below_px(tip: np.ndarray, u: np.ndarray, trocar: np.ndarray, occ: float) -> float:
     """Largest gap (px) at which a shadow along u from the tip may still hide under the cannula.
 
-    The tip cap hides gaps < ``occ``; if u points along the shaft (towards the trocar) the shaft hides
-    it up to occ / sin(angle).
+    The tip cap hides gaps < ``occ``; a u pointing along the shaft (towards the trocar) lets the shaft
+    hide it up to occ / sin(angle) (infinite when exactly aligned).
     """
     w = _unit(trocar - tip)
     if w is None:
@@ -161,16 +183,44 @@ def hidden_below_px(tip: np.ndarray, u: np.ndarray, trocar: np.ndarray, occ: flo
     if cos <= 0.0:
         return occ
     sin = math.sqrt(max(0.0, 1.0 - cos * cos))
-    return occ if sin * 1e3 < occ else max(occ, occ / max(sin, 1e-3))
+    return math.inf if sin * 1e6 < occ else max(occ, occ / sin)
 
 
-def _depth_fit(cfg: ServoConfig, th: _Px, samples: tuple, g_t: float) -> depth.GapFit | None:
+def _mat(t) -> np.ndarray | None:
+    return None if t is None else np.array(t, dtype=float).reshape(2, 3)
+
+
+def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple) -> tuple[depth.RayFit | None, float]:
+    """The light ray's fitted end and an uncertainty of its height (mm): the linear and quadratic
+    models' disagreement, or a tenth of the extrapolated height for a linear fit alone."""
     if len(samples) < 2:
-        return None
-    z = np.array([s[0] for s in samples])
-    g = np.array([s[1] for s in samples])
-    w = 1.0 / (np.abs(g - g_t) + th.wfit) ** 2
-    return depth.fit_gap_height(z, g, w, pole_prior_mm=cfg.pole_prior_mm, noise_px=max(th.noise, 1e-6))
+        return None, math.inf
+    S = np.array(samples)
+    w = 1.0 / (np.abs(S[:, 3]) + th.wfit) ** 2
+    dmax = float(np.abs(S[:, 3]).max())
+    beta0 = float(np.mean(S[:, 7]))
+    kw = dict(offsets=S[:, 4:7], beta_prior=beta0, beta_prior_weight=cfg.beta_prior_weight)
+    # the d² term only once the samples cover most of the way to the end (else it extrapolates wildly)
+    fit = depth.fit_ray_end(S[:, :3], S[:, 3], w, quadratic_min_span_px=max(th.wfit, 0.6 * dmax), **kw)
+    # usable only if the samples spread along the ray and its end lies below them (the ray descends to the goal)
+    if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= (S[:, 2] + fit.beta * S[:, 6]).min():
+        return None, math.inf
+    if fit.quadratic:
+        lin = depth.fit_ray_end(S[:, :3], S[:, 3], w, quadratic_min_n=10**9, **kw)
+        return fit, abs(float(fit.end[2] - lin.end[2]))
+    return fit, 0.1 * max(float((S[:, 2] + fit.beta * S[:, 6]).min() - fit.end[2]), 0.0)
+
+
+def _bounded(dv: np.ndarray, max_step: float) -> np.ndarray:
+    n = float(np.linalg.norm(dv))
+    return dv if n <= max_step else dv * (max_step / n)
+
+
+def _limit_descent(dv: np.ndarray, max_down: float) -> np.ndarray:
+    """Scale ``dv`` so it descends at most ``max_down`` mm (direction kept)."""
+    if dv[2] < -max_down:
+        return dv * (max(max_down, 0.0) / -dv[2])
+    return dv
 
 
 def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Command, ServoMemory]:
@@ -181,137 +231,264 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         return Command(abort="servo needs the robot's joint readings (obs.joints is None)", phase="lost"), mem
     if not obs.cannula_visible:
         n = mem.lost_frames + 1
-        mem = replace(mem, lost_frames=n, prev=None)
+        mem = replace(mem, lost_frames=n, prev=None, prev_dv=None)
         if n >= cfg.lost_patience:
             return Command(abort=f"cannula not visible for {n} frames", phase="lost"), mem
         return Command(phase="hold"), mem
-    mem = replace(mem, lost_frames=0)
     joints = tuple(float(q) for q in obs.joints)
     v = rcm.tip_offset(joints)
     tip = np.asarray(obs.tip, dtype=float)
     target = np.asarray(obs.target, dtype=float)
-    e = tip - target
-
-    # --- image Jacobian: probes, then Broyden on every move
-    A = None if mem.A is None else np.array(mem.A).reshape(2, 3)
-    if mem.prev is not None:
-        dpx = tip - np.asarray(mem.prev[0])
-        dv = v - np.asarray(mem.prev[1])
-        if A is None:
-            mem = replace(mem, probes=mem.probes + ((tuple(dv), tuple(dpx)),))
-        else:
-            A = jacobian.broyden_update(A, dv, dpx, min_step=1e-3)
-    if A is None and len(mem.probes) >= 3:
-        try:
-            A = jacobian.jacobian_from_moves([p[0] for p in mem.probes], [p[1] for p in mem.probes])
-        except ValueError:
-            A = None
-            mem = replace(mem, probes=())
-    if A is None:
-        k = len(mem.probes)
-        sx = 1.0 if e[0] < 0 else -1.0  # image column grows with +x, row with −y (DESIGN §2): a guess only
-        sy = -1.0 if e[1] < 0 else 1.0
-        dv = cfg.probe_mm * (np.array([0.0, 0.0, -1.0]), np.array([sx, 0.0, 0.0]), np.array([0.0, sy, 0.0]))[k % 3]
-        mem = replace(mem, prev=(tuple(tip), tuple(v)), phase="probe",
-                      blind_descent_mm=mem.blind_descent_mm + max(0.0, -float(dv[2])))
-        return _command(joints, dv, "probe"), mem
-    mem = replace(mem, A=tuple(A.ravel()))
-
-    # --- the light line, the gaps, the depth samples
-    light = np.asarray(obs.light_tip, dtype=float)
     ts = np.asarray(obs.target_shadow, dtype=float)
-    u_t = _unit(target - light)
-    u = _unit(tip - light)
-    if u is None or u_t is None:
-        return Command(abort="light tip coincides with the tip or the target in the image", phase="lost"), mem
-    retinal = float(np.hypot(*(ts - target))) <= th.retinal
-    g_t = 0.0 if retinal else float((ts - target) @ u_t)
-    err = float(np.hypot(*e))
-    z = float(v[2])
-    gap = None
-    if obs.shadow_visible:
-        gap = float((np.asarray(obs.shadow_tip, dtype=float) - tip) @ u)
-        mem = replace(mem, shadow_seen=True, last_gap=(gap, z))
-        if err <= th.on_ray and gap > 0.0:
-            samples = (mem.samples + ((z, gap),))[-cfg.max_samples:]
-            mem = replace(mem, samples=samples)
-    fit = _depth_fit(cfg, th, mem.samples, g_t)
-    z_ret = fit.z_at(0.0) if fit is not None else None
-    z_goal = None
-    if fit is not None:
-        z_goal = z_ret + cfg.standoff_mm if retinal else fit.z_at(g_t)
-    hidden_max = hidden_below_px(tip, u, np.asarray(obs.trocar, dtype=float), th.occ)
+    light = np.asarray(obs.light_tip, dtype=float)
+    sh = np.asarray(obs.shadow_tip, dtype=float) if obs.shadow_visible else None
+    e_tip = tip - target
+    mem = replace(mem, lost_frames=0)
 
-    # --- certified height margin (mm) above whatever lies below the tip
-    if gap is not None:
-        h_cert = max(gap, 0.0) / th.k_max
-        phase = "descend"
-    elif not mem.shadow_seen:
-        d_exit = ray_exit_distance(tip, u, (obs.size - 1) / 2.0, th.fov)
-        h_cert = d_exit / th.k_max if d_exit > 2.0 * hidden_max else 0.0
-        if mem.blind_descent_mm >= cfg.max_blind_descent_mm:
-            h_cert = 0.0
-        phase = "enable_shadow"
-    else:
-        last_gap, last_z = mem.last_gap
-        g_pred = fit.gap_at(z) if fit is not None else last_gap
-        if g_pred > 2.0 * hidden_max:  # it left the field of view (or one frame dropped): certify from the rim
-            d_exit = ray_exit_distance(tip, u, (obs.size - 1) / 2.0, th.fov)
-            h_cert = d_exit / th.k_max if d_exit > 2.0 * hidden_max else 0.0
-            phase = "shadow_out"
+    # --- a joint that stops following its commands: a limit (or a jam); never push on blindly
+    A, B = _mat(mem.A), _mat(mem.B)
+    if mem.prev is not None:
+        dv_done = v - np.asarray(mem.prev[2])
+        asked = np.asarray(mem.prev_dv) if mem.prev_dv is not None else np.zeros(3)
+        stalled = float(np.linalg.norm(asked)) > 0.05 and float(dv_done @ asked) < 0.2 * float(asked @ asked)
+        mem = replace(mem, stalled_frames=mem.stalled_frames + 1 if stalled else 0)
+        if mem.stalled_frames >= cfg.limit_patience:
+            return Command(abort=f"the robot did not follow {mem.stalled_frames} commands in a row "
+                                 "(joint limit: target out of reach?)", phase="lost"), mem
+        # --- Jacobians: probes, then Broyden on every move
+        dpx = tip - np.asarray(mem.prev[0])
+        if A is None:
+            mem = replace(mem, probes_a=mem.probes_a + ((tuple(dv_done), tuple(dpx)),))
         else:
-            h_cert = 0.0  # under the cannula: only the fit may take it lower
-            phase = "endgame"
-    z_floor = z - h_cert
-    if z_ret is not None and (fit.n >= 3 or gap is None):
-        z_floor = z_ret + cfg.min_clearance_mm  # the fitted retina (exact heights from the joints)
-    margin = z - z_floor
+            A = jacobian.broyden_update(A, dv_done, dpx, min_step=1e-3)
+            if sh is not None and mem.prev[1] is not None:
+                dsh = sh - np.asarray(mem.prev[1])
+                if B is None:
+                    mem = replace(mem, probes_b=mem.probes_b + ((tuple(dv_done), tuple(dsh)),))
+                else:
+                    B = jacobian.broyden_update(B, dv_done, dsh, min_step=1e-3)
+    if A is None and len(mem.probes_a) >= 3:
+        try:
+            A = jacobian.jacobian_from_moves([p[0] for p in mem.probes_a], [p[1] for p in mem.probes_a])
+        except ValueError:
+            mem = replace(mem, probes_a=())
+    if B is None and len(mem.probes_b) >= 3:
+        try:
+            B = jacobian.jacobian_from_moves([p[0] for p in mem.probes_b], [p[1] for p in mem.probes_b])
+        except ValueError:
+            mem = replace(mem, probes_b=())
+    mem = replace(mem, A=None if A is None else tuple(A.ravel()), B=None if B is None else tuple(B.ravel()))
+    sx = 1.0 if e_tip[0] < 0 else -1.0  # image column grows with +x, row with −y (DESIGN §2): a first guess only
+    sy = -1.0 if e_tip[1] < 0 else 1.0
+    if A is None:
+        k = len(mem.probes_a)
+        dv = cfg.probe_mm * (np.array([0.0, 0.0, -1.0]), np.array([sx, 0.0, 0.0]), np.array([0.0, sy, 0.0]))[k % 3]
+        mem = replace(mem, blind_descent_mm=mem.blind_descent_mm + max(0.0, -float(dv[2])))
+        return _move(mem, joints, tip, sh, v, dv, "probe")
 
-    # --- vertical step
-    if z_goal is not None and err <= 4.0 * th.on_ray:
-        dz = z_goal - z
-        phase = "endgame" if gap is None else "approach"
-    else:
-        dz = -cfg.max_step_mm
-    dz = max(dz, -cfg.descent_frac * max(margin, 0.0)) if dz < 0 else dz
-    if z + dz < z_floor:  # the guard: has priority over everything
-        dz = z_floor - z
-        phase = "guard"
-    dz = max(-cfg.max_step_mm, min(cfg.max_step_mm, dz))
+    u = _unit(tip - light)  # the light line through the tip, pointing away from the light
+    if u is None:
+        return Command(abort="the light tip coincides with the cannula tip in the image", phase="lost"), mem
+    retinal = float(np.hypot(*(ts - target))) <= th.retinal
+    u_t = _unit(target - light)
+    if u_t is None:
+        return Command(abort="the light tip coincides with the target in the image", phase="lost"), mem
+    gap = None if sh is None else float((sh - tip) @ u)
+    if sh is not None:
+        mem = replace(mem, shadow_seen=True, shadow_lost_frames=0)
 
-    # --- lateral step that keeps (or brings) the tip on the target ray
+    # --- light-ray samples and the extrapolated goal
+    frame = None
+    if B is not None:
+        frame = _plane_frame(A, B, u_t)
+        if frame is None:  # the shadow's height sensitivity has the wrong sign: probe the shadow again
+            B, frame = None, None
+            mem = replace(mem, B=None, probes_b=())
+    if sh is not None and frame is not None and mem.phase != "endgame":
+        c, m, p, k_z, k_d = frame
+        f3 = float((sh - ts) @ u_t)
+        f1 = float(e_tip @ _perp(u_t))
+        if float(np.hypot(*(sh - ts))) <= th.on_ray:
+            # the light-ray point seen at the same d lies ≈ −f3/k_z along the camera ray c; k_z is refitted
+            # with the ray (β), since B's estimate of it lags
+            P = v + p * (-f1)
+            o = -c * f3
+            mem = replace(mem, samples=(mem.samples + ((*P, float(e_tip @ u_t), *o, 1.0 / k_z),))[-cfg.max_samples:])
+    fit, unc = _ray_fit(cfg, th, mem.samples)
+    goal = None
+    floor = -math.inf
+    if fit is not None and fit.n >= 3:
+        # retinal: never below the ray's end + min clearance + its uncertainty; floating: not far below the goal
+        floor = float(fit.end[2]) + (cfg.min_clearance_mm + unc if retinal else -cfg.standoff_mm)
+    if fit is not None:
+        goal = fit.end + (np.array([0.0, 0.0, cfg.standoff_mm]) if retinal else 0.0)
+        if retinal and goal[2] < floor + cfg.tol_mm:
+            goal[2] = floor + cfg.tol_mm
+        mem = replace(mem, goal=tuple(goal))
+
+    # --- the height the tip is certified to have at least (mm), from the visible gap
+    h_cert = None
+    if sh is not None:
+        k_loc = mem.k_local
+        if mem.last_vis is not None:
+            g0, z0, t0 = mem.last_vis
+            dzv = v[2] - z0
+            if abs(dzv) >= 0.02 and float(np.hypot(*(tip - np.asarray(t0)))) <= th.on_ray and (gap - g0) / dzv > 0:
+                k_loc = (gap - g0) / dzv  # a secant of a convex g(h): gap / k_loc ≤ h when descending
+        h_cert = max(gap, 0.0) / th.k_max
+        if k_loc is not None:
+            h_cert = max(h_cert, max(gap, 0.0) / (1.25 * k_loc))
+        mem = replace(mem, last_vis=(gap, float(v[2]), tuple(tip)), k_local=k_loc)
+
+    # --- the endgame (sticky): the shadow hid near the end of the light ray; descend on the joint readings
+    d_min = min((abs(q[3]) for q in mem.samples), default=math.inf)  # the closest sample to the end (px)
+    if (sh is None and mem.phase == "slide" and mem.near_end and fit is not None and fit.span_px < cfg.widen_ratio * d_min
+            and mem.widen < cfg.max_widen):
+        mem = replace(mem, widen=mem.widen + 1, phase="widen")  # extrapolating further than sampled: back up the ray
+    if mem.phase == "endgame" or (sh is None and mem.shadow_seen and mem.near_end and fit is not None
+                                  and fit.n >= 3 and mem.phase != "widen"):
+        return _endgame(cfg, th, mem, joints, tip, sh, v, e_tip, goal, floor, retinal)
+
+    # --- shadow visible: probe it, then the two-task servo along the light ray
+    if sh is not None:
+        if B is None:
+            k = len(mem.probes_b)
+            down = cfg.descent_frac * h_cert > cfg.shadow_probe_mm
+            dirs = (np.array([0.0, 0.0, -1.0 if down else 1.0]), np.array([sx, 0.0, 0.0]), np.array([0.0, sy, 0.0]))
+            return _move(mem, joints, tip, sh, v, cfg.shadow_probe_mm * dirs[k % 3], "probe_shadow")
+        e_sh = sh - ts
+        if (not retinal and float(np.hypot(*e_tip)) <= th.tol and float(np.hypot(*e_sh)) <= th.tol):
+            return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
+        c, m, p, k_z, k_d = frame
+        f3 = float(e_sh @ u_t)  # shadow beyond (+) or short of (−) the target shadow along the light line
+        f1 = float(e_tip @ _perp(u_t))  # tip off the light line (px)
+        d = float(e_tip @ u_t)  # tip short of (−) the target along the light line (px)
+        on_ray = float(np.hypot(*e_sh)) <= th.on_ray
+        mem = replace(mem, near_end=on_ray and gap <= 3.0 * th.occ, last_gap=gap)
+        # progress along the line only once the shadow is on the target shadow (the tip on the light ray)
+        # (at most ``slide_frac`` of the remaining image distance per frame, so the ray is sampled densely near its end)
+        # before that (acquiring the ray), hold the tip's image at the waypoint's distance along the line
+        widening = mem.phase == "widen" and abs(d) < (1.0 + cfg.widen_ratio) * d_min
+        if widening:
+            dd = 0.5 * d if on_ray else 0.0  # back up the ray to twice the distance, sampling on the way
+        elif on_ray:
+            dd = -cfg.slide_frac * d
+        elif not mem.samples:
+            dd = -_waypoint_reach(cfg, obs.size, target, light) - d
+        else:
+            dd = 0.0  # knocked off the ray mid-slide: back onto it where we are
+        if floor > -math.inf:
+            max_down = cfg.descent_frac * max(v[2] - floor, 0.0)
+        elif fit is not None and fit.n >= 3:
+            max_down = math.inf
+        else:
+            max_down = cfg.descent_frac * h_cert
+        dzc = -(f3 + k_d * dd) / k_z  # height change along the camera ray that keeps the shadow on target
+        if dzc < -max_down:
+            dd_lim = (max_down * k_z - f3) / k_d if abs(k_d) > 1e-9 else 0.0
+            dd = dd_lim if dd_lim * dd > 0.0 and abs(dd_lim) < abs(dd) else 0.0
+            dzc = max(-(f3 + k_d * dd) / k_z, -max_down)
+        dv = _bounded(m * dd + p * (-cfg.gain * f1) + c * dzc, cfg.max_step_mm)
+        if floor > -math.inf and v[2] + dv[2] < floor:  # the guard
+            dv[2] = floor - v[2]
+            return _move(mem, joints, tip, sh, v, dv, "guard")
+        return _move(mem, joints, tip, sh, v, dv, "widen" if widening else "slide")
+
+    # --- no shadow: before it ever showed (enabling shadow), or lost mid-approach
+    if mem.shadow_seen:
+        mem = replace(mem, shadow_lost_frames=mem.shadow_lost_frames + 1)
+        if mem.shadow_lost_frames >= cfg.shadow_patience:
+            return Command(abort=f"cannula shadow lost for {mem.shadow_lost_frames} frames away from the target "
+                                 "(hidden under the cannula: degenerate light?)", phase="lost"), mem
+    d_exit = ray_exit_distance(tip, u, (obs.size - 1) / 2.0, th.fov)
+    hidden_max = hidden_below_px(tip, u, np.asarray(obs.trocar, dtype=float), th.occ)
+    h_cert = d_exit / th.k_max if d_exit > 2.0 * hidden_max else 0.0
+    if mem.last_gap is not None and mem.last_gap < 3.0 * hidden_max:
+        # last seen close to the tip: hidden under the cannula, so low — back up along the camera ray until it shows
+        dxy = _lateral(A, np.zeros(2), 0.5 * cfg.max_step_mm)
+        return _move(mem, joints, tip, sh, v, np.array([dxy[0], dxy[1], 0.5 * cfg.max_step_mm]), "retreat")
+    if mem.blind_descent_mm >= cfg.max_blind_descent_mm:
+        h_cert = 0.0
+    dz = -min(cfg.max_step_mm, cfg.descent_frac * h_cert)
+    # aim at the image of a point of the light ray above the target (image fraction ``waypoint_frac`` of the
+    # way from the target to the light): descending there, the shadow sweeps onto the target shadow
+    to_light = light - target
+    waypoint = target + to_light * (_waypoint_reach(cfg, obs.size, target, light) / max(float(np.hypot(*to_light)), 1e-9))
+    dxy = _lateral(A, tip - waypoint, dz)
+    dv = _bounded(np.array([dxy[0], dxy[1], dz]), cfg.max_step_mm)
+    if not mem.shadow_seen:
+        mem = replace(mem, blind_descent_mm=mem.blind_descent_mm + max(0.0, -float(dv[2])))
+    return _move(mem, joints, tip, sh, v, dv, "enable_shadow" if not mem.shadow_seen else "shadow_lost")
+
+
+def _waypoint_reach(cfg: ServoConfig, size: int, target: np.ndarray, light: np.ndarray) -> float:
+    """Image distance (px) from the target, towards the light, at which the light ray is acquired."""
+    dist = float(np.hypot(*(light - target)))
+    return min(max(cfg.waypoint_frac * dist, scale_px(cfg.waypoint_min_px, size)), 0.8 * dist)
+
+
+def _perp(u: np.ndarray) -> np.ndarray:
+    return np.array([-u[1], u[0]])
+
+
+def _plane_frame(A: np.ndarray, B: np.ndarray, u_t: np.ndarray):
+    """Tip displacements (mm, trocar frame) for the light-line servo, and the shadow's sensitivities.
+
+    c: along the camera ray per mm of height (the tip's image fixed); m / p: horizontal, per px of image
+    motion along / across the light line u_t. k_z = ∂f3/∂z along c and k_d = ∂f3/∂d along m, with
+    f3 the shadow's along-line error (px). None when k_z ≤ 0 (a descent must move the shadow towards
+    the light) — B is then not to be trusted.
+    """
     Axy, Az = A[:, :2], A[:, 2]
     try:
-        dxy = np.linalg.solve(Axy, -(e + Az * dz))
+        inv = np.linalg.inv(Axy)
     except np.linalg.LinAlgError:
-        dxy = jacobian.damped_solve(Axy, -(e + Az * dz), damping=1e-3)
-    lat = float(np.hypot(*dxy))
-    h_est = margin if z_ret is None else z - z_ret
-    if dz < 0 and h_est < cfg.low_mm and lat > cfg.lateral_slack_mm:
+        return None
+    c = np.array([*(-inv @ Az), 1.0])
+    m = np.array([*(inv @ u_t), 0.0])
+    p = np.array([*(inv @ _perp(u_t)), 0.0])
+    k_z = float(u_t @ (B @ c))
+    k_d = float(u_t @ (B @ m))
+    if k_z <= 1e-6:
+        return None
+    return c, m, p, k_z, k_d
+
+
+def _endgame(cfg: ServoConfig, th: _Px, mem: ServoMemory, joints, tip, sh, v, e_tip, goal, floor: float,
+             retinal: bool) -> tuple[Command, ServoMemory]:
+    """Descend on the joint readings to the extrapolated goal while the tip's image stays on the target."""
+    if not retinal:
+        floor = float(goal[2]) - 0.5 * cfg.standoff_mm - cfg.tol_mm  # a floating goal: no need to go below it
+    dz = float(goal[2]) - v[2]
+    if dz < 0:
+        dz = max(dz, -cfg.descent_frac * max(v[2] - floor, 0.0))
+    dz = max(-cfg.max_step_mm, min(cfg.max_step_mm, dz))
+    if v[2] + dz < floor:
+        dz = floor - v[2]
+    A = _mat(mem.A)
+    dxy = _lateral(A, e_tip, dz)
+    if dz < 0 and v[2] - float(goal[2]) < cfg.low_mm and float(np.hypot(*dxy)) > cfg.lateral_slack_mm:
         dz = 0.0
-        dxy = np.linalg.solve(Axy, -e) if abs(np.linalg.det(Axy)) > 1e-12 else dxy
-        lat = float(np.hypot(*dxy))
-        phase = "align_low"
-    if mem.shadow_seen is False and dz < 0:
-        mem = replace(mem, blind_descent_mm=mem.blind_descent_mm - dz)
-    room = math.sqrt(max(cfg.max_step_mm**2 - dz * dz, 0.0))
-    if lat > room:
-        dxy = dxy * (room / lat)
-
-    # --- arrival
-    goal_stable = z_goal is not None and mem.z_goal is not None and abs(z_goal - mem.z_goal) <= cfg.tol_mm
-    seen_to_end = (not retinal) and gap is not None
-    if (z_goal is not None and err <= th.tol and abs(z - z_goal) <= cfg.tol_mm and goal_stable
-            and (not seen_to_end or abs(gap - g_t) <= th.tol)):
-        return Command(arrive=True, phase="arrive"), replace(mem, z_goal=z_goal, phase="arrive")
+        dxy = _lateral(A, e_tip, 0.0)
+    if float(np.hypot(*e_tip)) <= th.tol and abs(v[2] - float(goal[2])) <= cfg.tol_mm:
+        return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
     dv = np.array([dxy[0], dxy[1], dz])
-    mem = replace(mem, prev=(tuple(tip), tuple(v)), z_goal=z_goal, phase=phase)
-    return _command(joints, dv, phase), mem
+    return _move(mem, joints, tip, sh, v, _bounded(dv, cfg.max_step_mm), "endgame")
 
 
-def _command(joints, dv: np.ndarray, phase: str) -> Command:
+def _lateral(A: np.ndarray, e_tip: np.ndarray, dz: float) -> np.ndarray:
+    """Horizontal tip displacement (mm) that puts the tip's image on the target after a vertical dz."""
+    rhs = -(e_tip + A[:, 2] * dz)
+    try:
+        return np.linalg.solve(A[:, :2], rhs)
+    except np.linalg.LinAlgError:
+        return jacobian.damped_solve(A[:, :2], rhs, damping=1e-3)
+
+
+def _move(mem: ServoMemory, joints, tip, sh, v, dv: np.ndarray, phase: str) -> tuple[Command, ServoMemory]:
     dr, dp, dh = rcm.joint_step(joints, dv)
-    return Command(d_r_mm=float(dr), d_polar_deg=float(dp), d_azimuth_deg=float(dh), phase=phase)
+    mem = replace(mem, prev=(tuple(tip), None if sh is None else tuple(sh), tuple(v)), prev_dv=tuple(dv), phase=phase)
+    return Command(d_r_mm=float(dr), d_polar_deg=float(dp), d_azimuth_deg=float(dh), phase=phase), mem
 
 
 class ServoController:
