@@ -33,7 +33,7 @@ CASES = [
 
 
 def _quant(img: np.ndarray, colors: int = 256) -> np.ndarray:
-    method = Image.Quantize.MEDIANCUT if colors == 256 else Image.Quantize.FASTOCTREE
+    method = Image.Quantize.MEDIANCUT
     return np.asarray(Image.fromarray(img).quantize(colors=colors, method=method,
                                                     dither=Image.Dither.NONE).convert("RGB"))
 
@@ -45,15 +45,15 @@ def _save(img: np.ndarray, path: Path, colors: int = 256) -> int:
 
 
 def _save_pair(left: np.ndarray, right: np.ndarray, path: Path) -> int:
-    """Side by side, each half with its own palette (the overlay colours do not tint the frame)."""
+    """Side by side as one palette PNG: each half gets its own share of the 256 colours, so the overlay's
+    colours do not tint the frame (and the file stays small)."""
     gap = np.full((left.shape[0], 6, 3), 255, np.uint8)
-    pair = np.hstack([_quant(left), gap, _quant(right, 255)])
-    im = Image.fromarray(pair)
-    q = im.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
-    # keep the palette version only if it is faithful enough (it usually is not for two palettes)
-    Image.fromarray(pair).save(path, optimize=True)
-    if path.stat().st_size > 290 * 1024:
-        q.save(path, optimize=True)
+    pair = np.hstack([_quant(left, 160), gap, _quant(right, 95)])
+    cols, inv = np.unique(pair.reshape(-1, 3), axis=0, return_inverse=True)
+    assert len(cols) <= 256
+    im = Image.fromarray(inv.reshape(pair.shape[:2]).astype(np.uint8), mode="P")
+    im.putpalette(cols.astype(np.uint8).reshape(-1).tolist())
+    im.save(path, optimize=True)
     return path.stat().st_size
 
 

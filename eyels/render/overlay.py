@@ -22,7 +22,7 @@ def colorize_mask(mask: np.ndarray) -> np.ndarray:
     return CLASS_COLORS[np.clip(mask, 0, len(CLASS_COLORS) - 1)]
 
 
-def overlay(image: np.ndarray, mask: np.ndarray, keypoints: dict | None = None, alpha: float = 0.55,
+def overlay(image: np.ndarray, mask: np.ndarray, keypoints: dict | None = None, alpha: float = 0.6,
             labels: bool = True, edges: bool = True) -> np.ndarray:
     """RGB image with the class map blended in, class outlines, and the keypoints marked.
 
@@ -31,7 +31,9 @@ def overlay(image: np.ndarray, mask: np.ndarray, keypoints: dict | None = None, 
     out = image.astype(np.float32).copy()
     m = mask > 0
     col = colorize_mask(mask).astype(np.float32)
-    out[m] = out[m] * (1 - alpha) + col[m] * alpha
+    # lift dark pixels first so that the class colours read on shadows as well
+    base = out[m] * 0.6 + 60.0
+    out[m] = base * (1 - alpha) + col[m] * alpha
     out = np.clip(out, 0, 255).astype(np.uint8)
     n = image.shape[0]
     s = max(1, int(round(n / 512)))

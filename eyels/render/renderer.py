@@ -403,7 +403,7 @@ class Renderer:
         shine = (spec * irr * ndh**shininess * (ndl > 0) + 0.35 * spec * amb * ndv ** (shininess * 0.5)) * vig
         # the metal mirrors the lit fundus below it: an orange sheen on the downward-facing side
         down = np.clip(-(2.0 * ndv * n[:, 2] - v[:, 2]), 0.0, 1.0)
-        sheen = 0.55 * (amb + 0.5 * self.cfg.light_gain) * down * (0.3 + 0.7 * (1 - ndv)) * vig
+        sheen = 0.35 * (amb + 0.5 * self.cfg.light_gain) * down * (0.3 + 0.7 * (1 - ndv)) * vig
         basis = np.stack([alb, np.array([1.0, 0.98, 0.95], np.float32), lit["mean_albedo"].astype(np.float32)])
         col = np.stack([diffuse, shine, sheen], 1).astype(np.float32) @ basis
         if emissive is not None:
