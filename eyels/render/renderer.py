@@ -10,6 +10,12 @@ Every label is an exact per-pixel geometric test on the retina point (or camera 
 centre: a pixel is cannula shadow iff the segment from the light to its retina point passes within
 the shaft radius of the shaft (a capsule), cannula iff its camera ray does, and so on. Nearer
 surfaces win (z-buffer), so a shadow hidden under the cannula is labeled cannula.
+
+Label order, last wins: retinal lesion (target) < target shadow < cannula shadow (a shadow falling on a
+retinal target or on the target's shadow is labeled cannula shadow, so the shadow tip is never cut) <
+objects in front of the retina by depth: cannula, target flap, light probe (the probe is background:
+it has no class). Shadows are labeled only inside the light cone and the circular field of view;
+everything outside the field of view is black and background.
 """
 
 from __future__ import annotations
