@@ -13,7 +13,7 @@ out_dir: null   # default: Hydra's run folder
 # the simulated RCM robot (eyels.robot.RobotConfig)
 robot:
   r_min_mm: 0.5
-  r_max_mm: 22.0
+  r_max_mm: 24.0        # the eye's diameter: every point inside is within reach
   polar_min_deg: -30.0
   polar_max_deg: 89.0
   noise_frac: 0.0       # relative std of each executed step

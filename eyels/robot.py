@@ -27,10 +27,15 @@ class RobotConfigError(ValueError):
 
 @dataclass(frozen=True)
 class JointLimits:
-    """Joint ranges: insertion depth r (mm) and polar angle (deg, downward from horizontal)."""
+    """Joint ranges: insertion depth r (mm) and polar angle (deg, downward from horizontal).
+
+    The default r_max is the eye's diameter, so every point inside the eye is within reach of a
+    trocar on the sphere (a shorter limit makes far targets unreachable: stalls that are not the
+    controller's).
+    """
 
     r_min_mm: float = 0.5
-    r_max_mm: float = 22.0
+    r_max_mm: float = 24.0
     polar_min_deg: float = -30.0
     polar_max_deg: float = 89.0
 
@@ -50,7 +55,7 @@ class RobotConfig:
     step; backlash is the dead band (mm / deg) lost on a direction reversal; latency in frames."""
 
     r_min_mm: float = 0.5
-    r_max_mm: float = 22.0
+    r_max_mm: float = 24.0
     polar_min_deg: float = -30.0
     polar_max_deg: float = 89.0
     noise_frac: float = 0.0
