@@ -75,7 +75,8 @@ class ServoConfig:
     max_samples: int = 48
     beta_prior_weight: float = 1e-4  # ridge (mm² per (mm/px)² of β) holding the refitted 1/k_z near B's value
     widen_ratio: float = 2.0  # ... when the samples span less than this × the distance still to extrapolate
-    max_widen: int = 2  # times the controller may back up the light ray to widen its samples
+    max_widen: int = 2
+    max_retreats: int = 3  # retreats without progress before giving up (degenerate light)  # times the controller may back up the light ray to widen its samples
     lost_patience: int = 5  # frames with no cannula before giving up
 
     def validate(self) -> "ServoConfig":
@@ -112,7 +113,7 @@ class ServoMemory:
 
     ``A``/``B`` the tip's / shadow's image Jacobians (2×3 row-major, px per mm) once probed;
     ``probes_a``/``probes_b`` the probing moves so far as (dv, dpx); ``prev`` the last frame's
-    (tip px, shadow px or None, v mm) and ``prev_dv`` the displacement commanded then; ``samples``
+    (tip px, shadow px or None, v mm, joints) and ``prev_dv`` the joint steps (Δr, Δpolar, Δazimuth) commanded then; ``samples``
     light-ray samples (x, y, z mm, d px); ``goal`` the extrapolated goal (mm, trocar frame).
     """
 
@@ -133,6 +134,9 @@ class ServoMemory:
     goal: tuple | None = None
     lost_frames: int = 0
     widen: int = 0
+    idle_frames: int = 0
+    retreats: int = 0  # retreats in a row without a new light-ray sample
+    retreat_samples: int = -1
     shadow_lost_frames: int = 0
     stalled_frames: int = 0
     phase: str = "probe"
@@ -249,8 +253,11 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     A, B = _mat(mem.A), _mat(mem.B)
     if mem.prev is not None:
         dv_done = v - np.asarray(mem.prev[2])
-        asked = np.asarray(mem.prev_dv) if mem.prev_dv is not None else np.zeros(3)
-        stalled = float(np.linalg.norm(asked)) > 0.05 and float(dv_done @ asked) < 0.2 * float(asked @ asked)
+        # per joint (r, polar: the ones with limits): a sizeable command of which < 20 % was executed
+        asked = mem.prev_dv if mem.prev_dv is not None else (0.0, 0.0, 0.0)
+        done = (joints[0] - mem.prev[3][0], joints[2] - mem.prev[3][2])
+        stalled = any(abs(a) > tol and d * a < 0.2 * a * a
+                      for a, d, tol in ((asked[0], done[0], 1e-4), (asked[1], done[1], 1e-4)))
         mem = replace(mem, stalled_frames=mem.stalled_frames + 1 if stalled else 0)
         if mem.stalled_frames >= cfg.limit_patience:
             return Command(abort=f"the robot did not follow {mem.stalled_frames} commands in a row "
@@ -405,6 +412,13 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     h_cert = d_exit / th.k_max if d_exit > 2.0 * hidden_max else 0.0
     if mem.last_gap is not None and mem.last_gap < 3.0 * hidden_max:
         # last seen close to the tip: hidden under the cannula, so low — back up along the camera ray until it shows
+        if mem.phase != "retreat":
+            n_ret = mem.retreats + 1 if len(mem.samples) == mem.retreat_samples else 1
+            mem = replace(mem, retreats=n_ret, retreat_samples=len(mem.samples))
+            if n_ret > cfg.max_retreats:
+                return Command(abort=f"the cannula shadow hid under the cannula {n_ret} times without a usable "
+                                     "light-ray sample (degenerate light: light, tip and shadow aligned with the "
+                                     "shaft)", phase="lost"), mem
         dxy = _lateral(A, np.zeros(2), 0.5 * cfg.max_step_mm)
         return _move(mem, joints, tip, sh, v, np.array([dxy[0], dxy[1], 0.5 * cfg.max_step_mm]), "retreat")
     if mem.blind_descent_mm >= cfg.max_blind_descent_mm:
@@ -416,6 +430,11 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     waypoint = target + to_light * (_waypoint_reach(cfg, obs.size, target, light) / max(float(np.hypot(*to_light)), 1e-9))
     dxy = _lateral(A, tip - waypoint, dz)
     dv = _bounded(np.array([dxy[0], dxy[1], dz]), cfg.max_step_mm)
+    idle = mem.idle_frames + 1 if float(np.linalg.norm(dv)) < 1e-3 else 0
+    mem = replace(mem, idle_frames=idle)
+    if idle >= cfg.shadow_patience // 3:
+        return Command(abort="no cannula shadow and no certified way down: a shadow here could hide under the "
+                             "cannula shaft (degenerate light)", phase="lost"), mem
     if not mem.shadow_seen:
         mem = replace(mem, blind_descent_mm=mem.blind_descent_mm + max(0.0, -float(dv[2])))
     return _move(mem, joints, tip, sh, v, dv, "enable_shadow" if not mem.shadow_seen else "shadow_lost")
@@ -487,7 +506,8 @@ def _lateral(A: np.ndarray, e_tip: np.ndarray, dz: float) -> np.ndarray:
 
 def _move(mem: ServoMemory, joints, tip, sh, v, dv: np.ndarray, phase: str) -> tuple[Command, ServoMemory]:
     dr, dp, dh = rcm.joint_step(joints, dv)
-    mem = replace(mem, prev=(tuple(tip), None if sh is None else tuple(sh), tuple(v)), prev_dv=tuple(dv), phase=phase)
+    mem = replace(mem, prev=(tuple(tip), None if sh is None else tuple(sh), tuple(v), tuple(joints)),
+                  prev_dv=(float(dr), float(dp), float(dh)), phase=phase)
     return Command(d_r_mm=float(dr), d_polar_deg=float(dp), d_azimuth_deg=float(dh), phase=phase), mem
 
 

@@ -1,0 +1,20 @@
+# The metric controller (eyels.control.metric): the paper's theorem used directly. Calibrated light,
+# camera (intrinsics: Camera.fitting(obs.size, camera_z_mm, fov_fill) — the scene defaults) and eye
+# radius; trocar from its hand-marked pixel on the sphere's near side; servo in millimetres.
+name: metric
+light_xyz: [1.0, 5.5, -1.0]   # calibrated light-probe position (mm)
+light_error_mm: 0.0           # calibration error added to light_xyz (the sweep: 0–1 mm) ...
+light_error_dir: [1.0, 0.0, 0.0]  # ... along this direction
+camera_z_mm: 100.0
+fov_fill: 0.95
+eye_radius_mm: 12.0
+tip_source: triangulate       # triangulate (the theorem; kinematics while the shadow hides) | kinematics
+standoff_mm: 0.10
+max_step_mm: 0.5
+descent_frac: 0.5
+min_clearance_mm: 0.05
+tol_mm: 0.004
+offset_gain: 1.0
+retinal_px: 1.0
+min_sin: 0.02
+lost_patience: 5

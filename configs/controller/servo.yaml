@@ -1,0 +1,33 @@
+# The uncalibrated servo controller (eyels.control.servo): tip + shadow image features, online image
+# Jacobians (probes + Broyden), a slide along the light ray through the target, and an extrapolated
+# endgame on the robot's joint readings. Pixel thresholds are given at 1024 px (scaled to the frame).
+name: servo
+standoff_mm: 0.10          # retinal targets: stop this far above the retina
+max_step_mm: 0.5           # bound on the tip displacement per frame
+probe_mm: 0.3              # the three probing moves of the tip's Jacobian
+shadow_probe_mm: 0.2       # the three probing moves of the shadow's Jacobian
+gain: 1.0                  # fraction of the feature error corrected per frame
+slide_frac: 0.4            # along the light ray, close this fraction of the remaining image distance per frame
+waypoint_frac: 0.3         # before the shadow shows, aim this image fraction from the target towards the light ...
+waypoint_min_px: 100.0     # ... but at least this far (px at 1024)
+descent_frac: 0.5          # descend at most this fraction of the (certified or fitted) height margin per frame
+k_max_px_per_mm: 120.0     # safety prior: upper bound on the tip–shadow gap per mm of height (px at 1024)
+fov_radius_frac: 0.95      # the image's field-of-view circle, radius / half frame
+occlusion_px: 34.0         # gaps below this may hide under the cannula tip (px at 1024)
+on_ray_px: 12.0            # |shadow − target shadow| below which a frame samples the light ray (px at 1024)
+tol_px: 0.25               # arrival tolerance on the image errors (px at 1024)
+tol_mm: 0.004              # arrival tolerance on the joint readings (mm)
+min_clearance_mm: 0.05     # retina guard: floor above the extrapolated retina
+retinal_px: 1.0            # target and target shadow marked closer than this: a retinal target (px at 1024)
+fit_weight_px: 20.0        # light-ray fit weights 1/(|d| + this)² (px at 1024)
+low_mm: 1.0                # endgame: below this height above the goal ...
+lateral_slack_mm: 0.1      # ... no descent with a larger lateral error
+max_blind_descent_mm: 10.0 # total descent allowed before any shadow was seen
+shadow_patience: 30        # frames with the shadow lost mid-approach before giving up (outcome lost)
+limit_patience: 4          # frames a joint ignores its command before giving up (joint limit)
+max_samples: 48
+beta_prior_weight: 1.0e-4  # ridge holding the refitted 1/k_z near the shadow Jacobian's value
+widen_ratio: 2.0           # back up the light ray when its samples span less than this × the distance left
+max_widen: 2
+max_retreats: 3            # retreats without a new light-ray sample before giving up (degenerate light)
+lost_patience: 5           # frames without the cannula before giving up

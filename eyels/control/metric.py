@@ -1,0 +1,200 @@
+"""``controller=metric``: the paper's theorem used directly — triangulate, then servo in millimetres.
+
+Calibrated inputs (config, never the scene): the light-probe position ``light_xyz`` (plus a deliberate
+calibration error ``light_error_mm`` along ``light_error_dir`` for the sweep), the camera (intrinsics
+built from the frame size ``obs.size`` with :meth:`eyels.geometry.Camera.fitting` and the config's
+``camera_z_mm`` / ``fov_fill``, the scene defaults) and the eye radius.
+
+Per episode (first frame): the trocar's 3-D point is its hand-marked pixel back-projected onto the
+sphere's near side; the target is triangulated from its pixel and its shadow's pixel
+(:func:`eyels.geometry.triangulate`) — a retinal target is where its pixel's ray meets the retina.
+Per frame: the tip is triangulated from the tip and shadow-tip pixels while the shadow shows
+(``tip_source: triangulate``); while it does not, the last triangulation is carried forward with the
+joint readings (forward kinematics about the estimated trocar plus the last triangulation's offset).
+``tip_source: kinematics`` uses forward kinematics alone (no light needed for the tip). The step
+dv = goal − tip (bounded) becomes joint steps through the analytic RCM Jacobian at the joint readings.
+Retinal goals sit ``standoff_mm`` above the target along +z. The retina guard uses the known sphere.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from eyels import geometry as g
+from eyels.control import rcm
+from eyels.control.base import ControlConfigError, check, config_from_mapping, scale_px
+from eyels.control.command import Command
+from eyels.perception.observation import Observation
+
+TIP_SOURCES = ("triangulate", "kinematics")
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    """``controller=metric`` settings: mm, px at 1024 px, frames."""
+
+    light_xyz: tuple = (1.0, 5.5, -1.0)  # the calibrated light-probe position (mm)
+    light_error_mm: float = 0.0  # calibration error added to light_xyz ...
+    light_error_dir: tuple = (1.0, 0.0, 0.0)  # ... along this direction (normalised)
+    camera_z_mm: float = 100.0  # camera intrinsics: Camera.fitting(obs.size, camera_z_mm, fov_fill)
+    fov_fill: float = 0.95
+    eye_radius_mm: float = g.EYE_RADIUS_MM
+    tip_source: str = "triangulate"  # triangulate | kinematics
+    standoff_mm: float = 0.10
+    max_step_mm: float = 0.5
+    descent_frac: float = 0.5  # descend at most this fraction of the estimated clearance margin per frame
+    min_clearance_mm: float = 0.05
+    tol_mm: float = 0.004  # arrival: |goal − tip estimate|
+    offset_gain: float = 1.0  # weight of a new triangulation in the kinematics-offset estimate
+    retinal_px: float = 1.0  # target and its shadow marked closer than this (px at 1024): retinal
+    min_sin: float = 0.02  # triangulation conditioning threshold (sine of the ray angle)
+    lost_patience: int = 5
+
+    def validate(self) -> "MetricConfig":
+        for k in ("light_xyz", "light_error_dir"):
+            v = getattr(self, k)
+            check(len(v) == 3 and all(math.isfinite(float(x)) for x in v), f"controller.{k}", v,
+                  "three finite numbers (mm)")
+        check(float(np.linalg.norm(self.light_xyz)) < self.eye_radius_mm, "controller.light_xyz", self.light_xyz,
+              "inside the eye")
+        check(0.0 <= self.light_error_mm <= 5.0, "controller.light_error_mm", self.light_error_mm, "[0, 5] mm")
+        check(float(np.linalg.norm(self.light_error_dir)) > 0, "controller.light_error_dir", self.light_error_dir,
+              "a non-zero vector")
+        check(self.camera_z_mm > self.eye_radius_mm, "controller.camera_z_mm", self.camera_z_mm, "> eye radius")
+        check(0.1 <= self.fov_fill <= 1.5, "controller.fov_fill", self.fov_fill, "[0.1, 1.5]")
+        check(1.0 <= self.eye_radius_mm <= 30.0, "controller.eye_radius_mm", self.eye_radius_mm, "[1, 30] mm")
+        check(self.tip_source in TIP_SOURCES, "controller.tip_source", self.tip_source, f"one of {TIP_SOURCES}")
+        check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
+        check(0.01 <= self.max_step_mm <= 2.0, "controller.max_step_mm", self.max_step_mm, "[0.01, 2] mm")
+        check(0.05 <= self.descent_frac <= 0.95, "controller.descent_frac", self.descent_frac, "[0.05, 0.95]")
+        check(0.0 <= self.min_clearance_mm <= max(self.standoff_mm, 0.0), "controller.min_clearance_mm",
+              self.min_clearance_mm, "[0, standoff_mm]")
+        check(0.0 < self.tol_mm <= 0.5, "controller.tol_mm", self.tol_mm, "(0, 0.5] mm")
+        check(0.0 < self.offset_gain <= 1.0, "controller.offset_gain", self.offset_gain, "(0, 1]")
+        check(0.0 < self.retinal_px <= 200.0, "controller.retinal_px", self.retinal_px, "(0, 200] px at 1024")
+        check(0.0 < self.min_sin < 1.0, "controller.min_sin", self.min_sin, "(0, 1)")
+        check(1 <= self.lost_patience <= 10_000, "controller.lost_patience", self.lost_patience, "[1, 10000] frames")
+        return self
+
+    @property
+    def light(self) -> np.ndarray:
+        d = np.asarray(self.light_error_dir, dtype=float)
+        return np.asarray(self.light_xyz, dtype=float) + self.light_error_mm * d / np.linalg.norm(d)
+
+
+@dataclass(frozen=True)
+class MetricMemory:
+    """Per-episode constants (trocar, target, goal in mm, world frame) and the tip-offset estimate."""
+
+    camera: g.Camera | None = None
+    trocar: tuple | None = None
+    target: tuple | None = None
+    retinal: bool = False
+    offset: tuple = (0.0, 0.0, 0.0)  # triangulated tip − forward kinematics (mm)
+    triangulated: int = 0  # frames with a usable triangulation so far
+    lost_frames: int = 0
+    phase: str = "start"
+    last_tip: tuple | None = field(default=None, compare=False)  # the tip estimate (mm) for overlays/tests
+
+
+def near_sphere_point(camera: g.Camera, px, radius: float) -> np.ndarray:
+    """The sphere point seen at pixel ``px`` on the sphere's near (camera-facing) side (mm); NaN if missed."""
+    o, d = g.back_project(camera, np.asarray(px, dtype=float))
+    t, _ = g.ray_sphere(o, d, radius)
+    return o + float(t) * d
+
+
+def episode_constants(cfg: MetricConfig, obs: Observation) -> MetricMemory:
+    """Camera, trocar and target (mm) from the hand marks and the calibration."""
+    cam = g.Camera.fitting(int(obs.size), cfg.camera_z_mm, cfg.fov_fill, radius=cfg.eye_radius_mm)
+    trocar = near_sphere_point(cam, obs.trocar, cfg.eye_radius_mm)
+    retinal = float(np.hypot(*(np.asarray(obs.target_shadow) - np.asarray(obs.target)))) <= scale_px(
+        cfg.retinal_px, obs.size)
+    if retinal:
+        target = g.pixel_to_retina(cam, np.asarray(obs.target, dtype=float), cfg.eye_radius_mm)
+    else:
+        target = g.triangulate(cam, obs.target, obs.target_shadow, cfg.light, cfg.eye_radius_mm, cfg.min_sin).point
+    if not (np.all(np.isfinite(trocar)) and np.all(np.isfinite(target))):
+        raise ControlConfigError("metric: the trocar or target pixel does not back-project into the eye "
+                                 f"(trocar {trocar}, target {target}); check the camera config")
+    return MetricMemory(camera=cam, trocar=tuple(trocar), target=tuple(target), retinal=retinal)
+
+
+def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[np.ndarray, MetricMemory, bool]:
+    """The tip (mm, world): triangulated when the shadow shows, else kinematics + the last offset."""
+    fk = np.asarray(mem.trocar) + rcm.tip_offset(tuple(obs.joints))
+    if cfg.tip_source == "kinematics":
+        return fk, mem, False
+    if obs.cannula_visible and obs.shadow_visible:
+        tri = g.triangulate(mem.camera, obs.tip, obs.shadow_tip, cfg.light, cfg.eye_radius_mm, cfg.min_sin)
+        if tri.well_conditioned:
+            off = np.asarray(mem.offset) + cfg.offset_gain * (tri.point - fk - np.asarray(mem.offset))
+            mem = replace(mem, offset=tuple(off), triangulated=mem.triangulated + 1)
+            return fk + off, mem, True
+    return fk + np.asarray(mem.offset), mem, False
+
+
+def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[Command, MetricMemory]:
+    """One frame of the metric controller (the pure function behind :class:`MetricController`)."""
+    if obs.joints is None:
+        return Command(abort="metric needs the robot's joint readings (obs.joints is None)", phase="lost"), mem
+    if mem.camera is None:
+        mem = replace(episode_constants(cfg, obs), lost_frames=mem.lost_frames)
+    if not obs.cannula_visible:
+        n = mem.lost_frames + 1
+        mem = replace(mem, lost_frames=n)
+        if n >= cfg.lost_patience:
+            return Command(abort=f"cannula not visible for {n} frames", phase="lost"), mem
+        return Command(phase="hold"), mem
+    mem = replace(mem, lost_frames=0)
+    P, mem, fresh = tip_estimate(cfg, obs, mem)
+    mem = replace(mem, last_tip=tuple(P))
+    goal = np.asarray(mem.target) + (np.array([0.0, 0.0, cfg.standoff_mm]) if mem.retinal else 0.0)
+    dv = goal - P
+    if float(np.linalg.norm(dv)) <= cfg.tol_mm:
+        return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
+    n = float(np.linalg.norm(dv))
+    if n > cfg.max_step_mm:
+        dv = dv * (cfg.max_step_mm / n)
+    # retina guard on the known sphere: never descend more than a fraction of the estimated margin
+    clear = float(P[2] - g.retina_z(P[0], P[1], cfg.eye_radius_mm))
+    margin = clear - cfg.min_clearance_mm
+    phase = "servo" if fresh or cfg.tip_source == "kinematics" else "dead_reckon"
+    if dv[2] < -cfg.descent_frac * max(margin, 0.0):
+        dv = dv * (cfg.descent_frac * max(margin, 0.0) / -dv[2])
+        phase = "guard"
+    J = rcm.rcm_jacobian(tuple(obs.joints))
+    dr, daz, dpol = np.linalg.solve(J, dv)
+    return Command(d_r_mm=float(dr), d_polar_deg=float(dpol), d_azimuth_deg=float(daz), phase=phase), \
+        replace(mem, phase=phase)
+
+
+class MetricController:
+    """The metric controller built from config (``controller/metric.yaml``)."""
+
+    name = "metric"
+
+    def __init__(self, cfg: MetricConfig | None = None):
+        self.cfg = (cfg or MetricConfig()).validate()
+
+    @classmethod
+    def from_config(cls, mapping) -> "MetricController":
+        d = dict(mapping or {})
+        for k in ("light_xyz", "light_error_dir"):
+            if k in d:
+                try:
+                    d[k] = tuple(float(x) for x in d[k])
+                except (TypeError, ValueError):
+                    raise ControlConfigError(f"controller.{k} = {d[k]!r}: three numbers (mm)") from None
+        vec = {k: d.pop(k) for k in ("light_xyz", "light_error_dir") if k in d}
+        cfg = config_from_mapping(MetricConfig, d)
+        return cls(replace(cfg, **vec))
+
+    def init_memory(self, obs: Observation) -> MetricMemory:
+        return MetricMemory()
+
+    def decide(self, obs: Observation, memory: MetricMemory) -> tuple[Command, MetricMemory]:
+        return decide(self.cfg, obs, memory)
