@@ -207,12 +207,12 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple) -> tuple[depth.RayFit | 
     # the d² term only once the samples cover most of the way to the end (else it extrapolates wildly)
     fit = depth.fit_ray_end(S[:, :3], S[:, 3], w, quadratic_min_span_px=max(th.wfit, 0.6 * dmax), **kw)
     # usable only if the samples spread along the ray and its end lies below them (the ray descends to the goal)
-    if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= (S[:, 2] + fit.beta * S[:, 6]).min():
+    if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= (S[:, 2] - fit.beta * S[:, 6]).min():
         return None, math.inf
     if fit.quadratic:
         lin = depth.fit_ray_end(S[:, :3], S[:, 3], w, quadratic_min_n=10**9, **kw)
         return fit, abs(float(fit.end[2] - lin.end[2]))
-    return fit, 0.1 * max(float((S[:, 2] + fit.beta * S[:, 6]).min() - fit.end[2]), 0.0)
+    return fit, 0.1 * max(float((S[:, 2] - fit.beta * S[:, 6]).min() - fit.end[2]), 0.0)
 
 
 def _bounded(dv: np.ndarray, max_step: float) -> np.ndarray:
@@ -319,7 +319,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             # the light-ray point seen at the same d lies ≈ −f3/k_z along the camera ray c; k_z is refitted
             # with the ray (β), since B's estimate of it lags
             P = v + p * (-f1)
-            o = -c * f3
+            o = c * f3  # P = ray point + β·o with β = 1/k_z
             mem = replace(mem, samples=(mem.samples + ((*P, float(e_tip @ u_t), *o, 1.0 / k_z),))[-cfg.max_samples:])
     fit, unc = _ray_fit(cfg, th, mem.samples)
     goal = None

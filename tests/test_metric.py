@@ -1,0 +1,139 @@
+"""The metric controller: calibration-derived constants, the triangulated tip against the truth, convergence."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from eyels import geometry as g
+from eyels import scene as S
+from eyels.closed_loop import EpisodeConfig, run_episode
+from eyels.control import ControlConfigError, make_controller
+from eyels.control.metric import MetricConfig, MetricMemory, decide, episode_constants, tip_estimate
+from eyels.perception.oracle import OraclePerception
+from eyels.robot import RobotConfig, SimRobot
+
+
+def _scene(k: int) -> S.Scene:
+    return S.sample_scene(S.episode_rng(S.BENCHMARK_SEED, k), S.SceneConfig())
+
+
+def _kind(kind: str, n: int) -> list[int]:
+    return [k for k in range(40) if _scene(k).target.kind == kind][:n]
+
+
+def _obs_at(scene: S.Scene, pose: g.Pose):
+    op = OraclePerception()
+    rng = np.random.default_rng(0)
+    op.reset(scene, rng)
+    robot = SimRobot(scene.rcm, pose)
+    return dataclasses.replace(op.observe(scene.with_pose(pose), rng), joints=robot.joints())
+
+
+def _pose_above_target(scene: S.Scene, h: float) -> g.Pose:
+    t = np.asarray(scene.target.xyz) + [0.0, 0.0, h]
+    return g.pose_from_tip(np.asarray(scene.rcm), t)
+
+
+def test_config_validation_names_the_key():
+    assert make_controller({"name": "metric", "light_xyz": [1, 5.5, -1]}).cfg.light_xyz == (1.0, 5.5, -1.0)
+    with pytest.raises(ControlConfigError, match="light_error_mm"):
+        make_controller({"name": "metric", "light_error_mm": -0.1})
+    with pytest.raises(ControlConfigError, match="tip_source"):
+        make_controller({"name": "metric", "tip_source": "magic"})
+    with pytest.raises(ControlConfigError, match="light_xyz"):
+        make_controller({"name": "metric", "light_xyz": [1, 2]})
+
+
+def test_episode_constants_recover_trocar_and_targets():
+    cfg = MetricConfig()
+    for k in _kind("floating", 2) + _kind("retinal", 2):
+        scene = _scene(k)
+        obs = _obs_at(scene, scene.pose)
+        mem = episode_constants(cfg, obs)
+        np.testing.assert_allclose(mem.trocar, scene.rcm, atol=1e-6)
+        np.testing.assert_allclose(mem.target, scene.target.xyz, atol=1e-6)
+        assert mem.retinal == (scene.target.kind == "retinal")
+
+
+def test_triangulated_tip_matches_the_truth_and_moves_with_the_light_error():
+    scene = _scene(_kind("floating", 1)[0])
+    pose = _pose_above_target(scene, 2.0)
+    obs = _obs_at(scene, pose)
+    assert obs.shadow_visible
+    truth = g.tip_position(np.asarray(scene.rcm), pose)
+    cfg = MetricConfig()
+    mem = episode_constants(cfg, obs)
+    P, mem2, fresh = tip_estimate(cfg, obs, mem)
+    assert fresh and mem2.triangulated == 1
+    np.testing.assert_allclose(P, truth, atol=1e-6)
+    # a 1 mm light calibration error moves the triangulated tip; kinematics does not care
+    bad = dataclasses.replace(cfg, light_error_mm=1.0, light_error_dir=(0.0, 1.0, 0.0))
+    P_bad, _, _ = tip_estimate(bad, obs, episode_constants(bad, obs))
+    assert 0.05 < float(np.linalg.norm(P_bad - truth)) < 2.0
+    kin = dataclasses.replace(bad, tip_source="kinematics")
+    P_kin, _, fresh_kin = tip_estimate(kin, obs, episode_constants(kin, obs))
+    assert not fresh_kin
+    np.testing.assert_allclose(P_kin, truth, atol=1e-6)
+
+
+def test_hidden_shadow_dead_reckons_from_the_last_triangulation():
+    scene = _scene(_kind("floating", 1)[0])
+    cfg = MetricConfig()
+    obs = _obs_at(scene, _pose_above_target(scene, 2.0))
+    mem = dataclasses.replace(episode_constants(cfg, obs), offset=(0.0, 0.0, 0.25))
+    hidden = dataclasses.replace(obs, shadow_tip=None, shadow_dir=None)
+    P, _, fresh = tip_estimate(cfg, hidden, mem)
+    truth = g.tip_position(np.asarray(scene.rcm), _pose_above_target(scene, 2.0))
+    assert not fresh
+    np.testing.assert_allclose(P, truth + [0.0, 0.0, 0.25], atol=1e-6)
+
+
+def test_guard_limits_the_descent_near_the_retina():
+    scene = _scene(_kind("retinal", 1)[0])
+    cfg = MetricConfig()
+    pose = _pose_above_target(scene, 0.3)
+    obs = _obs_at(scene, pose)
+    cmd, mem = decide(cfg, obs, MetricMemory())
+    assert cmd.phase == "guard"  # 0.2 mm to descend, but at most half the 0.25 mm margin above the floor
+    robot = SimRobot(scene.rcm, pose)
+    robot.move(cmd)
+    cl = g.tip_clearance(np.asarray(robot.tip()))
+    assert 0.3 - 0.5 * (0.3 - cfg.min_clearance_mm) - 0.01 <= cl < 0.3
+
+
+def test_holds_then_aborts_without_the_cannula():
+    scene = _scene(0)
+    obs = dataclasses.replace(_obs_at(scene, scene.pose), tip=None, tip_dir=None)
+    cfg = MetricConfig(lost_patience=2)
+    cmd, mem = decide(cfg, obs, MetricMemory())
+    assert cmd.phase == "hold" and not cmd.is_motion
+    cmd, mem = decide(cfg, obs, mem)
+    assert cmd.abort and "cannula" in cmd.abort
+
+
+@pytest.mark.parametrize("kind", ["floating", "retinal"])
+def test_converges_with_exact_calibration(kind):
+    for k in _kind(kind, 3):
+        res = run_episode(_scene(k), make_controller({"name": "metric"}), OraclePerception(),
+                          EpisodeConfig(max_steps=200, robot=RobotConfig(r_max_mm=24.0)), np.random.default_rng(0))
+        assert res.outcome == "success", res.reason
+        assert res.metrics["min_clearance"] > 0.0
+        if kind == "floating":
+            assert abs(res.metrics["dz"]) < 0.005
+        else:
+            assert res.metrics["clearance"] == pytest.approx(0.10, abs=0.005)
+
+
+def test_light_error_degrades_retinal_standoff():
+    k = _kind("retinal", 1)[0]
+    out = []
+    for err in (0.0, 1.0):
+        res = run_episode(_scene(k), make_controller({"name": "metric", "light_error_mm": err,
+                                                      "light_error_dir": [0.0, 1.0, 0.0]}),
+                          OraclePerception(), EpisodeConfig(max_steps=200, robot=RobotConfig(r_max_mm=24.0)),
+                          np.random.default_rng(0))
+        out.append(abs(res.metrics["clearance"] - 0.10) if res.outcome == "success" else np.inf)
+    assert out[0] < 0.005 < out[1]

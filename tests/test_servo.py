@@ -1,0 +1,291 @@
+"""The servo controller: helpers, each safety/phase branch on constructed observations, convergence."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from eyels import geometry as g
+from eyels import scene as S
+from eyels.closed_loop import EpisodeConfig, run_episode
+from eyels.control import ControlConfigError, make_controller
+from eyels.control import depth, jacobian, rcm
+from eyels.control.servo import ServoConfig, ServoMemory, decide, hidden_below_px, ray_exit_distance
+from eyels.perception.observation import Observation
+from eyels.perception.oracle import OraclePerception
+from eyels.robot import RobotConfig, SimRobot
+
+CFG = ServoConfig()
+JOINTS = (12.0, -5.0, 40.0)
+
+
+def _obs(tip=(200.0, 250.0), shadow=None, joints=JOINTS, target=(260.0, 280.0), ts=(300.0, 330.0),
+         light=(297.0, 25.0), trocar=(-230.0, 255.0), size=512) -> Observation:
+    return Observation(size=size, tip=None if tip is None else np.array(tip, float),
+                       tip_dir=None if tip is None else np.array([1.0, 0.0]),
+                       shadow_tip=None if shadow is None else np.array(shadow, float),
+                       shadow_dir=None if shadow is None else np.array([1.0, 0.0]),
+                       target=np.array(target, float), target_shadow=np.array(ts, float),
+                       light_tip=np.array(light, float), trocar=np.array(trocar, float), joints=joints)
+
+
+def _benchmark_scene(k: int) -> S.Scene:
+    return S.sample_scene(S.episode_rng(S.BENCHMARK_SEED, k), S.SceneConfig())
+
+
+def _first_of_kind(kind: str, n: int) -> list[int]:
+    out = [k for k in range(40) if _benchmark_scene(k).target.kind == kind]
+    return out[:n]
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def test_joint_step_is_exact_inverse_kinematics():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = (rng.uniform(5, 20), rng.uniform(-180, 180), rng.uniform(-20, 80))
+        dv = rng.normal(0, 0.5, 3)
+        dr, dp, dh = rcm.joint_step(q, dv)
+        q2 = (q[0] + dr, q[1] + dh, q[2] + dp)
+        np.testing.assert_allclose(rcm.tip_offset(q2), rcm.tip_offset(q) + dv, atol=1e-9)
+
+
+def test_rcm_jacobian_matches_finite_differences():
+    q = np.array(JOINTS)
+    J = rcm.rcm_jacobian(tuple(q))
+    for i in range(3):
+        dq = np.zeros(3)
+        dq[i] = 1e-6
+        fd = (rcm.tip_offset(tuple(q + dq)) - rcm.tip_offset(tuple(q - dq))) / 2e-6
+        np.testing.assert_allclose(J[:, i], fd, atol=1e-6)
+
+
+def test_jacobian_from_moves_and_broyden_secant():
+    rng = np.random.default_rng(0)
+    J = rng.normal(0, 40, (2, 3))
+    dvs = rng.normal(0, 0.3, (3, 3))
+    np.testing.assert_allclose(jacobian.jacobian_from_moves(dvs, dvs @ J.T), J, atol=1e-9)
+    with pytest.raises(ValueError, match="span"):
+        jacobian.jacobian_from_moves(np.array([[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]]), np.zeros((3, 2)))
+    J0 = J + rng.normal(0, 5, (2, 3))
+    dv = rng.normal(0, 0.3, 3)
+    J1 = jacobian.broyden_update(J0, dv, J @ dv)
+    np.testing.assert_allclose(J1 @ dv, J @ dv, atol=1e-9)  # the secant condition
+    assert np.array_equal(jacobian.broyden_update(J0, np.zeros(3), np.ones(2)), J0)  # no move, no update
+
+
+def test_fit_ray_end_recovers_the_end_of_a_curved_path_and_the_offset_scale():
+    end = np.array([1.0, -2.0, -17.5])
+    w1, w2 = np.array([0.02, -0.03, -0.05]), np.array([1e-4, 0.0, -2e-4])
+    d = -np.array([60.0, 45.0, 33.0, 24.0, 17.0, 13.0])
+    P = end + d[:, None] * w1 + (d * d)[:, None] * w2
+    fit = depth.fit_ray_end(P, d)
+    assert fit.quadratic and fit.n == 6
+    np.testing.assert_allclose(fit.end, end, atol=1e-9)
+    # samples pushed off the path along known directions by an unknown common scale β
+    rng = np.random.default_rng(1)
+    O = rng.normal(0, 1.0, P.shape)
+    fit2 = depth.fit_ray_end(P + 0.03 * O, d, offsets=O, beta_prior=0.0, beta_prior_weight=0.0)
+    np.testing.assert_allclose(fit2.end, end, atol=1e-8)
+    assert fit2.beta == pytest.approx(0.03, abs=1e-8)
+    assert depth.fit_ray_end(P[:1], d[:1]) is None
+
+
+def test_ray_exit_and_hidden_below():
+    c, r = 255.5, 243.2
+    assert ray_exit_distance(np.array([c, c]), np.array([1.0, 0.0]), c, r) == pytest.approx(r)
+    assert ray_exit_distance(np.array([c + 300, c]), np.array([1.0, 0.0]), c, r) == 0.0
+    tip = np.array([200.0, 200.0])
+    occ = 17.0
+    assert hidden_below_px(tip, np.array([1.0, 0.0]), np.array([-200.0, 200.0]), occ) == occ  # away from the shaft
+    assert hidden_below_px(tip, np.array([-1.0, 0.0]), np.array([-200.0, 200.0]), occ) == math.inf  # along it
+    u = np.array([-math.cos(0.5), math.sin(0.5)])
+    assert hidden_below_px(tip, u, np.array([-200.0, 200.0]), occ) == pytest.approx(occ / math.sin(0.5))
+
+
+# --------------------------------------------------------------------------- config
+
+
+def test_config_is_validated_by_name():
+    assert make_controller({"name": "servo"}).name == "servo"
+    with pytest.raises(ControlConfigError, match="standoff_mm"):
+        make_controller({"name": "servo", "standoff_mm": -1.0})
+    with pytest.raises(ControlConfigError, match="unknown controller config key"):
+        make_controller({"name": "servo", "stand_off": 0.1})
+    with pytest.raises(ControlConfigError, match="max_step_mm"):
+        ServoConfig(max_step_mm=5.0).validate()
+
+
+# --------------------------------------------------------------------------- branches on constructed frames
+
+
+def test_needs_joint_readings():
+    cmd, _ = decide(CFG, _obs(joints=None), ServoMemory())
+    assert cmd.abort and "joint" in cmd.abort
+
+
+def test_missing_cannula_holds_then_gives_up():
+    mem = ServoMemory()
+    for i in range(CFG.lost_patience - 1):
+        cmd, mem = decide(CFG, _obs(tip=None), mem)
+        assert cmd.phase == "hold" and not cmd.is_motion and cmd.abort is None
+    cmd, mem = decide(CFG, _obs(tip=None), mem)
+    assert cmd.abort and "cannula not visible" in cmd.abort
+
+
+def test_first_three_frames_probe_down_then_sideways():
+    mem = ServoMemory()
+    cmds = []
+    for _ in range(3):
+        cmd, mem = decide(CFG, _obs(), mem)
+        cmds.append(cmd)
+    assert [c.phase for c in cmds] == ["probe"] * 3
+    q = JOINTS
+    # probe 1 lowers the tip, probes 2 and 3 keep its height
+    v0 = rcm.tip_offset(q)
+    v1 = rcm.tip_offset((q[0] + cmds[0].d_r_mm, q[1] + cmds[0].d_azimuth_deg, q[2] + cmds[0].d_polar_deg))
+    assert v1[2] == pytest.approx(v0[2] - CFG.probe_mm, abs=1e-9)
+    v2 = rcm.tip_offset((q[0] + cmds[1].d_r_mm, q[1] + cmds[1].d_azimuth_deg, q[2] + cmds[1].d_polar_deg))
+    assert v2[2] == pytest.approx(v0[2], abs=1e-9) and abs(v2[0] - v0[0]) == pytest.approx(CFG.probe_mm)
+
+
+def _probed_memory() -> ServoMemory:
+    """A memory whose tip Jacobian is known (≈ an orthographic microscope, 41 px/mm)."""
+    A = np.array([[41.0, 0.0, 0.5], [0.0, -41.0, 0.1]])
+    return ServoMemory(A=tuple(A.ravel()), probes_a=((0,) * 3,) * 3)
+
+
+def test_enabling_shadow_descends_only_as_far_as_certified():
+    # tip in the middle of the field of view, shadow not visible: it must lie beyond the rim along the
+    # light line (or hide under the cannula), so a bounded descent is certified
+    cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0)), _probed_memory())
+    assert cmd.phase == "enable_shadow"
+    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
+        - rcm.tip_offset(JOINTS)
+    assert -CFG.max_step_mm - 1e-9 <= dv[2] < 0.0
+    # at the rim the certificate vanishes: no descent
+    cmd, _ = decide(CFG, _obs(tip=(255.0, 495.0), light=(255.0, 100.0)), _probed_memory())
+    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
+        - rcm.tip_offset(JOINTS)
+    assert dv[2] >= -1e-12
+
+
+def test_shadow_lost_close_to_the_tip_retreats_upwards():
+    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=10.0, phase="slide")
+    cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
+    assert cmd.phase == "retreat"
+    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
+        - rcm.tip_offset(JOINTS)
+    assert dv[2] > 0.0
+
+
+def test_repeated_retreats_without_samples_abort_as_degenerate_light():
+    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=10.0, phase="slide",
+                              retreats=CFG.max_retreats, retreat_samples=0)
+    cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
+    assert cmd.abort and "degenerate light" in cmd.abort
+
+
+def test_a_joint_that_does_not_move_aborts():
+    v = tuple(rcm.tip_offset(JOINTS))
+    mem = dataclasses.replace(_probed_memory(), prev=((255.0, 200.0), None, v, JOINTS), prev_dv=(0.3, 0.0, 0.0),
+                              stalled_frames=CFG.limit_patience - 1)
+    cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
+    assert cmd.abort and "joint limit" in cmd.abort
+    # the same frame after an executed command is fine
+    mem = dataclasses.replace(mem, prev_dv=(0.0, 0.0, 0.0))
+    cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
+    assert cmd.abort is None
+
+
+def test_endgame_never_goes_below_the_floor():
+    """Hidden shadow near the ray's end: descend towards the goal, never below end + min clearance."""
+    v = rcm.tip_offset(JOINTS)
+    end = v - np.array([0.0, 0.0, 0.3])  # the ray's end 0.3 mm below the tip
+    w1 = np.array([0.01, 0.0, -0.04])  # d < 0 before the end, so the samples lie above it
+    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02) for d in (-60.0, -45.0, -32.0, -24.0, -18.0))
+    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, near_end=True, samples=samples, phase="slide")
+    cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0), target=(255.0, 200.0), ts=(255.0, 200.0)), mem)
+    assert cmd.phase == "endgame" and mem.phase == "endgame"
+    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) - v
+    floor = end[2] + CFG.min_clearance_mm
+    assert v[2] + dv[2] >= floor - 1e-9 and dv[2] < 0.0
+    assert mem.goal[2] == pytest.approx(end[2] + CFG.standoff_mm, abs=1e-3)
+
+
+def test_floating_arrival_when_both_errors_vanish():
+    mem = _probed_memory()
+    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
+    mem = dataclasses.replace(mem, B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True)
+    cmd, _ = decide(CFG, _obs(tip=(260.0, 280.0), shadow=(300.0, 330.0)), mem)
+    assert cmd.arrive
+    cmd, _ = decide(CFG, _obs(tip=(262.0, 280.0), shadow=(300.0, 330.0)), mem)
+    assert not cmd.arrive and cmd.is_motion
+
+
+# --------------------------------------------------------------------------- closed loop on benchmark scenes
+
+
+def _run(k: int, **ctrl):
+    scene = _benchmark_scene(k)
+    res = run_episode(scene, make_controller({"name": "servo", **ctrl}), OraclePerception(),
+                      EpisodeConfig(max_steps=300, robot=RobotConfig(r_max_mm=24.0)), np.random.default_rng(0))
+    return scene, res
+
+
+@pytest.mark.parametrize("kind", ["floating", "retinal"])
+def test_converges_on_benchmark_scenes(kind):
+    for k in _first_of_kind(kind, 3):
+        scene, res = _run(k)
+        assert res.outcome == "success", (k, res.reason)
+        assert res.metrics["min_clearance"] > 0.0
+        assert res.steps <= 60
+        if kind == "floating":
+            assert abs(res.metrics["dz"]) < 0.01
+        else:
+            assert abs(res.metrics["clearance"] - CFG.standoff_mm) < 0.05
+
+
+def test_standoff_changes_where_it_stops():
+    k = _first_of_kind("retinal", 1)[0]
+    _, res = _run(k, standoff_mm=0.4, min_clearance_mm=0.2)
+    assert res.outcome == "success" and res.metrics["clearance"] == pytest.approx(0.4, abs=0.05)
+
+
+def test_extrapolated_retina_matches_the_truth():
+    """The light ray's fitted end (trocar frame, from joints only) against the true target, before arrival."""
+    errs = []
+    for k in _first_of_kind("retinal", 4):
+        scene = _benchmark_scene(k)
+        op = OraclePerception()
+        rng = np.random.default_rng(0)
+        op.reset(scene, rng)
+        robot = SimRobot(scene.rcm, scene.pose)
+        ctrl = make_controller({"name": "servo"})
+        mem = ctrl.init_memory(None)
+        goal = None
+        for _ in range(200):
+            obs = dataclasses.replace(op.observe(scene.with_pose(robot.pose), rng), joints=robot.joints())
+            cmd, mem = ctrl.decide(obs, mem)
+            if mem.phase == "endgame" and goal is None:
+                goal = np.array(mem.goal)
+            if cmd.arrive or cmd.abort:
+                break
+            robot.move(cmd)
+        assert goal is not None, k
+        truth = np.asarray(scene.target.xyz) - np.asarray(scene.rcm) + [0.0, 0.0, CFG.standoff_mm]
+        errs.append(abs(goal[2] - truth[2]))
+    assert max(errs) < 0.05 and float(np.mean(errs)) < 0.03, errs
+
+
+def test_unreachable_target_is_lost_not_stuck():
+    """Scene 11 lies 22.6 mm from its trocar: with r_max 22 mm the robot cannot get there."""
+    scene = _benchmark_scene(11)
+    assert np.linalg.norm(np.asarray(scene.target.xyz) - scene.rcm) > 22.0
+    res = run_episode(scene, make_controller({"name": "servo"}), OraclePerception(),
+                      EpisodeConfig(max_steps=300, robot=RobotConfig(r_max_mm=22.0)), np.random.default_rng(0))
+    assert res.outcome == "lost" and "joint limit" in res.reason
