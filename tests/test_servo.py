@@ -174,8 +174,15 @@ def test_enabling_shadow_descends_only_as_far_as_certified():
     assert dv[2] >= -1e-12
 
 
+def test_a_vanished_shadow_is_first_waited_for():
+    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=80.0, phase="slide")
+    cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
+    assert cmd.phase == "hold" and not cmd.is_motion  # one dropped frame: no blind motion
+
+
 def test_shadow_lost_close_to_the_tip_retreats_upwards():
-    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=10.0, phase="slide")
+    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=10.0, phase="slide",
+                              shadow_gone=CFG.dropout_frames)
     cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
     assert cmd.phase == "retreat"
     dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
@@ -185,7 +192,7 @@ def test_shadow_lost_close_to_the_tip_retreats_upwards():
 
 def test_repeated_retreats_without_samples_abort_as_degenerate_light():
     mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=10.0, phase="slide",
-                              retreats=CFG.max_retreats, retreat_samples=0)
+                              retreats=CFG.max_retreats, retreat_samples=0, shadow_gone=CFG.dropout_frames)
     cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
     assert cmd.abort and "degenerate light" in cmd.abort
 

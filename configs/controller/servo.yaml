@@ -27,7 +27,16 @@ shadow_patience: 30        # frames with the shadow lost mid-approach before giv
 limit_patience: 4          # frames a joint ignores its command before giving up (joint limit)
 max_samples: 48
 beta_prior_weight: 1.0e-4  # ridge holding the refitted 1/k_z near the shadow Jacobian's value
-widen_ratio: 2.0           # back up the light ray when its samples span less than this × the distance left
+unc_sigmas: 3.0            # ... and at least this many standard errors of the fitted end (noise)
+linear_unc_frac: 0.05      # uncertainty of a linear-only ray fit: this fraction of the extrapolated height (raises the retinal goal)
+widen_ratio: 1.0           # back up the light ray when its samples span less than this × the distance left
 max_widen: 2
 max_retreats: 3            # retreats without a new light-ray sample before giving up (degenerate light)
 lost_patience: 5           # frames without the cannula before giving up
+# perception noise (learned perception): expected keypoint noise std (px at 1024; widens the arrival
+# tolerance and the endgame's uncertainty), the α of the motion-compensated feature filter (1 = none),
+# frames a vanished shadow is waited for (no blind motion), shortest move that updates a Jacobian
+noise_px: 0.0
+filter_gain: 1.0
+dropout_frames: 1
+broyden_min_step_mm: 0.01

@@ -20,7 +20,8 @@ class RayFit:
     """A 3-D path fitted against an image coordinate: P(d) = end + d·w1 + d²·w2 (mm, d in px).
 
     ``end`` is the point the path reaches at d = 0 (mm); ``n`` samples spanning ``span_px``;
-    ``rms_mm`` the weighted residual; ``quadratic`` whether the d² term was fitted.
+    ``rms_mm`` the weighted residual; ``quadratic`` whether the d² term was fitted; ``beta`` the
+    fitted offset scale; ``end_se`` the end's standard errors from the residuals.
     """
 
     end: np.ndarray
@@ -31,6 +32,7 @@ class RayFit:
     rms_mm: float
     quadratic: bool
     beta: float = 0.0
+    end_se: np.ndarray | None = None  # standard errors of ``end`` (mm) from the residuals
 
     def at(self, d: float) -> np.ndarray:
         return self.end + d * self.w1 + d * d * self.w2
@@ -82,4 +84,13 @@ def fit_ray_end(points, d, weights=None, quadratic_min_n: int = 4, quadratic_min
     res = (y - X @ coef).reshape(n, 3)
     rms = math.sqrt(float(np.sum(w[:, None] * res**2)) / float(w.sum()))
     w2 = C[2] if quad else np.zeros(3)
-    return RayFit(C[0].copy(), C[1].copy(), np.asarray(w2).copy(), int(n), span, rms, quad, float(coef[-1]))
+    # standard errors of the end from the weighted residuals (the noise the samples carry)
+    M = np.vstack([Xw, reg])
+    dof = max(3 * n - (3 * k + (1 if offsets is not None else 0)), 1)
+    s2 = float(np.sum((yw - Xw @ coef) ** 2)) / dof
+    try:
+        cov = s2 * np.linalg.inv(M.T @ M + 1e-12 * np.eye(M.shape[1]))
+        se = np.sqrt(np.maximum(np.diag(cov)[:3], 0.0))
+    except np.linalg.LinAlgError:
+        se = np.full(3, np.inf)
+    return RayFit(C[0].copy(), C[1].copy(), np.asarray(w2).copy(), int(n), span, rms, quad, float(coef[-1]), se)

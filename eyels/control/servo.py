@@ -74,10 +74,19 @@ class ServoConfig:
     limit_patience: int = 4  # frames a joint ignores its command before giving up (joint limit)
     max_samples: int = 48
     beta_prior_weight: float = 1e-4  # ridge (mm² per (mm/px)² of β) holding the refitted 1/k_z near B's value
-    widen_ratio: float = 2.0  # ... when the samples span less than this × the distance still to extrapolate
-    max_widen: int = 2
-    max_retreats: int = 3  # retreats without progress before giving up (degenerate light)  # times the controller may back up the light ray to widen its samples
+    unc_sigmas: float = 3.0  # ... and at least this many standard errors of the fitted end (noise)
+    linear_unc_frac: float = 0.05  # uncertainty of a linear-only ray fit: this fraction of the extrapolated height
+    widen_ratio: float = 1.0  # back up the light ray when its samples span less than this × the distance left
+    max_widen: int = 2  # ... at most this many times
+    max_retreats: int = 3  # retreats without progress before giving up (degenerate light)
     lost_patience: int = 5  # frames with no cannula before giving up
+    # perception noise (learned perception): keypoint noise std expected (px at 1024), the α of the
+    # motion-compensated feature filter (1 = none), frames a vanished shadow is waited for, and the
+    # shortest move that updates a Jacobian (shorter ones carry mostly noise)
+    noise_px: float = 0.0
+    filter_gain: float = 1.0
+    dropout_frames: int = 1
+    broyden_min_step_mm: float = 0.01
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -104,6 +113,11 @@ class ServoConfig:
         for k in ("shadow_patience", "limit_patience", "lost_patience"):
             check(1 <= getattr(self, k) <= 10_000, f"controller.{k}", getattr(self, k), "[1, 10000] frames")
         check(4 <= self.max_samples <= 1000, "controller.max_samples", self.max_samples, "[4, 1000]")
+        check(0.0 <= self.noise_px <= 20.0, "controller.noise_px", self.noise_px, "[0, 20] px at 1024")
+        check(0.05 <= self.filter_gain <= 1.0, "controller.filter_gain", self.filter_gain, "[0.05, 1]")
+        check(0 <= self.dropout_frames <= 100, "controller.dropout_frames", self.dropout_frames, "[0, 100] frames")
+        check(0.0 <= self.broyden_min_step_mm <= 1.0, "controller.broyden_min_step_mm", self.broyden_min_step_mm,
+              "[0, 1] mm")
         return self
 
 
@@ -135,6 +149,8 @@ class ServoMemory:
     lost_frames: int = 0
     widen: int = 0
     idle_frames: int = 0
+    filt: tuple | None = None  # motion-compensated filtered (tip px, shadow px or None)
+    shadow_gone: int = 0  # frames since the shadow was last visible
     retreats: int = 0  # retreats in a row without a new light-ray sample
     retreat_samples: int = -1
     shadow_lost_frames: int = 0
@@ -144,6 +160,7 @@ class ServoMemory:
 
 @dataclass(frozen=True)
 class _Px:
+    size: int
     k_max: float
     occ: float
     on_ray: float
@@ -154,9 +171,11 @@ class _Px:
 
 
 def _thresholds(cfg: ServoConfig, size: int) -> _Px:
-    return _Px(scale_px(cfg.k_max_px_per_mm, size), scale_px(cfg.occlusion_px, size), scale_px(cfg.on_ray_px, size),
-               scale_px(cfg.tol_px, size), scale_px(cfg.retinal_px, size), scale_px(cfg.fit_weight_px, size),
-               cfg.fov_radius_frac * size / 2.0)
+    # with noise, the filtered error's steady-state std is σ·sqrt(α / (2 − α)): tolerate 3 of those
+    noise = cfg.noise_px * math.sqrt(cfg.filter_gain / (2.0 - cfg.filter_gain))
+    return _Px(int(size), scale_px(cfg.k_max_px_per_mm, size), scale_px(cfg.occlusion_px, size), scale_px(cfg.on_ray_px, size),
+               scale_px(max(cfg.tol_px, 3.0 * noise), size), scale_px(cfg.retinal_px, size),
+               scale_px(cfg.fit_weight_px, size), cfg.fov_radius_frac * size / 2.0)
 
 
 def _unit(v: np.ndarray) -> np.ndarray | None:
@@ -196,7 +215,8 @@ def _mat(t) -> np.ndarray | None:
 
 def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple) -> tuple[depth.RayFit | None, float]:
     """The light ray's fitted end and an uncertainty of its height (mm): the linear and quadratic
-    models' disagreement, or a tenth of the extrapolated height for a linear fit alone."""
+    models' disagreement, or ``linear_unc_frac`` of the extrapolated height for a linear fit alone,
+    and at least ``unc_sigmas`` standard errors of the end (the samples' noise)."""
     if len(samples) < 2:
         return None, math.inf
     S = np.array(samples)
@@ -209,10 +229,15 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple) -> tuple[depth.RayFit | 
     # usable only if the samples spread along the ray and its end lies below them (the ray descends to the goal)
     if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= (S[:, 2] - fit.beta * S[:, 6]).min():
         return None, math.inf
+    stat = cfg.unc_sigmas * float(fit.end_se[2]) if fit.n >= 4 else 0.0  # noise: a few standard errors
+    if cfg.noise_px > 0.0:  # expected noise: σ of d (px) × height per px, amplified by the extrapolation
+        d_near = float(np.abs(S[:, 3]).min())
+        sigma = scale_px(cfg.noise_px, th.size) * abs(float(fit.w1[2]))
+        stat = max(stat, cfg.unc_sigmas * sigma * (1.0 + 2.0 * d_near / max(fit.span_px, 1e-9)))
     if fit.quadratic:
         lin = depth.fit_ray_end(S[:, :3], S[:, 3], w, quadratic_min_n=10**9, **kw)
-        return fit, abs(float(fit.end[2] - lin.end[2]))
-    return fit, 0.1 * max(float((S[:, 2] - fit.beta * S[:, 6]).min() - fit.end[2]), 0.0)
+        return fit, max(abs(float(fit.end[2] - lin.end[2])), stat)
+    return fit, max(cfg.linear_unc_frac * max(float((S[:, 2] - fit.beta * S[:, 6]).min() - fit.end[2]), 0.0), stat)
 
 
 def _bounded(dv: np.ndarray, max_step: float) -> np.ndarray:
@@ -241,13 +266,12 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         return Command(phase="hold"), mem
     joints = tuple(float(q) for q in obs.joints)
     v = rcm.tip_offset(joints)
-    tip = np.asarray(obs.tip, dtype=float)
+    tip_raw = np.asarray(obs.tip, dtype=float)
     target = np.asarray(obs.target, dtype=float)
     ts = np.asarray(obs.target_shadow, dtype=float)
     light = np.asarray(obs.light_tip, dtype=float)
-    sh = np.asarray(obs.shadow_tip, dtype=float) if obs.shadow_visible else None
-    e_tip = tip - target
-    mem = replace(mem, lost_frames=0)
+    sh_raw = np.asarray(obs.shadow_tip, dtype=float) if obs.shadow_visible else None
+    mem = replace(mem, lost_frames=0, shadow_gone=0 if sh_raw is not None else mem.shadow_gone + 1)
 
     # --- a joint that stops following its commands: a limit (or a jam); never push on blindly
     A, B = _mat(mem.A), _mat(mem.B)
@@ -263,17 +287,30 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             return Command(abort=f"the robot did not follow {mem.stalled_frames} commands in a row "
                                  "(joint limit: target out of reach?)", phase="lost"), mem
         # --- Jacobians: probes, then Broyden on every move
-        dpx = tip - np.asarray(mem.prev[0])
+        dpx = tip_raw - np.asarray(mem.prev[0])
+        ms = cfg.broyden_min_step_mm
         if A is None:
             mem = replace(mem, probes_a=mem.probes_a + ((tuple(dv_done), tuple(dpx)),))
         else:
-            A = jacobian.broyden_update(A, dv_done, dpx, min_step=1e-3)
-            if sh is not None and mem.prev[1] is not None:
-                dsh = sh - np.asarray(mem.prev[1])
+            A = jacobian.broyden_update(A, dv_done, dpx, min_step=ms)
+            if sh_raw is not None and mem.prev[1] is not None:
+                dsh = sh_raw - np.asarray(mem.prev[1])
                 if B is None:
                     mem = replace(mem, probes_b=mem.probes_b + ((tuple(dv_done), tuple(dsh)),))
                 else:
-                    B = jacobian.broyden_update(B, dv_done, dsh, min_step=1e-3)
+                    B = jacobian.broyden_update(B, dv_done, dsh, min_step=ms)
+    # --- motion-compensated α filter of the features (α = 1: the raw measurements)
+    tip, sh = tip_raw, sh_raw
+    a = cfg.filter_gain
+    if a < 1.0 and mem.filt is not None and mem.prev is not None and A is not None:
+        dv_done = v - np.asarray(mem.prev[2])
+        pred = np.asarray(mem.filt[0]) + A @ dv_done
+        tip = pred + a * (tip_raw - pred)
+        if sh_raw is not None and mem.filt[1] is not None and B is not None:
+            pred_s = np.asarray(mem.filt[1]) + B @ dv_done
+            sh = pred_s + a * (sh_raw - pred_s)
+    mem = replace(mem, filt=(tuple(tip), None if sh is None else tuple(sh)))
+    e_tip = tip - target
     if A is None and len(mem.probes_a) >= 3:
         try:
             A = jacobian.jacobian_from_moves([p[0] for p in mem.probes_a], [p[1] for p in mem.probes_a])
@@ -291,7 +328,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         k = len(mem.probes_a)
         dv = cfg.probe_mm * (np.array([0.0, 0.0, -1.0]), np.array([sx, 0.0, 0.0]), np.array([0.0, sy, 0.0]))[k % 3]
         mem = replace(mem, blind_descent_mm=mem.blind_descent_mm + max(0.0, -float(dv[2])))
-        return _move(mem, joints, tip, sh, v, dv, "probe")
+        return _move(mem, joints, tip_raw, sh_raw, v, dv, "probe")
 
     u = _unit(tip - light)  # the light line through the tip, pointing away from the light
     if u is None:
@@ -349,12 +386,20 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
 
     # --- the endgame (sticky): the shadow hid near the end of the light ray; descend on the joint readings
     d_min = min((abs(q[3]) for q in mem.samples), default=math.inf)  # the closest sample to the end (px)
-    if (sh is None and mem.phase == "slide" and mem.near_end and fit is not None and fit.span_px < cfg.widen_ratio * d_min
-            and mem.widen < cfg.max_widen):
+    if (sh is None and mem.phase == "slide" and mem.near_end and fit is not None and fit.n >= 3
+            and fit.span_px < cfg.widen_ratio * d_min and mem.widen < cfg.max_widen):
         mem = replace(mem, widen=mem.widen + 1, phase="widen")  # extrapolating further than sampled: back up the ray
+    if sh is None and mem.phase == "widen" and fit is not None:
+        # back along the fitted ray to where the shadow showed, (1 + widen_ratio) × the closest sample's distance
+        back = fit.at(-(1.0 + cfg.widen_ratio) * d_min)
+        z_top = max(q[2] for q in mem.samples)
+        if back[2] > z_top:  # never above the highest sample (steep rays: a few px of d are mm of height)
+            back = fit.at(max(float(np.abs(np.array(mem.samples)[:, 3]).max()), d_min) * -1.0)
+        dv = _bounded(back - v, cfg.max_step_mm)
+        return _move(mem, joints, tip_raw, sh_raw, v, dv, "widen")
     if mem.phase == "endgame" or (sh is None and mem.shadow_seen and mem.near_end and fit is not None
                                   and fit.n >= 3 and mem.phase != "widen"):
-        return _endgame(cfg, th, mem, joints, tip, sh, v, e_tip, goal, floor, retinal)
+        return _endgame(cfg, th, mem, joints, tip_raw, sh_raw, v, e_tip, goal, floor, retinal)
 
     # --- shadow visible: probe it, then the two-task servo along the light ray
     if sh is not None:
@@ -362,7 +407,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             k = len(mem.probes_b)
             down = cfg.descent_frac * h_cert > cfg.shadow_probe_mm
             dirs = (np.array([0.0, 0.0, -1.0 if down else 1.0]), np.array([sx, 0.0, 0.0]), np.array([0.0, sy, 0.0]))
-            return _move(mem, joints, tip, sh, v, cfg.shadow_probe_mm * dirs[k % 3], "probe_shadow")
+            return _move(mem, joints, tip_raw, sh_raw, v, cfg.shadow_probe_mm * dirs[k % 3], "probe_shadow")
         e_sh = sh - ts
         if (not retinal and float(np.hypot(*e_tip)) <= th.tol and float(np.hypot(*e_sh)) <= th.tol):
             return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
@@ -375,7 +420,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         # progress along the line only once the shadow is on the target shadow (the tip on the light ray)
         # (at most ``slide_frac`` of the remaining image distance per frame, so the ray is sampled densely near its end)
         # before that (acquiring the ray), hold the tip's image at the waypoint's distance along the line
-        widening = mem.phase == "widen" and abs(d) < (1.0 + cfg.widen_ratio) * d_min
+        z_top = max((q[2] for q in mem.samples), default=-math.inf)
+        widening = mem.phase == "widen" and abs(d) < (1.0 + cfg.widen_ratio) * d_min and v[2] < z_top
         if widening:
             dd = 0.5 * d if on_ray else 0.0  # back up the ray to twice the distance, sampling on the way
         elif on_ray:
@@ -398,10 +444,12 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         dv = _bounded(m * dd + p * (-cfg.gain * f1) + c * dzc, cfg.max_step_mm)
         if floor > -math.inf and v[2] + dv[2] < floor:  # the guard
             dv[2] = floor - v[2]
-            return _move(mem, joints, tip, sh, v, dv, "guard")
-        return _move(mem, joints, tip, sh, v, dv, "widen" if widening else "slide")
+            return _move(mem, joints, tip_raw, sh_raw, v, dv, "guard")
+        return _move(mem, joints, tip_raw, sh_raw, v, dv, "widen" if widening else "slide")
 
     # --- no shadow: before it ever showed (enabling shadow), or lost mid-approach
+    if mem.shadow_seen and 0 < mem.shadow_gone <= cfg.dropout_frames:
+        return Command(phase="hold"), replace(mem, prev=None, prev_dv=None)  # perhaps one dropped frame: wait
     if mem.shadow_seen:
         mem = replace(mem, shadow_lost_frames=mem.shadow_lost_frames + 1)
         if mem.shadow_lost_frames >= cfg.shadow_patience:
@@ -420,7 +468,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
                                      "light-ray sample (degenerate light: light, tip and shadow aligned with the "
                                      "shaft)", phase="lost"), mem
         dxy = _lateral(A, np.zeros(2), 0.5 * cfg.max_step_mm)
-        return _move(mem, joints, tip, sh, v, np.array([dxy[0], dxy[1], 0.5 * cfg.max_step_mm]), "retreat")
+        return _move(mem, joints, tip_raw, sh_raw, v, np.array([dxy[0], dxy[1], 0.5 * cfg.max_step_mm]), "retreat")
     if mem.blind_descent_mm >= cfg.max_blind_descent_mm:
         h_cert = 0.0
     dz = -min(cfg.max_step_mm, cfg.descent_frac * h_cert)
@@ -437,7 +485,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
                              "cannula shaft (degenerate light)", phase="lost"), mem
     if not mem.shadow_seen:
         mem = replace(mem, blind_descent_mm=mem.blind_descent_mm + max(0.0, -float(dv[2])))
-    return _move(mem, joints, tip, sh, v, dv, "enable_shadow" if not mem.shadow_seen else "shadow_lost")
+    return _move(mem, joints, tip_raw, sh_raw, v, dv, "enable_shadow" if not mem.shadow_seen else "shadow_lost")
 
 
 def _waypoint_reach(cfg: ServoConfig, size: int, target: np.ndarray, light: np.ndarray) -> float:
@@ -485,6 +533,8 @@ def _endgame(cfg: ServoConfig, th: _Px, mem: ServoMemory, joints, tip, sh, v, e_
     if v[2] + dz < floor:
         dz = floor - v[2]
     A = _mat(mem.A)
+    if float(np.hypot(*e_tip)) <= th.tol:
+        e_tip = np.zeros(2)  # inside the (noise-aware) tolerance: no lateral dithering
     dxy = _lateral(A, e_tip, dz)
     if dz < 0 and v[2] - float(goal[2]) < cfg.low_mm and float(np.hypot(*dxy)) > cfg.lateral_slack_mm:
         dz = 0.0
