@@ -149,6 +149,7 @@ class ServoMemory:
     lost_frames: int = 0
     widen: int = 0
     idle_frames: int = 0
+    probes_b_issued: int = 0
     filt: tuple | None = None  # motion-compensated filtered (tip px, shadow px or None)
     shadow_gone: int = 0  # frames since the shadow was last visible
     retreats: int = 0  # retreats in a row without a new light-ray sample
@@ -347,7 +348,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         frame = _plane_frame(A, B, u_t)
         if frame is None:  # the shadow's height sensitivity has the wrong sign: probe the shadow again
             B, frame = None, None
-            mem = replace(mem, B=None, probes_b=())
+            mem = replace(mem, B=None, probes_b=(), probes_b_issued=0)
     if sh is not None and frame is not None and mem.phase != "endgame":
         c, m, p, k_z, k_d = frame
         f3 = float((sh - ts) @ u_t)
@@ -404,10 +405,17 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     # --- shadow visible: probe it, then the two-task servo along the light ray
     if sh is not None:
         if B is None:
-            k = len(mem.probes_b)
+            # the probe count advances per issued probe (a probe that loses the shadow is not repeated as is;
+            # its direction comes back reversed on the next round)
+            k = mem.probes_b_issued
+            if k >= 9:
+                return Command(abort="could not probe the cannula shadow's image Jacobian (it leaves the view)",
+                               phase="lost"), mem
             down = cfg.descent_frac * h_cert > cfg.shadow_probe_mm
             dirs = (np.array([0.0, 0.0, -1.0 if down else 1.0]), np.array([sx, 0.0, 0.0]), np.array([0.0, sy, 0.0]))
-            return _move(mem, joints, tip_raw, sh_raw, v, cfg.shadow_probe_mm * dirs[k % 3], "probe_shadow")
+            step = cfg.shadow_probe_mm * dirs[k % 3] * (1.0 if k % 3 == 0 or (k // 3) % 2 == 0 else -1.0)
+            mem = replace(mem, probes_b_issued=k + 1)
+            return _move(mem, joints, tip_raw, sh_raw, v, step, "probe_shadow")
         e_sh = sh - ts
         if (not retinal and float(np.hypot(*e_tip)) <= th.tol and float(np.hypot(*e_sh)) <= th.tol):
             return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
