@@ -17,13 +17,14 @@ import json
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
 from eyels import geometry as g
 from eyels.control import make_controller
+from eyels.control.base import fast_replace
 from eyels.control.command import Command
 from eyels.control.trocar import TrocarEstimateError, probe_trocar
 from eyels.metrics import final_metrics, shaft_clearance_f, summarize, tip_clearance_f
@@ -39,6 +40,7 @@ RESULT_COLUMNS = (
     "reason", "final_phase", "probe_steps", "trocar_err_px", "h_flips", "safety_steps", "hold_steps",
     "align_h_steps", "enable_shadow_steps", "shadow_align_steps", "insert_steps", "clamped_steps",
     "d_tip_target_px", "d_shadow_px", "d_esp_ts_px",
+    "light_moves", "light_steps", "gate_rejections",  # controller.robust (eyels.control.robust)
 )
 
 
@@ -206,9 +208,9 @@ def run_episode(scene: Scene, controller, perception, cfg=None, rng: np.random.G
     min_shaft = math.inf
 
     def observe():
-        obs = perception.observe(replace(scene, pose=robot.pose), rng)
+        obs = perception.observe(fast_replace(scene, pose=robot.pose), rng)
         # the robot's own joint readings (never scene truth); controllers may use them (servo, metric)
-        return obs if obs.joints is not None else replace(obs, joints=robot.joints())
+        return obs if obs.joints is not None else fast_replace(obs, joints=robot.joints())
 
     def contact_check() -> bool:
         nonlocal min_cl, min_shaft
@@ -252,6 +254,12 @@ def run_episode(scene: Scene, controller, perception, cfg=None, rng: np.random.G
                 outcome, steps = "success", k
                 break
             if cmd.abort:
+                # a controller may recover instead (light_control=auto moves the light probe: eyels.control.robust)
+                rec = controller.recover(cmd, mem, scene, robot, perception, rng) if hasattr(controller, "recover") else None
+                if rec is not None:
+                    scene, mem = rec
+                    obs = observe()
+                    continue
                 outcome, reason, steps = "lost", cmd.abort, k
                 break
             if k == cfg.max_steps:
@@ -269,6 +277,9 @@ def run_episode(scene: Scene, controller, perception, cfg=None, rng: np.random.G
         extra["final_phase"] = cmd.phase
         extra["h_flips"] = getattr(mem, "h_flips", "")
         extra["safety_steps"] = getattr(mem, "safety_steps", "")
+        for col, attr in (("light_moves", "light_moves"), ("light_steps", "light_steps"),
+                          ("gate_rejections", "rejections")):
+            extra[col] = getattr(mem, attr, "")
     extra["clamped_steps"] = robot.clamped_steps
     tip = robot.tip()
     m = final_metrics(tip, scene.target.xyz, R)
@@ -304,7 +315,11 @@ def build_perception(perception_cfg, render_cfg):
         perception_cfg = OmegaConf.to_container(perception_cfg, resolve=True)
     if isinstance(render_cfg, DictConfig):
         render_cfg = OmegaConf.to_container(render_cfg, resolve=True)
-    return instantiate(perception_cfg, render_cfg=dict(render_cfg or {}), _convert_="all")
+    # perception.noise_px / drop_prob / ... (configs/noise/): wrap in NoisyPerception when non-zero
+    from eyels.perception.noisy import split_noise, wrap_from_config
+
+    perception_cfg, noise = split_noise(perception_cfg or {})
+    return wrap_from_config(instantiate(perception_cfg, render_cfg=dict(render_cfg or {}), _convert_="all"), noise)
 
 
 def run_rng(seed: int, k: int) -> np.random.Generator:
@@ -380,6 +395,10 @@ def make_payload(cfg) -> tuple[dict, EvalConfig]:
         "scene": _plain(cfg["scene"]), "controller": _plain(cfg["controller"]),
         "perception": _plain(cfg["perception"]), "render": render, "robot": _plain(cfg.get("robot")),
     }
+    # controller.robust.enabled: auto → on unless the perception is the oracle (eyels.control.robust)
+    from eyels.control.robust import resolve_auto
+
+    payload["controller"] = resolve_auto(payload["controller"], payload["perception"])
     # fail early, in this process, on a bad component config
     scene_config_from(payload["scene"])
     make_controller(payload["controller"])

@@ -71,6 +71,22 @@ def config_from_mapping(cls: type, mapping: Mapping | None, group: str = "contro
     return cfg
 
 
+def fast_replace(obj, **changes):
+    """``dataclasses.replace`` for frozen dataclasses without ``__post_init__``, ≈ 10× faster.
+
+    Copies the instance dict and overwrites ``changes`` (names must be fields; not re-validated).
+    Used on the per-frame hot path (memories, observations, scenes).
+    """
+    new = object.__new__(type(obj))
+    d = new.__dict__
+    d.update(obj.__dict__)
+    for k, v in changes.items():
+        if k not in d:
+            raise TypeError(f"{type(obj).__name__} has no field {k!r}")
+        d[k] = v
+    return new
+
+
 def check(cond: bool, name: str, value, allowed: str) -> None:
     """Raise :class:`ControlConfigError` naming ``name`` unless ``cond``."""
     if not cond:

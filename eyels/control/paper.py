@@ -35,10 +35,11 @@ size by :func:`eyels.control.base.scale_px`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import lru_cache
 
 from eyels.control.base import check, config_from_mapping, scale_px
+from eyels.control.base import fast_replace as replace
 from eyels.control.command import Command
 from eyels.perception.observation import Observation
 
@@ -221,12 +222,13 @@ def decide(cfg: PaperConfig, obs: Observation, mem: PaperMemory) -> tuple[Comman
     cs, cs_dir = _xy(obs.shadow_tip), _xy(obs.shadow_dir)
     ts, lp = _xy(obs.target_shadow), _xy(obs.light_tip)
     esp = intersect(cs, cs_dir, lp, (t[0] - lp[0], t[1] - lp[1]))
-    mem = replace(mem, phase="shadow_align", shadow_seen=True)
     if esp is None:
-        return _hold(cfg, replace(mem, esp=None), "p_esp undefined (shadow line parallel to l_lp->t)")
+        return _hold(cfg, replace(mem, phase="shadow_align", shadow_seen=True, esp=None),
+                     "p_esp undefined (shadow line parallel to l_lp->t)")
     d_c_cs = _dist(tip, cs)
     gap = _point_segment_dist(cs, trocar, tip)
-    mem = replace(mem, esp=esp, lost_frames=0, last_shadow_gap_px=gap, enable_ref_px=None)
+    mem = replace(mem, phase="shadow_align", shadow_seen=True, esp=esp, lost_frames=0, last_shadow_gap_px=gap,
+                  enable_ref_px=None)
     d_ts_esp = _dist(ts, esp)
     if d_ts_esp <= th.app and _dist(tip, t) <= th.app and _dist(cs, ts) <= th.app:
         return Command(arrive=True, phase="arrive"), mem
