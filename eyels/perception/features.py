@@ -43,14 +43,15 @@ class FeatureConfig:
 
     min_line_area: float = 400.0  # px² at 1024; smaller components are "not visible"
     min_blob_area: float = 20.0
-    band_to_hw: float = 3.0  # centre line from the band [tip - band_to_hw·hw, tip] behind the cap
+    band_to_hw: float = 3.0  # shadow: centre line from the band [tip - band_to_hw·hw, tip] (it bends, widens)
+    cannula_band_to_hw: float = 10.0  # cannula: the same, longer (it is straight)
     cap_half_angle_deg: float = 75.0  # cap boundary points used: within this angle of the line's direction
     rim_margin: float = 4.0  # front end this close to the frame / FOV rim ⇒ the tip is cut off
     max_cap_residual: float = 3.0  # rms px (at 1024) of the cap's circle fit; worse ⇒ not a tip
     min_cap_points: int = 12
 
     def validate(self) -> "FeatureConfig":
-        for name in ("min_line_area", "min_blob_area", "band_to_hw", "cap_half_angle_deg", "rim_margin",
+        for name in ("min_line_area", "min_blob_area", "band_to_hw", "cannula_band_to_hw", "cap_half_angle_deg", "rim_margin",
                      "max_cap_residual"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
@@ -155,8 +156,8 @@ def fit_circle(pts: np.ndarray) -> tuple[np.ndarray, float, float]:
 
 
 def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray | None = None,
-                 fov: tuple[float, float, float] | None = None, cfg: FeatureConfig = FeatureConfig(),
-                 scale: float = 0.5) -> LineFeature | None:
+                 elliptic_cap: bool = False, fov: tuple[float, float, float] | None = None,
+                 cfg: FeatureConfig = FeatureConfig(), scale: float = 0.5) -> LineFeature | None:
     """Tip and direction of the line object in boolean ``mask`` (see the module docstring).
 
     ``trocar``: image point (col, row) the object comes from. ``occluder``: pixels that may hide the
@@ -191,13 +192,16 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     outside = ~inside
     if occluder is not None:
         outside &= ~occluder[y0:y1, x0:x1]
+    if fov is not None:  # beyond the field-of-view rim nothing is seen: no edge there
+        gy, gx = np.mgrid[y0:y1, x0:x1]
+        outside &= np.hypot(gx - fov[0], gy - fov[1]) < fov[2] - 1.0
     bp_all = boundary_points(inside, outside) + np.array([x0, y0])
     res = float("inf")
     for _ in range(3):
         # local centre line from the band just behind the cap
         sb = (xy - centre) @ u
         db = np.abs((xy - centre) @ np.array([-u[1], u[0]]))
-        band = (sb < -0.3 * r) & (sb > -cfg.band_to_hw * r) & (db < 2 * r)
+        band = (sb < -0.3 * r) & (sb > -(cfg.band_to_hw if elliptic_cap else cfg.cannula_band_to_hw) * r) & (db < 2 * r)
         if band.sum() >= 10:
             c_b, u_b = _pca(xy[band])
             u = u_b if u_b @ u > 0 else -u_b
@@ -208,7 +212,27 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
         sel = (rho > 0.5 * r) & (rho < 1.5 * r) & (cosang > math.cos(math.radians(cfg.cap_half_angle_deg)))
         if sel.sum() < cfg.min_cap_points:
             return None
+        side = (d[sel, 0] * u[1] - d[sel, 1] * u[0]) / np.maximum(rho[sel], 1e-9)  # sin of the angle to u
+        if side.min() > -0.5 or side.max() < 0.5:  # the cap is not seen on both sides: hidden or cut
+            return None
         centre, r, res = fit_circle(bp_all[sel])
+    if elliptic_cap:
+        # the shadow's cap is a conic section of the light's cone around the tip, not a circle:
+        # a direct least-squares ellipse on the front half (±90°) of the cap locates its centre
+        d = bp_all - centre
+        rho = np.hypot(d[:, 0], d[:, 1])
+        cosang = (d @ u) / np.maximum(rho, 1e-9)
+        sel = (rho > 0.5 * r) & (rho < 1.6 * r) & (cosang > 0.0)
+        side = (d[:, 0] * u[1] - d[:, 1] * u[0]) / np.maximum(rho, 1e-9)
+        if sel.sum() >= cfg.min_cap_points and side[sel].min() < -0.8 and side[sel].max() > 0.8:
+            (ex, ey), (ea, eb), _ = cv2.fitEllipseDirect(bp_all[sel].astype(np.float32))
+            ec = np.array([ex, ey])
+            if np.linalg.norm(ec - centre) < 0.5 * r and 1.2 * r < min(ea, eb) and max(ea, eb) < 4 * r:
+                centre = ec
+    # the band behind the cap must be there: a stub cut by the rim has no reliable line
+    sb = (xy - centre) @ u
+    if np.count_nonzero((sb < -0.2 * r) & (sb > -1.2 * r)) < 1.0 * r * r:
+        return None
     tip_end = centre + r * u
     if not (margin <= tip_end[0] <= W - 1 - margin and margin <= tip_end[1] <= H - 1 - margin):
         return None
@@ -220,8 +244,11 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
 
 
 def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, float, float] | None = None,
-                     cfg: FeatureConfig = FeatureConfig()) -> Features:
-    """All features of a (H, W) label mask (DESIGN §2 classes); ``trocar`` (col, row) px."""
+                     cfg: FeatureConfig = FeatureConfig(), blobs: bool = True) -> Features:
+    """All features of a (H, W) label mask (DESIGN §2 classes); ``trocar`` (col, row) px.
+
+    ``blobs=False`` skips the target / target-shadow centroids (hand-marked in the closed loop).
+    """
     labels = np.asarray(labels)
     if labels.ndim != 2:
         raise ValueError(f"labels must be a (H, W) label mask; got shape {labels.shape}")
@@ -229,7 +256,10 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
     trocar = np.asarray(trocar, float)
     can = labels == CANNULA
     tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale)
-    sh = extract_line(labels == CANNULA_SHADOW, trocar, occluder=can, fov=fov, cfg=cfg, scale=scale)
+    sh = extract_line(labels == CANNULA_SHADOW, trocar, occluder=can, elliptic_cap=True, fov=fov, cfg=cfg,
+                      scale=scale)
+    if not blobs:
+        return Features(tip, sh, None, None)
     amin = cfg.min_blob_area * scale * scale
     tgt = blob_centroid(labels == TARGET, amin)
     tsh = blob_centroid(labels == TARGET_SHADOW, amin)

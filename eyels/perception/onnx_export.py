@@ -18,15 +18,37 @@ import torch
 OPSET = 17
 
 
-def export_onnx(model: torch.nn.Module, input_size: int, out: str | Path | BinaryIO) -> None:
-    """Export ``model`` (eval mode) for (N, 3, S, S) float32 input named ``image``, output ``logits``."""
+class WithLabels(torch.nn.Module):
+    """The net plus its post-processing: logits at input size and the (N, H, W) uint8 label map of the
+    logits upsampled bilinearly to the ``frame_size`` frame (ONNX Runtime does this far faster than numpy)."""
+
+    def __init__(self, model: torch.nn.Module, frame_size: int):
+        super().__init__()
+        self.model = model
+        self.frame_size = int(frame_size)
+
+    def forward(self, x: torch.Tensor):
+        logits = self.model(x)
+        up = torch.nn.functional.interpolate(logits, size=(self.frame_size, self.frame_size), mode="bilinear",
+                                             align_corners=False)
+        return logits, up.argmax(1).to(torch.uint8)
+
+
+def export_onnx(model: torch.nn.Module, input_size: int, out: str | Path | BinaryIO,
+                frame_size: int | None = None) -> None:
+    """Export ``model`` (eval mode) for (N, 3, S, S) float32 input ``image``, output ``logits``
+    (and ``labels`` at ``frame_size`` px when given, see :class:`WithLabels`)."""
     model = model.eval()
     x = torch.zeros(1, 3, input_size, input_size)
+    names = ["logits"]
+    if frame_size is not None:
+        model = WithLabels(model, frame_size).eval()
+        names.append("labels")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         # the TorchScript exporter: no onnxscript/dynamo graph capture needed for this plain conv net
-        torch.onnx.export(model, (x,), out, dynamo=False, input_names=["image"], output_names=["logits"],
-                          opset_version=OPSET, dynamic_axes={"image": {0: "batch"}, "logits": {0: "batch"}},
+        torch.onnx.export(model, (x,), out, dynamo=False, input_names=["image"], output_names=names,
+                          opset_version=OPSET, dynamic_axes={"image": {0: "batch"}, **{n: {0: "batch"} for n in names}},
                           do_constant_folding=True)
 
 
@@ -39,7 +61,7 @@ def max_logit_diff(model: torch.nn.Module, onnx_bytes: bytes, input_size: int, n
     x = torch.rand(n, 3, input_size, input_size, generator=g)
     with torch.inference_mode():
         ref = model.eval()(x).numpy()
-    got = sess.run(None, {"image": x.numpy()})[0]
+    got = sess.run(["logits"], {"image": x.numpy()})[0]
     return float(np.max(np.abs(ref - got)))
 
 

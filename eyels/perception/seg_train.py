@@ -190,11 +190,16 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
                                                 pct_start=float(tc.get("warmup", 0.1)))
     aug = build_augment(OmegaConf.to_container(tc.augment, resolve=True) if tc.get("augment") else None, size)
     cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+    # what a resumed run must share with the interrupted one (not the stop condition itself)
+    key_cfg = OmegaConf.to_container(cfg, resolve=True)
+    key_cfg["train"] = {k: v for k, v in key_cfg["train"].items() if k not in ("max_minutes", "resume")}
+    key_cfg.pop("out_dir", None)
+    resume_key = json.dumps(key_cfg, sort_keys=True, default=str)
     last = out_dir / "last.pt"
     step, elapsed, best = 0, 0.0, None
     if bool(tc.resume) and last.is_file():
         st = torch.load(last, map_location="cpu", weights_only=False)
-        if st.get("cfg_yaml") == cfg_yaml:
+        if st.get("resume_key") == resume_key:
             model.load_state_dict(st["model"])
             opt.load_state_dict(st["opt"])
             sched.load_state_dict(st["sched"])
@@ -215,7 +220,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
 
     def save_state() -> None:
         st = {"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
-              "elapsed": elapsed + (time.perf_counter() - t0), "cfg_yaml": cfg_yaml}
+              "elapsed": elapsed + (time.perf_counter() - t0), "resume_key": resume_key}
         write_with(last, lambda tmp: torch.save(st, tmp))
 
     def validate() -> dict:
@@ -248,7 +253,9 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
         bar.update(1)
         bar.set_postfix(ce=f"{run_ce:.3f}", dice=f"{run_dice:.3f}")
         row = None
-        if step % int(tc.log_every) == 0 or step == steps:
+        max_min = tc.get("max_minutes")
+        stop = max_min is not None and (elapsed + time.perf_counter() - t0) > 60 * float(max_min)
+        if step % int(tc.log_every) == 0 or step == steps or stop:
             row = {"step": step, "elapsed_s": f"{elapsed + time.perf_counter() - t0:.1f}",
                    "lr": f"{sched.get_last_lr()[0]:.3g}", "loss": f"{run_ce + float(tc.dice_weight) * run_dice:.4f}",
                    "ce": f"{run_ce:.4f}", "dice": f"{run_dice:.4f}"}
@@ -266,8 +273,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
             log(row)
         if step % int(tc.save_every) == 0 or step == steps:
             save_state()
-        max_min = tc.get("max_minutes")
-        if max_min is not None and (elapsed + time.perf_counter() - t0) > 60 * float(max_min):
+        if stop:
             tqdm.write(f"train.max_minutes = {max_min} reached at step {step}: stopping early")
             save_state()
             break

@@ -32,9 +32,10 @@ def library_versions() -> dict:
     import onnxruntime
     import torchmetrics
 
-    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
-            "opencv": cv2.__version__, "onnxruntime": onnxruntime.__version__,
-            "albumentations": albumentations.__version__, "torchmetrics": torchmetrics.__version__}
+    v = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
+         "opencv": cv2.__version__, "onnxruntime": onnxruntime.__version__,
+         "albumentations": albumentations.__version__, "torchmetrics": torchmetrics.__version__}
+    return {k: str(x) for k, x in v.items()}  # plain str: torch's TorchVersion is not weights_only-safe
 
 
 def save_checkpoint(path: str | Path, model: torch.nn.Module, model_cfg: Mapping, input_size: int,
@@ -53,7 +54,10 @@ def load_checkpoint(path: str | Path) -> dict:
         raise SegmenterError(f"segmenter checkpoint {str(p)!r} not found: train one with `python train/seg.py` "
                              "or point perception.checkpoint at an existing file")
     try:
-        blob = torch.load(p, map_location="cpu", weights_only=True)
+        from torch.torch_version import TorchVersion
+
+        with torch.serialization.safe_globals([TorchVersion]):
+            blob = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, not a torch file, ...
         raise SegmenterError(f"segmenter checkpoint {str(p)!r} is corrupt or not a torch file: "
                              f"{type(e).__name__}: {e}") from e
@@ -106,7 +110,7 @@ class Segmenter:
     """
 
     def __init__(self, checkpoint: str | Path, backend: str = "torch", threads: int = 2,
-                 onnx_path: str | Path | None = None):
+                 onnx_path: str | Path | None = None, frame_size: int | None = 512):
         if backend not in BACKENDS:
             raise SegmenterError(f"perception.backend = {backend!r}; allowed: {list(BACKENDS)}")
         if not (isinstance(threads, int) and threads >= 1):
@@ -134,7 +138,7 @@ class Segmenter:
                 data = Path(onnx_path).read_bytes()
             if data is None:
                 buf = io.BytesIO()
-                export_onnx(self.model, self.input_size, buf)
+                export_onnx(self.model, self.input_size, buf, frame_size=frame_size)
                 data = buf.getvalue()
                 if onnx_path is not None:
                     from eyels.io import write_bytes
@@ -149,11 +153,13 @@ class Segmenter:
             except Exception as e:
                 raise SegmenterError(f"ONNX model for {str(self.checkpoint)!r} could not be loaded: {e}") from e
             self._input_name = self._session.get_inputs()[0].name
+            outs = [o.name for o in self._session.get_outputs()]
+            self._label_size = frame_size if "labels" in outs else None
 
     def run(self, x: np.ndarray) -> np.ndarray:
         """(N, 3, S, S) float32 → (N, C, S, S) float32 logits at the net's input size."""
         if self._session is not None:
-            return self._session.run(None, {self._input_name: np.ascontiguousarray(x, np.float32)})[0]
+            return self._session.run(["logits"], {self._input_name: np.ascontiguousarray(x, np.float32)})[0]
         with torch.inference_mode():
             t = torch.from_numpy(np.ascontiguousarray(x, np.float32)).contiguous(memory_format=torch.channels_last)
             return self.model(t).float().contiguous().numpy()
@@ -167,5 +173,8 @@ class Segmenter:
         return upsample_logits(self.logits(image), image.shape[:2])
 
     def predict(self, image: np.ndarray) -> np.ndarray:
-        """(H, W) uint8 label mask (DESIGN §2 classes) at the frame's size."""
+        """(H, W) uint8 label mask (DESIGN §2 classes) at the frame's size: argmax of the upsampled logits."""
+        if self._session is not None and self._label_size == image.shape[0] == image.shape[1]:
+            x = preprocess(image, self.input_size)
+            return self._session.run(["labels"], {self._input_name: x})[0][0]
         return np.argmax(self.frame_logits(image), axis=2).astype(np.uint8)

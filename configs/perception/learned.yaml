@@ -1,0 +1,11 @@
+# Learned perception: render → segment (checkpoints/segmenter.pt) → masks → tips → Observation.
+# Target, target shadow, light tip and trocar stay hand-marked (paper's model test).
+_target_: eyels.perception.learned.LearnedPerception
+checkpoint: checkpoints/segmenter.pt   # relative paths: working directory first, then the repository root
+backend: torch            # torch | onnx (ONNX Runtime; exported from the checkpoint on first use)
+threads: 2                # CPU threads of the net
+onnx_path: null           # cache the exported ONNX model here (null: in memory)
+trocar: given             # given (hand-marked) | estimated (least squares from probing lines)
+mark_error_px: 0.0        # Gaussian error of the hand marks (px of the actual frame)
+probe_span_deg: 1.0       # trocar probing: azimuth ± this span
+features: {}              # overrides of eyels.perception.features.FeatureConfig (px at 1024)

@@ -1,0 +1,118 @@
+"""Learned perception: render the frame → segment it → masks → features → :class:`Observation`.
+
+The cannula tip and direction and the shadow tip and direction come from the segmenter's masks
+(:mod:`eyels.perception.features`); the target, target shadow, light-probe tip and trocar stay hand
+marked (:func:`eyels.perception.marks.hand_marks`), as in the paper's model test. A tip the masks do
+not show is ``None`` ("not visible"), never a guess.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from eyels import geometry as g
+from eyels.perception.features import FeatureConfig, extract_features, observation_from_features
+from eyels.perception.marks import hand_marks
+from eyels.perception.observation import Observation
+from eyels.perception.segmenter import Segmenter, SegmenterError
+from eyels.scene import Scene
+
+TROCAR_MODES = ("given", "estimated")
+_ROOT = Path(__file__).resolve().parents[2]
+
+
+class LearnedPerceptionError(ValueError):
+    """A learned-perception option out of range."""
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A relative checkpoint path is looked up in the working directory, then in the repository root."""
+    p = Path(path).expanduser()
+    if p.is_absolute() or p.is_file():
+        return p
+    alt = _ROOT / p
+    return alt if alt.is_file() else p
+
+
+class LearnedPerception:
+    """Implements :class:`eyels.perception.base.Perception` with the segmenter.
+
+    ``checkpoint``: the segmenter (``checkpoints/segmenter.pt``); ``backend``: 'torch' | 'onnx';
+    ``threads``: CPU threads of the net; ``onnx_path``: where to cache the exported ONNX model (None: in
+    memory); ``trocar``: 'given' (hand-marked) | 'estimated' (the closed loop probes and calls
+    :meth:`set_trocar`); ``mark_error_px``: Gaussian hand-marking error; ``features``: overrides of
+    :class:`~eyels.perception.features.FeatureConfig`; ``render_cfg``: the renderer's settings (the
+    closed loop passes ``cfg.render``).
+    """
+
+    def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 2,
+                 onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
+                 probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None, **_ignored):
+        if _ignored:
+            raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
+                                         "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
+                                         "features")
+        if trocar not in TROCAR_MODES:
+            raise LearnedPerceptionError(f"perception.trocar = {trocar!r}: allowed {list(TROCAR_MODES)}")
+        if not 0.0 <= float(mark_error_px) <= 50.0:
+            raise LearnedPerceptionError(f"perception.mark_error_px = {mark_error_px}: allowed [0, 50] px")
+        if not 0.0 < float(probe_span_deg) <= 10.0:
+            raise LearnedPerceptionError(f"perception.probe_span_deg = {probe_span_deg}: allowed (0, 10] deg")
+        try:
+            self.fcfg = FeatureConfig(**dict(features or {})).validate()
+        except TypeError as e:
+            raise LearnedPerceptionError(f"perception.features: {e}") from e
+        from eyels.render import Renderer, render_config_from
+
+        self.renderer = Renderer(render_config_from(render_cfg))
+        self.segmenter = Segmenter(resolve_checkpoint(checkpoint), backend=backend, threads=int(threads),
+                                   onnx_path=onnx_path)
+        self.trocar = trocar
+        self.mark_error_px = float(mark_error_px)
+        self.probe_span_deg = float(probe_span_deg)
+        self.trocar_override: np.ndarray | None = None
+        self._marks = None
+        self._key = None
+        self.timings = {"render": 0.0, "segment": 0.0, "features": 0.0, "frames": 0}
+
+    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+        """Take the hand marks (target, target shadow, light tip, trocar) and the field of view."""
+        self._marks = hand_marks(scene, rng if self.mark_error_px > 0 else None, self.mark_error_px)
+        self.trocar_override = None
+        cam = scene.camera
+        self._fov = (float(cam.center), float(cam.center), float(g.fov_radius_px(cam, scene.visible_radius,
+                                                                                  scene.eye_radius)))
+        self._key = (scene.camera, scene.light, scene.rcm, scene.target)
+
+    def set_trocar(self, trocar_px) -> None:
+        """Use ``trocar_px`` (e.g. a least-squares estimate) as the trocar from now on."""
+        self.trocar_override = np.array([float(trocar_px[0]), float(trocar_px[1])])
+
+    def observe(self, scene: Scene, rng: np.random.Generator) -> Observation:
+        """Render the frame at the scene's pose, segment it and read the tips off the masks."""
+        if self._key != (scene.camera, scene.light, scene.rcm, scene.target):
+            self.reset(scene, rng)
+        t0 = time.perf_counter()
+        frame = self.renderer.render(scene, rng)
+        t1 = time.perf_counter()
+        labels = self.segmenter.predict(frame.image)
+        t2 = time.perf_counter()
+        marks = self._marks
+        if self.trocar_override is not None:
+            from dataclasses import replace
+
+            marks = replace(marks, trocar=self.trocar_override)
+        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=self.fcfg, blobs=False)
+        t3 = time.perf_counter()
+        tm = self.timings
+        tm["render"] += t1 - t0
+        tm["segment"] += t2 - t1
+        tm["features"] += t3 - t2
+        tm["frames"] += 1
+        return observation_from_features(feats, marks, scene.camera.size)
+
+
+__all__ = ["LearnedPerception", "LearnedPerceptionError", "SegmenterError", "resolve_checkpoint"]

@@ -1,0 +1,155 @@
+"""Masks → tips: analytic capsules, robustness (spurious blobs, missing masks, cut tips), GT masks of
+rendered frames → keypoints within 1 px."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from eyels.perception.features import (FeatureConfig, boundary_points, extract_features, extract_line,
+                                       fit_circle, observation_from_features)
+from eyels.perception.marks import HandMarks
+
+
+def capsule(size: int, tip, angle_deg: float, hw: float, length: float) -> np.ndarray:
+    """Boolean mask of a band of half-width ``hw`` ending in a half disc centred on ``tip`` (pixel centres)."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(float)
+    d = np.array([math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))])
+    du = (xx - tip[0]) * d[0] + (yy - tip[1]) * d[1]
+    dv = -(xx - tip[0]) * d[1] + (yy - tip[1]) * d[0]
+    t = np.clip(du, -length, 0.0)
+    return (du - t) ** 2 + dv**2 <= hw * hw
+
+
+def _trocar(tip, angle_deg, dist=400.0):
+    d = np.array([math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))])
+    return np.asarray(tip) - dist * d
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_capsule_tip_subpixel(seed):
+    rng = np.random.default_rng(seed)
+    tip = rng.uniform(180, 330, 2)
+    ang = rng.uniform(0, 360)
+    hw = rng.uniform(9, 16)
+    m = capsule(512, tip, ang, hw, 220)
+    f = extract_line(m, _trocar(tip, ang))
+    assert f is not None
+    assert np.linalg.norm(f.tip - tip) < 0.5
+    d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
+    assert f.direction @ d > math.cos(math.radians(1.0))  # points to the tip, within 1°
+    assert abs(f.half_width - hw) < 0.6
+
+
+def test_orientation_follows_trocar():
+    tip = np.array([300.0, 256.0])
+    m = capsule(512, tip, 0.0, 12, 150)
+    f = extract_line(m, np.array([-50.0, 256.0]))
+    back = extract_line(m, np.array([600.0, 256.0]))  # trocar on the other side: the other end is the tip
+    assert np.linalg.norm(f.tip - tip) < 0.5
+    assert back is not None and np.linalg.norm(back.tip - (tip - [150, 0])) < 0.5
+
+
+def test_spurious_blobs_are_ignored():
+    tip = np.array([260.0, 240.0])
+    m = capsule(512, tip, 20.0, 12, 200)
+    m[400:410, 400:412] = True  # a small false blob
+    m[30:36, 200:240] = True
+    f = extract_line(m, _trocar(tip, 20.0))
+    assert f is not None and np.linalg.norm(f.tip - tip) < 0.5
+
+
+def test_missing_or_tiny_mask_is_not_visible():
+    assert extract_line(np.zeros((512, 512), bool), np.array([0.0, 0.0])) is None
+    m = np.zeros((512, 512), bool)
+    m[100:104, 100:104] = True
+    assert extract_line(m, np.array([0.0, 0.0])) is None
+    labels = np.zeros((512, 512), np.uint8)
+    f = extract_features(labels, np.array([0.0, 256.0]))
+    assert f.tip is None and f.shadow is None and f.target is None and f.target_shadow is None
+
+
+def test_tip_cut_by_frame_or_fov_is_not_visible():
+    tip = np.array([520.0, 256.0])  # beyond the right edge: the mask ends at the frame
+    m = capsule(512, tip, 0.0, 12, 300)
+    assert extract_line(m, np.array([-100.0, 256.0])) is None
+    tip = np.array([300.0, 256.0])
+    m = capsule(512, tip, 0.0, 12, 200)
+    fov = (255.5, 255.5, 50.0)  # the cap's front lies outside this field of view
+    m &= np.hypot(*(np.mgrid[0:512, 0:512][::-1] - 255.5)) < 50
+    assert extract_line(m, np.array([-100.0, 256.0]), fov=fov) is None
+
+
+def test_occluded_edges_are_not_used():
+    # shadow capsule whose cap is half covered by the cannula: edges against the occluder are skipped
+    tip = np.array([250.0, 250.0])
+    sh = capsule(512, tip, 0.0, 16, 200)
+    occ = capsule(512, np.array([262.0, 300.0]), -90.0, 12, 300) & ~np.zeros_like(sh)
+    occ &= np.abs(np.mgrid[0:512, 0:512][1] - 262.0) < 4  # a thin vertical bar over the cap's front
+    vis = sh & ~occ
+    f = extract_line(vis, _trocar(tip, 0.0), occluder=occ)
+    assert f is not None and np.linalg.norm(f.tip - tip) < 1.0
+
+
+def test_fit_circle_and_boundary_points():
+    t = np.linspace(0, np.pi, 50)
+    pts = np.stack([10 + 7 * np.cos(t), -3 + 7 * np.sin(t)], 1)
+    c, r, res = fit_circle(pts)
+    assert np.allclose(c, [10, -3], atol=1e-6) and abs(r - 7) < 1e-6 and res < 1e-6
+    m = np.zeros((5, 5), bool)
+    m[1:4, 1:4] = True
+    bp = boundary_points(m, ~m)
+    assert len(bp) == 12 and np.all((bp >= 0.5) & (bp <= 3.5))
+
+
+def test_feature_config_validation():
+    with pytest.raises(ValueError, match="cap_half_angle_deg"):
+        FeatureConfig(cap_half_angle_deg=5).validate()
+    with pytest.raises(ValueError, match="min_line_area"):
+        FeatureConfig(min_line_area=-1).validate()
+    with pytest.raises(ValueError, match="labels"):
+        extract_features(np.zeros((4, 4, 3)), np.zeros(2))
+
+
+def test_observation_uses_hand_marks_and_measured_tips():
+    tip = np.array([260.0, 240.0])
+    labels = capsule(512, tip, 10.0, 12, 200).astype(np.uint8)
+    f = extract_features(labels, _trocar(tip, 10.0))
+    marks = HandMarks(np.array([1.0, 2.0]), np.array([3.0, 4.0]), np.array([5.0, 6.0]), _trocar(tip, 10.0))
+    obs = observation_from_features(f, marks, 512)
+    assert obs.cannula_visible and not obs.shadow_visible
+    assert np.linalg.norm(obs.tip - tip) < 0.5 and np.allclose(obs.target, [1, 2])
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """GT masks and keypoints of rendered frames across an approach (two textures)."""
+    from eyels.perception.seg_data import frame_set
+
+    return frame_set("render", 4242, 40, {}, {}, cache_dir=None, progress=False, frames_per_texture=20)
+
+
+def test_gt_masks_to_keypoints_within_1px(rendered):
+    fs = rendered
+    tip_err, sh_err = [], []
+    for k in range(len(fs)):
+        kp = fs.keypoints[k]
+        f = extract_features(fs.masks[k], kp[5, :2], fov=tuple(float(v) for v in fs.fov[k]))
+        cx, cy, R = fs.fov[k]
+        cap_inside = math.hypot(kp[0, 0] - cx, kp[0, 1] - cy) + 16 < R  # the whole cap is in view
+        if kp[0, 2] > 0.5:
+            assert f.tip is not None or not cap_inside, f"frame {k}: visible cannula tip not found"
+            if f.tip is not None:
+                tip_err.append(np.linalg.norm(f.tip.tip - kp[0, :2]))
+        elif f.tip is not None:
+            pytest.fail(f"frame {k}: a tip was reported where the ground truth says hidden")
+        if kp[1, 2] > 0.5 and f.shadow is not None:
+            sh_err.append(np.linalg.norm(f.shadow.tip - kp[1, :2]))
+    tip_err, sh_err = np.array(tip_err), np.array(sh_err)
+    assert len(tip_err) >= 30 and tip_err.max() < 1.0
+    # the shadow's cap is a conic section of the light's cone, not a circle: its fitted centre is
+    # sub-pixel on most frames but not all (measured on 300 frames: median 0.41 px, p95 1.3 px)
+    assert len(sh_err) >= 10
+    assert np.median(sh_err) < 0.7 and np.mean(sh_err < 1.0) >= 0.7 and sh_err.max() < 2.5, np.round(sh_err, 2)

@@ -1,0 +1,85 @@
+"""Learned perception: built by Hydra like the closed loop does, reset/observe → Observation, errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from eyels.perception.learned import LearnedPerception, LearnedPerceptionError
+from eyels.perception.model import build_model
+from eyels.perception.observation import Observation
+from eyels.perception.segmenter import SegmenterError, save_checkpoint
+from eyels.scene import SceneConfig, episode_rng, sample_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "checkpoints" / "segmenter.pt"
+
+
+@pytest.fixture()
+def tiny_ckpt(tmp_path):
+    torch.manual_seed(0)
+    cfg = {"name": "unet", "channels": [8, 16], "unshuffle": 4, "enc_convs": 1, "dec_convs": 1}
+    save_checkpoint(tmp_path / "tiny.pt", build_model(**cfg), cfg, 128)
+    return tmp_path / "tiny.pt"
+
+
+def _perception(**over):
+    cfg = OmegaConf.load(ROOT / "configs" / "perception" / "learned.yaml")
+    cfg = OmegaConf.merge(cfg, over)
+    return instantiate(OmegaConf.to_container(cfg, resolve=True), render_cfg={}, _convert_="all")
+
+
+def test_instantiate_reset_observe(tiny_ckpt):
+    p = _perception(checkpoint=str(tiny_ckpt), threads=1)
+    assert isinstance(p, LearnedPerception)
+    rng = episode_rng(3, 0)
+    scene = sample_scene(rng, SceneConfig())
+    p.reset(scene, rng)
+    obs = p.observe(scene, rng)
+    assert isinstance(obs, Observation) and obs.size == 512
+    # hand marks, not the masks, give the static points
+    from eyels.perception.marks import hand_marks
+
+    m = hand_marks(scene)
+    np.testing.assert_allclose(obs.target, m.target)
+    np.testing.assert_allclose(obs.trocar, m.trocar)
+    assert p.timings["frames"] == 1 and p.timings["render"] > 0
+    p.set_trocar([1.0, 2.0])
+    assert np.allclose(p.observe(scene, rng).trocar, [1, 2])
+
+
+def test_errors(tiny_ckpt, tmp_path):
+    with pytest.raises(SegmenterError, match="not found"):
+        LearnedPerception(checkpoint=str(tmp_path / "missing.pt"))
+    with pytest.raises(Exception, match="not found"):  # through Hydra, as the closed loop builds it
+        _perception(checkpoint=str(tmp_path / "missing.pt"))
+    with pytest.raises(LearnedPerceptionError, match="trocar"):
+        LearnedPerception(checkpoint=str(tiny_ckpt), trocar="guessed")
+    with pytest.raises(LearnedPerceptionError, match="unknown"):
+        LearnedPerception(checkpoint=str(tiny_ckpt), colour="red")
+    with pytest.raises(LearnedPerceptionError, match="features"):
+        LearnedPerception(checkpoint=str(tiny_ckpt), features={"nope": 1})
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped checkpoint")
+@pytest.mark.parametrize("backend", ["torch", "onnx"])
+def test_shipped_checkpoint_finds_the_tip(backend):
+    """With the shipped weights the tip read off the masks is near the true projection."""
+    from eyels import geometry as g
+
+    p = _perception(backend=backend, threads=1)
+    errs = []
+    for k in range(4):
+        rng = episode_rng(777, k)
+        scene = sample_scene(rng, SceneConfig())
+        p.reset(scene, rng)
+        obs = p.observe(scene, rng)
+        true = g.project(scene.camera, scene.tip)
+        if obs.tip is not None:
+            errs.append(np.linalg.norm(obs.tip - true))
+    assert len(errs) >= 3 and np.median(errs) < 3.0, errs

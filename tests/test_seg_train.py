@@ -1,0 +1,91 @@
+"""train/seg.py: a smoke training run, resume after an interruption, mode=eval's metrics.json, the CLI.
+
+Synthetic toy frames (no renderer) and the tiny model keep these fast; the rendered-data path is
+exercised by `python train/seg.py train=smoke` (CI) and the shipped checkpoint's evaluation.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from eyels.perception.seg_train import evaluate_checkpoint, train_segmenter
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = str(ROOT / "configs")
+
+
+def _cfg(tmp: Path, *extra: str):
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        return compose("seg", overrides=["train=smoke", "data.source=synthetic", "data.cache_dir=null",
+                                         "data.num_frames=8", "val.num_frames=3", "threads=1",
+                                         f"checkpoint={tmp / 'seg.pt'}", *extra])
+
+
+def test_default_config_composes():
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        cfg = compose("seg")
+    assert cfg.mode == "train" and cfg.model.name == "unet" and cfg.data.source == "render"
+    assert cfg.checkpoint == "checkpoints/segmenter.pt" and cfg.train.steps >= 100 and cfg.threads == 2
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        smoke = compose("seg", overrides=["train=smoke"])
+    assert smoke.train.name == "smoke" and smoke.data.num_frames < 50 and "checkpoints/" not in smoke.checkpoint
+
+
+def test_smoke_train_writes_checkpoint_card_log_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    m = train_segmenter(_cfg(tmp_path, "train.steps=6", "train.val_every=3", "train.log_every=2"), out)
+    assert (tmp_path / "seg.pt").is_file() and (tmp_path / "seg.md").is_file()
+    card = (tmp_path / "seg.md").read_text()
+    assert "IoU" in card and "torch" in card and "seed" in card
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert [int(r["step"]) for r in rows] == [2, 3, 4, 6]
+    assert rows[-1]["val_iou_cannula"] != "" and float(rows[0]["loss"]) > 0
+    assert set(m["iou"]) >= {"cannula", "cannula_shadow", "target", "target_shadow"}
+    # an interrupted run (max_minutes = 0 stops after one step) resumes where it stopped
+    out2 = tmp_path / "run2"
+    m1 = train_segmenter(_cfg(tmp_path, "train.steps=6", "train.max_minutes=0"), out2)
+    assert m1["steps_done"] == 1
+    m2 = train_segmenter(_cfg(tmp_path, "train.steps=6"), out2)
+    assert m2["steps_done"] == 6
+    steps = [int(r["step"]) for r in csv.DictReader(open(out2 / "log.csv"))]
+    assert steps[0] == 1 and steps[-1] == 6 and len(steps) == len(set(steps))
+
+
+def test_eval_mode_writes_metrics_json(tmp_path):
+    train_segmenter(_cfg(tmp_path, "train.steps=3"), tmp_path / "run")
+    cfg = _cfg(tmp_path, "mode=eval", "data.seed=5", "data.num_frames=4")
+    evaluate_checkpoint(cfg, tmp_path / "ev")
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    for key in ("iou", "dice"):
+        assert set(m[key]) == {"background", "cannula", "cannula_shadow", "target", "target_shadow"}
+        assert all(0.0 <= v <= 1.0 for v in m[key].values())
+    assert "map50" in m and "map50_95" in m
+    for key in ("tip_px", "shadow_tip_px"):
+        assert {"median", "p95"} <= set(m[key])
+    assert m["frames_per_s"] > 0 and m["data"]["seed"] == 5 and m["num_frames"] == 4
+
+
+def test_bad_values_fail_early(tmp_path):
+    with pytest.raises(ValueError, match="train.steps"):
+        train_segmenter(_cfg(tmp_path, "train.steps=0"), tmp_path / "r")
+    with pytest.raises(ValueError, match="data.source"):
+        train_segmenter(_cfg(tmp_path, "data.source=camera"), tmp_path / "r")
+
+
+def test_cli_smoke(tmp_path):
+    env = {**os.environ, "NO_ALBUMENTATIONS_UPDATE": "1", "MPLBACKEND": "Agg"}
+    r = subprocess.run([sys.executable, "train/seg.py", "train=smoke", "data.source=synthetic", "data.cache_dir=null",
+                        "data.num_frames=6", "val.num_frames=2", "train.steps=4", "threads=1",
+                        f"checkpoint={tmp_path / 's.pt'}", f"out_dir={tmp_path / 'o'}",
+                        f"hydra.run.dir={tmp_path / 'h'}"], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "s.pt").is_file() and (tmp_path / "o" / "metrics.json").is_file()
