@@ -5,6 +5,9 @@ defaults:
   - render: default
   - controller: paper
   - perception: oracle
+  - noise: none            # perception.noise_px / drop_prob / ... (eyels.perception.noisy)
+  - robust: auto           # temporal gate, holds, degenerate light (eyels.control.robust)
+  - light_control: "off"   # light_control=auto moves the light (eyels.light)
   - eval: default
   - optional experiment: null
 

@@ -42,6 +42,15 @@ def make_controller(cfg: Mapping) -> Controller:
         d = dict(cfg)
     except (TypeError, ValueError):
         raise ControlConfigError(f"controller config must be a mapping with a 'name', got {cfg!r}") from None
+    # ``robust`` (configs/robust/, helper T): the temporal gate / degenerate-light wrapper; popped here so
+    # no controller sees it; ``enabled: auto`` is resolved by closed_loop.make_payload (unresolved: off)
+    robust = d.pop("robust", None)
+    if robust is not None:
+        from eyels.control.robust import RobustController, robust_config_from
+
+        enabled, robust_cfg = robust_config_from(robust)
+        if enabled is True:
+            return RobustController(make_controller(d), robust_cfg)
     name = d.get("name")
     if name not in REGISTRY:
         raise ControlConfigError(f"unknown controller name {name!r}; valid names: {sorted(REGISTRY)}")

@@ -1,0 +1,18 @@
+# @package controller.robust.light_control
+# Light control (eyels.light), merged into controller.robust.light_control. off: a degenerate light
+# (Fig. 9) stops the episode safely (outcome lost, reason "degenerate light: ...").
+mode: "off"
+step_deg: 2.0               # light-probe pivot step about its own trocar (deg per frame)
+max_steps: 120              # light-probe frames per repositioning
+max_moves: 2                # repositionings per episode
+separable_sin: 0.5          # stop once |sin| at the target reaches this (30°) ...
+separable_tip_sin: 0.35     # ... and at the cannula tip this (20.5°)
+margin_mm: 1.0              # the light tip stays this far inside the eye ...
+cannula_clearance_mm: 1.0   # ... and this far from the cannula's shaft
+fov_margin_px: 20.0         # the target shadow this far inside the field of view (px at 1024)
+fov_radius_frac: 0.95
+lit_margin_deg: 5.0         # the target's and the tip's shadows this far inside the light cone
+approach_mm: 1.0            # shadows of the points this far above the target / the retina below the tip: visible, lit
+retract_mm: 2.0             # mid-approach: back the cannula out this far (ΔR out) before moving the light;
+                            # the restarted controller knows nothing of its height
+retract_step_mm: 0.25

@@ -1,0 +1,24 @@
+# @package controller.robust
+# The robust controller wrapper (eyels.control.robust), merged into controller.robust: temporal gating
+# of the tip / shadow-tip keypoints, holds (never a blind motion), the degenerate-light safety (Fig. 9).
+# enabled: auto = on for every perception but the oracle (so oracle results do not change), and on
+# whenever light_control=auto. Pixel values at 1024 px.
+enabled: auto
+hold_patience: 8            # frames a needed keypoint may stay missing (held, no motion) before outcome lost
+temporal:                   # eyels.perception.temporal.TemporalConfig
+  enabled: true
+  slack_px: 12.0            # jitter allowed on top of what the last commands explain (px at 1024)
+  px_per_mm: 100.0          # image px per mm of tip motion, an upper bound (px at 1024)
+  shadow_gain: 4.0          # shadow bound = this × max(1, |cs − lp| / |c − lp|) × the tip's bound
+  r_default_mm: 24.0        # insertion depth assumed without joint readings
+  command_margin: 1.5       # × the commanded motion (actuation noise, backlash)
+  history: 3                # bound over the last this many commands (covers latency ≤ 2 frames)
+  reacquire_frames: 3       # rejected measurements that agree this many frames in a row become the track
+  average_px: 0.0           # average keypoints while the motion bound since the window start ≤ this (0: off)
+  average_max: 8
+degenerate:                 # eyels.control.robust.DegenerateConfig
+  enabled: true
+  min_sin: 0.25             # |sin| between the light line and the cannula's image line below this: degenerate
+  at_target: true           # first frame: check the configuration at the target from the hand marks
+  esp_min_deg: 2.0          # p_esp controllers (paper): shadow line within this of l_lp→t: ill-defined
+  patience: 3               # frames in a row before a runtime check fires

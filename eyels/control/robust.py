@@ -1,0 +1,419 @@
+"""A controller wrapper for learned perception: temporal gating, holds, the degenerate-light safety.
+
+``RobustController(inner, cfg)`` wraps any registered controller (built by
+:func:`eyels.control.make_controller` when ``controller.robust.enabled`` is true). Per frame:
+
+1. **Gate** the tip and shadow-tip keypoints (:mod:`eyels.perception.temporal`): a jump larger than
+   the last commands can explain is treated as missing this frame.
+2. **Hold** (no motion at all) while the cannula is missing, or while the cannula shadow is missing
+   and the inner controller *needs* it now (:func:`needs_shadow`); after ``hold_patience`` frames in a
+   row: abort, outcome ``lost``, with the reason. The inner controller does not see a held frame.
+3. **Degenerate light** (paper Fig. 9; :func:`degenerate_reason`): the light tip's image on the
+   cannula's image line, seen from the target (first frame, from the hand marks) or from the tip
+   (while a needed shadow is missing, or one the inner controller waits for: :func:`waits_for_shadow`), or — for controllers using p_esp — the shadow
+   line within ``esp_min_deg`` of l_lp→t: abort with ``degenerate light: ...``. With
+   ``light_control.mode = auto`` the cannula first backs out ``retract_mm`` (mid-approach only), then
+   the closed loop calls :meth:`RobustController.recover`, which moves the light probe
+   (:func:`eyels.light.reposition`), re-takes the hand marks and restarts the inner controller.
+4. Otherwise the inner controller decides on the filtered Observation.
+
+``needs_shadow``: an inner controller may answer itself with a method ``needs_shadow(memory) -> bool``;
+for ``paper`` and ``servo`` (which have none yet) the answer is read from their memory here (see
+:func:`needs_shadow`); any other controller needs it once a shadow has been seen. The wrapper's memory
+forwards unknown attributes to the inner memory (``esp``, ``h_flips``, ... for the closed loop's logs).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from eyels.control.base import ControlConfigError, scale_px
+from eyels.control.command import HOLD, Command
+from eyels.light import LightControlConfig, light_control_config_from, light_sine
+from eyels.perception.observation import Observation
+from eyels.perception.temporal import (FilterState, TemporalConfig, filter_observation, record_command,
+                                       temporal_config_from)
+
+DEGENERATE = "degenerate light"
+
+
+@dataclass(frozen=True)
+class DegenerateConfig:
+    """The degenerate-light detector (Fig. 9): sines of image angles, frames."""
+
+    enabled: bool = True
+    min_sin: float = 0.25  # |sin| of the angle between the light line and the cannula's image line below this: degenerate
+    at_target: bool = True  # check the configuration at the target on the first frame (hand marks only)
+    esp_min_deg: float = 2.0  # p_esp users: shadow line within this of l_lp→t is ill-defined
+    patience: int = 3  # frames in a row before the runtime checks fire
+
+    def validate(self) -> "DegenerateConfig":
+        if not 0.0 <= self.min_sin < 1.0:
+            raise ControlConfigError(f"controller.robust.degenerate.min_sin = {self.min_sin!r}: allowed [0, 1)")
+        if not 0.0 <= self.esp_min_deg < 45.0:
+            raise ControlConfigError(f"controller.robust.degenerate.esp_min_deg = {self.esp_min_deg!r}: "
+                                     "allowed [0, 45) deg")
+        if not (isinstance(self.patience, int) and 1 <= self.patience <= 1000):
+            raise ControlConfigError(f"controller.robust.degenerate.patience = {self.patience!r}: allowed [1, 1000]")
+        return self
+
+
+@dataclass(frozen=True)
+class RobustConfig:
+    """``controller.robust``: ``temporal`` None disables the gate; holds and the detector stay."""
+
+    temporal: TemporalConfig | None = field(default_factory=TemporalConfig)
+    degenerate: DegenerateConfig = field(default_factory=DegenerateConfig)
+    light: LightControlConfig = field(default_factory=LightControlConfig)
+    hold_patience: int = 8  # frames a needed keypoint may stay missing (held) before outcome lost
+    fov_radius_frac: float = 0.95  # the image's field-of-view circle, radius / half frame
+    rim_margin_px: float = 16.0  # a shadow last seen this close to the rim (+ its motion bound) may have left (px at 1024)
+
+    def validate(self) -> "RobustConfig":
+        if not (isinstance(self.hold_patience, int) and 1 <= self.hold_patience <= 10_000):
+            raise ControlConfigError(f"controller.robust.hold_patience = {self.hold_patience!r}: allowed [1, 10000]")
+        if not 0.1 <= self.fov_radius_frac <= 1.5:
+            raise ControlConfigError(f"controller.robust.fov_radius_frac = {self.fov_radius_frac!r}: allowed [0.1, 1.5]")
+        if not 0.0 <= self.rim_margin_px <= 500.0:
+            raise ControlConfigError(f"controller.robust.rim_margin_px = {self.rim_margin_px!r}: allowed [0, 500] px")
+        if self.temporal is not None:
+            self.temporal.validate()
+        self.degenerate.validate()
+        self.light.validate()
+        return self
+
+
+_ROBUST_KEYS = ("enabled", "hold_patience", "fov_radius_frac", "rim_margin_px", "temporal", "degenerate",
+                "light_control")
+
+
+def robust_config_from(mapping: Mapping | None) -> tuple[bool | str, RobustConfig]:
+    """(enabled, config) from the ``controller.robust`` mapping; unknown keys fail by name.
+
+    ``enabled``: true | false | "auto" (resolved by :func:`resolve_auto`); ``temporal.enabled: false``
+    switches the gate off alone.
+    """
+    d = dict(mapping or {})
+    unknown = sorted(set(d) - set(_ROBUST_KEYS))
+    if unknown:
+        raise ControlConfigError(f"unknown controller.robust key(s) {unknown}; allowed: {sorted(_ROBUST_KEYS)}")
+    enabled = d.get("enabled", "auto")
+    if enabled not in (True, False, "auto"):
+        raise ControlConfigError(f"controller.robust.enabled = {enabled!r}: allowed true, false, auto")
+    tmp = dict(d.get("temporal") or {})
+    t_on = tmp.pop("enabled", True)
+    if not isinstance(t_on, bool):
+        raise ControlConfigError(f"controller.robust.temporal.enabled = {t_on!r}: allowed true, false")
+    deg = dict(d.get("degenerate") or {})
+    known = {f.name for f in fields(DegenerateConfig)}
+    bad = sorted(set(deg) - known)
+    if bad:
+        raise ControlConfigError(f"unknown controller.robust.degenerate key(s) {bad}; allowed: {sorted(known)}")
+    try:
+        dcfg = DegenerateConfig(**{k: (v if k in ("enabled", "at_target") else
+                                       int(v) if k == "patience" else float(v)) for k, v in deg.items()})
+    except (TypeError, ValueError) as e:
+        raise ControlConfigError(f"controller.robust.degenerate: {e}") from None
+    cfg = RobustConfig(temporal=temporal_config_from(tmp) if t_on else None, degenerate=dcfg,
+                       light=light_control_config_from(d.get("light_control")),
+                       hold_patience=int(d.get("hold_patience", 8)),
+                       fov_radius_frac=float(d.get("fov_radius_frac", 0.95)),
+                       rim_margin_px=float(d.get("rim_margin_px", 16.0)))
+    cfg.validate()
+    if cfg.light.mode == "auto" and enabled is False:
+        raise ControlConfigError("light_control=auto needs the robust wrapper: controller.robust.enabled must be "
+                                 "true or auto, not false")
+    return enabled, cfg
+
+
+def resolve_auto(controller_cfg: dict, perception_cfg: Mapping | None) -> dict:
+    """``controller.robust.enabled: auto`` → true unless the perception is the oracle (so oracle
+    results do not change), or true whenever ``light_control.mode`` is auto. Returns a new dict."""
+    d = dict(controller_cfg)
+    rb = d.get("robust")
+    if not isinstance(rb, Mapping) or rb.get("enabled", "auto") != "auto":
+        return d
+    target = str((perception_cfg or {}).get("_target_", ""))
+    light_auto = str((rb.get("light_control") or {}).get("mode", "off")) == "auto"
+    d["robust"] = {**rb, "enabled": light_auto or not target.endswith("OraclePerception")}
+    return d
+
+
+# --------------------------------------------------------------------------- what the inner controller needs
+
+
+def needs_shadow(inner, memory, obs: Observation, seen: bool) -> bool:
+    """Does the inner controller need the cannula shadow in this frame (a missing one is then held)?
+
+    The inner controller's own ``needs_shadow(memory)`` when it has one. Otherwise, read from its memory:
+
+    - ``paper``: once a shadow was seen — unless it was last seen within σ_merge of the cannula's image
+      (it vanished under the cannula: the paper's own safety retreat handles that);
+    - ``servo``: while servoing on it (phases probe_shadow / slide / widen / guard) — not in its
+      endgame or near the end of the light ray (the shadow hides under the tip there by design), and
+      not when it was last seen closer than servo's own hiding distance (servo then backs up the ray);
+    - any other: once a shadow was seen (``memory.shadow_seen`` if it has one).
+    """
+    own = getattr(inner, "needs_shadow", None)
+    if callable(own):
+        return bool(own(memory))
+    name = getattr(inner, "name", "")
+    if name == "paper":
+        if not getattr(memory, "shadow_seen", seen):
+            return False
+        gap = getattr(memory, "last_shadow_gap_px", None)
+        return gap is None or gap > scale_px(inner.cfg.sigma_merge, obs.size)
+    if name == "servo":
+        if not memory.shadow_seen or memory.phase in ("endgame", "arrive", "probe", "enable_shadow") or memory.near_end:
+            return False
+        if memory.last_gap is not None and obs.cannula_visible:
+            from eyels.control.servo import hidden_below_px
+
+            tip = np.asarray(obs.tip, float)
+            u = tip - np.asarray(obs.light_tip, float)
+            n = float(np.hypot(*u))
+            if n > 1e-9:
+                hid = hidden_below_px(tip, u / n, np.asarray(obs.trocar, float),
+                                      scale_px(inner.cfg.occlusion_px, obs.size))
+                if memory.last_gap < 3.0 * hid:
+                    return False
+        return True
+    return bool(getattr(memory, "shadow_seen", seen))
+
+
+def waits_for_shadow(inner, memory) -> bool:
+    """Is the inner controller moving blindly until a shadow shows (the paper's enabling shadow)? Then a
+    shadow that *cannot* show (it hides under the cannula) must stop it. Its own ``waits_for_shadow``
+    method, else: paper before its first shadow; servo never (it certifies each descent itself)."""
+    own = getattr(inner, "waits_for_shadow", None)
+    if callable(own):
+        return bool(own(memory))
+    if getattr(inner, "name", "") == "paper":
+        return not memory.shadow_seen
+    return False
+
+
+def uses_esp(inner) -> bool:
+    """Does the inner controller steer by p_esp (l_cs ∩ l_lp→t)? Its own ``uses_esp`` attribute, else paper."""
+    return bool(getattr(inner, "uses_esp", getattr(inner, "name", "") == "paper"))
+
+
+# --------------------------------------------------------------------------- the degenerate-light detector
+
+
+def _angle_deg(a, b) -> float:
+    """Unsigned angle (deg, 0..90) between two image lines with directions a and b."""
+    na, nb = math.hypot(*a), math.hypot(*b)
+    if na < 1e-12 or nb < 1e-12:
+        return 0.0
+    c = abs(a[0] * b[0] + a[1] * b[1]) / (na * nb)
+    return math.degrees(math.acos(min(1.0, c)))
+
+
+def target_degenerate(obs: Observation, cfg: DegenerateConfig, esp: bool) -> str | None:
+    """From the hand marks: will the light be degenerate with the tip at the target?"""
+    s, c = light_sine(obs.target, obs.light_tip, obs.trocar)
+    if s < cfg.min_sin and (c > 0.0 or esp):
+        where = "falls back under the cannula" if c > 0.0 else "falls along the cannula's line (p_esp ill-defined)"
+        return (f"{DEGENERATE}: at the target the light tip is {math.degrees(math.asin(s)):.1f}° off the cannula's "
+                f"image line (< {math.degrees(math.asin(cfg.min_sin)):.1f}°): the cannula shadow {where}")
+    return None
+
+
+def degenerate_reason(obs: Observation, cfg: DegenerateConfig, need: bool, esp: bool) -> str | None:
+    """One frame's runtime check (cannula visible; ``need``: the inner controller needs the missing
+    shadow now): None, or why the light is degenerate now."""
+    tip = obs.tip
+    if not obs.shadow_visible:
+        if not need:  # (a shadow not seen yet: the at-target check judged the light; the tip is on its way)
+            return None
+        s, c = light_sine(tip, obs.light_tip, obs.trocar)
+        if s < cfg.min_sin and c > 0.0:
+            d = s * math.hypot(tip[0] - obs.light_tip[0], tip[1] - obs.light_tip[1])
+            return (f"{DEGENERATE}: the cannula shadow is missing and the light tip lies {d:.1f} px from the cannula's "
+                    f"image line ({math.degrees(math.asin(s)):.1f}° seen from the tip): the shadow hides under the "
+                    "cannula")
+        return None
+    if esp and cfg.esp_min_deg > 0.0:
+        lp, t = obs.light_tip, obs.target
+        a = _angle_deg(obs.shadow_dir, (t[0] - lp[0], t[1] - lp[1]))
+        if a < cfg.esp_min_deg:
+            return f"{DEGENERATE}: p_esp ill-defined, the shadow line is {a:.2f}° from l_lp→t (< {cfg.esp_min_deg}°)"
+    return None
+
+
+# --------------------------------------------------------------------------- the wrapper
+
+
+@dataclass(frozen=True)
+class RobustMemory:
+    """The wrapper's state around the inner controller's memory ``inner``."""
+
+    inner: Any
+    filt: FilterState = FilterState()
+    frames: int = 0
+    hold_frames: int = 0
+    shadow_seen: bool = False
+    degenerate_frames: int = 0
+    rejections: int = 0
+    last_tip: tuple[float, float] | None = None
+    last_shadow: tuple[float, float] | None = None  # last visible (accepted) shadow tip, px
+    retract_left: int = 0  # light control: ΔR-out frames still to go before the degenerate abort
+    pending_abort: str | None = None
+    light_moves: int = 0
+    light_steps: int = 0
+
+    def __getattr__(self, name):
+        # the closed loop reads esp, h_flips, safety_steps, ... from the memory: the inner controller's
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
+class RobustController:
+    """``inner`` wrapped with the temporal gate, holds and the degenerate-light safety."""
+
+    def __init__(self, inner, cfg: RobustConfig | None = None):
+        self.inner = inner
+        self.cfg = (cfg or RobustConfig()).validate()
+        self.name = getattr(inner, "name", "?")
+
+    @classmethod
+    def from_config(cls, inner, mapping: Mapping | None) -> "RobustController":
+        return cls(inner, robust_config_from(mapping)[1])
+
+    def init_memory(self, obs: Observation) -> RobustMemory:
+        return RobustMemory(inner=self.inner.init_memory(obs))
+
+    def needs_shadow(self, memory: RobustMemory, obs: Observation) -> bool:
+        return needs_shadow(self.inner, memory.inner, obs, memory.shadow_seen)
+
+    # ------------------------------------------------------------------ per frame
+    def decide(self, obs: Observation, mem: RobustMemory) -> tuple[Command, RobustMemory]:
+        cfg = self.cfg
+        events: dict = {}
+        if cfg.temporal is not None:
+            obs, filt, events = filter_observation(cfg.temporal, mem.filt, obs)
+            mem = replace(mem, filt=filt, rejections=mem.rejections + len(events))
+        mem = replace(mem, frames=mem.frames + 1)
+        if mem.retract_left > 0 and self._retract_ok(obs, mem):  # light control: back out, then recover()
+            mem = replace(mem, retract_left=mem.retract_left - 1, last_tip=(float(obs.tip[0]), float(obs.tip[1])))
+            return self._emit(mem, Command(d_r_mm=-cfg.light.retract_step_mm, phase="light_retract"))
+        if mem.pending_abort:
+            return self._emit(replace(mem, pending_abort=None), Command(abort=mem.pending_abort, phase="lost"))
+        if not obs.cannula_visible:
+            why = "cannula rejected by the temporal gate" if "tip" in events else "cannula not visible"
+            return self._hold(mem, why)
+        mem = replace(mem, last_tip=(float(obs.tip[0]), float(obs.tip[1])),
+                      shadow_seen=mem.shadow_seen or obs.shadow_visible)
+        if obs.shadow_visible:
+            mem = replace(mem, last_shadow=(float(obs.shadow_tip[0]), float(obs.shadow_tip[1])))
+        need = (needs_shadow(self.inner, mem.inner, obs, mem.shadow_seen) and not obs.shadow_visible
+                and not self._may_have_left(obs, mem))
+        dcfg = cfg.degenerate
+        if dcfg.enabled:
+            esp = uses_esp(self.inner)
+            if mem.frames == 1 and dcfg.at_target:
+                why = target_degenerate(obs, dcfg, esp)
+                if why:
+                    return self._degenerate(mem, why, moved=False)
+            why = degenerate_reason(obs, dcfg, need or (not obs.shadow_visible and waits_for_shadow(self.inner, mem.inner)),
+                                    esp)
+            n = mem.degenerate_frames + 1 if why else 0
+            mem = replace(mem, degenerate_frames=n)
+            if why and n >= dcfg.patience:
+                return self._degenerate(mem, why, moved=True)
+        if need:
+            why = "cannula shadow rejected by the temporal gate" if "shadow" in events else "cannula shadow missing"
+            return self._hold(mem, why)
+        cmd, inner = self.inner.decide(obs, mem.inner)
+        mem = replace(mem, inner=inner, hold_frames=0)
+        if cmd.abort and DEGENERATE in cmd.abort:  # the inner controller's own verdict (servo): same handling
+            return self._degenerate(mem, cmd.abort, moved=True)
+        return self._emit(mem, cmd)
+
+    def _retract_ok(self, obs: Observation, mem: RobustMemory) -> bool:
+        """May the cannula back out one more step? Not once its tip nears the field-of-view rim (the
+        restarted controller must still see it) — two of its last steps plus the rim margin away."""
+        if not obs.cannula_visible:
+            return False
+        c = (obs.size - 1) / 2.0
+        tip = obs.tip
+        step = 0.0 if mem.last_tip is None else math.hypot(tip[0] - mem.last_tip[0], tip[1] - mem.last_tip[1])
+        d_rim = self.cfg.fov_radius_frac * obs.size / 2.0 - math.hypot(tip[0] - c, tip[1] - c)
+        return d_rim > 2.0 * step + scale_px(self.cfg.rim_margin_px, obs.size)
+
+    def _may_have_left(self, obs: Observation, mem: RobustMemory) -> bool:
+        """Was the missing shadow last seen close enough to the field-of-view rim to have left the field?
+        (Then it is the inner controller's business — e.g. the paper re-enables it — not a dropout.)"""
+        if mem.last_shadow is None:
+            return False
+        c = (obs.size - 1) / 2.0
+        rim = self.cfg.fov_radius_frac * obs.size / 2.0
+        d = rim - math.hypot(mem.last_shadow[0] - c, mem.last_shadow[1] - c)
+        moved = mem.filt.shadow.budget if self.cfg.temporal is not None else 0.0
+        return d <= moved + scale_px(self.cfg.rim_margin_px, obs.size)
+
+    def _emit(self, mem: RobustMemory, cmd: Command) -> tuple[Command, RobustMemory]:
+        if self.cfg.temporal is not None:
+            mem = replace(mem, filt=record_command(self.cfg.temporal, mem.filt, cmd.d_r_mm, cmd.d_polar_deg,
+                                                   cmd.d_azimuth_deg))
+        return cmd, mem
+
+    def _hold(self, mem: RobustMemory, why: str) -> tuple[Command, RobustMemory]:
+        n = mem.hold_frames + 1
+        mem = replace(mem, hold_frames=n)
+        if n >= self.cfg.hold_patience:
+            return self._emit(mem, Command(abort=f"{why} for {n} frames (held, no motion)", phase="lost"))
+        return self._emit(mem, HOLD)
+
+    def _degenerate(self, mem: RobustMemory, why: str, moved: bool) -> tuple[Command, RobustMemory]:
+        lc = self.cfg.light
+        if lc.mode == "auto" and mem.light_moves < lc.max_moves and moved and lc.retract_mm > 0:
+            n = max(1, round(lc.retract_mm / lc.retract_step_mm))
+            mem = replace(mem, retract_left=n - 1, pending_abort=why, degenerate_frames=0)
+            return self._emit(mem, Command(d_r_mm=-lc.retract_step_mm, phase="light_retract"))
+        return self._emit(replace(mem, degenerate_frames=0), Command(abort=why, phase="lost"))
+
+    # ------------------------------------------------------------------ light control (called by the closed loop)
+    def recover(self, cmd: Command, mem: RobustMemory, scene, robot, perception,
+                rng: np.random.Generator) -> tuple[Any, RobustMemory] | None:
+        """After a ``degenerate light`` abort with ``light_control=auto``: move the light probe, re-take
+        the hand marks (``perception.reset`` on the new scene) and restart the inner controller.
+
+        Returns (new scene, new memory), or None to let the abort stand (light control off, moves
+        used up, another reason, or no separable light placement found).
+        """
+        lc = self.cfg.light
+        if lc.mode != "auto" or not cmd.abort or DEGENERATE not in cmd.abort or mem.light_moves >= lc.max_moves:
+            return None
+        from eyels import geometry as g
+        from eyels.light import reposition
+
+        r, az, polar = robot.joints()
+        here = scene.with_pose(g.Pose(r, az, polar))
+        trocar_est = getattr(perception, "trocar_override", None)
+        tip = mem.last_tip if mem.last_tip is not None else g.project(here.camera, here.tip)
+        move = reposition(here, tip, lc, trocar_px=trocar_est)
+        if move is None:
+            return None
+        new_scene = replace(scene, light=move.scene.light)
+        perception.reset(new_scene, rng)
+        if trocar_est is not None:
+            perception.set_trocar(trocar_est)
+        obs = perception.observe(new_scene.with_pose(g.Pose(r, az, polar)), rng)
+        if obs.joints is None:
+            obs = replace(obs, joints=(r, az, polar))
+        fresh = self.init_memory(obs)
+        return new_scene, replace(fresh, light_moves=mem.light_moves + 1, light_steps=mem.light_steps + move.steps,
+                                  rejections=mem.rejections)
+
+
+__all__ = ["DEGENERATE", "DegenerateConfig", "RobustConfig", "RobustController", "RobustMemory",
+           "degenerate_reason", "needs_shadow", "waits_for_shadow", "resolve_auto", "robust_config_from", "target_degenerate",
+           "uses_esp"]

@@ -1,0 +1,128 @@
+"""A perception wrapper for the robustness sweeps: seeded Gaussian keypoint noise and dropped frames.
+
+``NoisyPerception(inner, noise_px, drop_prob, shadow_drop_prob, dir_noise_deg)`` wraps any
+:class:`eyels.perception.base.Perception`. Per observed frame, in this order:
+
+- with probability ``drop_prob`` the frame is dropped: cannula and shadow both missing (``None``),
+  ``info["dropped"] = True`` (a frame the segmenter could not read);
+- otherwise, with probability ``shadow_drop_prob``, the cannula shadow alone is missing;
+- every measured keypoint left (cannula tip, shadow tip) gets isotropic Gaussian noise of std
+  ``noise_px`` (px **of the actual frame**, like ``mark_error_px``), and each direction a Gaussian
+  rotation of std ``dir_noise_deg``.
+
+Hand marks (target, target shadow, light tip, trocar) are untouched: they are marked once per episode
+(``mark_error_px`` of the oracle models their error). The noise comes from a generator spawned from
+the episode rng at :meth:`reset`, so the same episode seed gives the same noisy observations, and
+the episode rng's own stream (robot noise) is not consumed.
+
+In the closed loop the keys ``perception.noise_px``, ``perception.drop_prob``,
+``perception.shadow_drop_prob`` and ``perception.dir_noise_deg`` (config group ``noise``, merged into
+``perception``) select it: :func:`wrap_from_config` pops them and wraps only when one is non-zero, so
+a noise-free run is bit-identical to the unwrapped perception.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from eyels.perception.observation import Observation
+from eyels.scene import Scene
+
+#: the perception-config keys this wrapper owns (popped before the inner perception is built)
+NOISE_KEYS = ("noise_px", "drop_prob", "shadow_drop_prob", "dir_noise_deg")
+
+
+class NoisyPerceptionError(ValueError):
+    """A noise option out of range."""
+
+
+def _check(cond: bool, name: str, value, allowed: str) -> None:
+    if not cond:
+        raise NoisyPerceptionError(f"perception.{name} = {value!r} is out of range: {allowed}")
+
+
+class NoisyPerception:
+    """Wraps ``inner`` and corrupts its measured keypoints (see the module doc). Attributes the closed
+    loop reads from a perception (``trocar``, ``probe_span_deg``, ``set_trocar``, ...) pass through."""
+
+    def __init__(self, inner, noise_px: float = 0.0, drop_prob: float = 0.0, shadow_drop_prob: float = 0.0,
+                 dir_noise_deg: float = 0.0):
+        for name, v in (("noise_px", noise_px), ("drop_prob", drop_prob), ("shadow_drop_prob", shadow_drop_prob),
+                        ("dir_noise_deg", dir_noise_deg)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise NoisyPerceptionError(f"perception.{name} = {v!r}: expected a number")
+        _check(0.0 <= noise_px <= 50.0, "noise_px", noise_px, "[0, 50] px")
+        _check(0.0 <= drop_prob <= 1.0, "drop_prob", drop_prob, "[0, 1]")
+        _check(0.0 <= shadow_drop_prob <= 1.0, "shadow_drop_prob", shadow_drop_prob, "[0, 1]")
+        _check(0.0 <= dir_noise_deg <= 45.0, "dir_noise_deg", dir_noise_deg, "[0, 45] deg")
+        self.inner = inner
+        self.noise_px = float(noise_px)
+        self.drop_prob = float(drop_prob)
+        self.shadow_drop_prob = float(shadow_drop_prob)
+        self.dir_noise_deg = float(dir_noise_deg)
+        self._rng: np.random.Generator | None = None
+
+    def __getattr__(self, name):
+        if name == "inner":  # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+        """Reset the inner perception and spawn this episode's noise stream from ``rng``."""
+        self.inner.reset(scene, rng)
+        self._rng = rng.spawn(1)[0] if rng is not None else np.random.default_rng(0)
+
+    def observe(self, scene: Scene, rng: np.random.Generator | None = None) -> Observation:
+        if self._rng is None:
+            raise NoisyPerceptionError("NoisyPerception.observe before reset: call reset(scene, rng) first")
+        return self.corrupt(self.inner.observe(scene, rng))
+
+    def corrupt(self, obs: Observation) -> Observation:
+        """The noisy version of ``obs`` (draws from this episode's noise stream)."""
+        rng = self._rng
+        u = rng.random(2)
+        if u[0] < self.drop_prob:
+            return replace(obs, tip=None, tip_dir=None, shadow_tip=None, shadow_dir=None,
+                           info={**obs.info, "dropped": True})
+        info = obs.info
+        sh, sh_dir = obs.shadow_tip, obs.shadow_dir
+        if u[1] < self.shadow_drop_prob:
+            sh, sh_dir = None, None
+            info = {**info, "shadow_dropped": True}
+        e = rng.normal(0.0, 1.0, 6)  # always drawn, so the stream does not depend on what is visible
+        tip, tip_dir = obs.tip, obs.tip_dir
+        if tip is not None:
+            tip = np.asarray(tip, float) + self.noise_px * e[:2]
+            tip_dir = _rotate(tip_dir, self.dir_noise_deg * e[4])
+        if sh is not None:
+            sh = np.asarray(sh, float) + self.noise_px * e[2:4]
+            sh_dir = _rotate(sh_dir, self.dir_noise_deg * e[5])
+        return replace(obs, tip=tip, tip_dir=tip_dir, shadow_tip=sh, shadow_dir=sh_dir, info=info)
+
+
+def _rotate(d, angle_deg: float):
+    if d is None or angle_deg == 0.0:
+        return d
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([c * d[0] - s * d[1], s * d[0] + c * d[1]])
+
+
+def split_noise(perception_cfg: dict) -> tuple[dict, dict]:
+    """(inner perception config, noise options) from a plain perception config dict."""
+    d = dict(perception_cfg)
+    noise = {k: d.pop(k) for k in NOISE_KEYS if k in d}
+    return d, noise
+
+
+def wrap_from_config(perception, noise: dict):
+    """``perception`` wrapped in :class:`NoisyPerception` when any noise option is non-zero, else as is."""
+    noisy = NoisyPerception(perception, **{k: v for k, v in (noise or {}).items() if v is not None})  # validates
+    if noisy.noise_px or noisy.drop_prob or noisy.shadow_drop_prob or noisy.dir_noise_deg:
+        return noisy
+    return perception
+
+__all__ = ["NOISE_KEYS", "NoisyPerception", "NoisyPerceptionError", "split_noise", "wrap_from_config"]
