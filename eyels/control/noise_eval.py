@@ -6,6 +6,12 @@ runs benchmark scenes 0..n-1 through :func:`eyels.closed_loop.run_episode` with
 (at the frame's own size) and, with probability ``drop``, the frame loses its cannula and shadow (a
 missed segmentation). Hand marks stay exact. Prints and (``--out``) writes the DESIGN §3 figures.
 It stands in for learned perception until that exists; it is a measurement, not a test.
+
+``python -m eyels.control.noise_eval --angles outputs/bench_servo_oracle/results.csv`` instead tallies a
+results.csv by the light–shaft angle of each benchmark scene (:func:`light_shaft_angle_deg`): the image
+angle between the light ray through the target (light tip → target) and the cannula (target → trocar).
+Near 0° the cannula shaft covers the light line beyond the tip, so the tip's shadow hides under the
+shaft wherever it could be used (the paper's Fig. 9 geometry).
 """
 
 from __future__ import annotations
@@ -70,6 +76,29 @@ def summary(results, standoff: float) -> dict:
             "lost_reasons": dict(Counter(r.reason[:70] for r in results if r.outcome != "success"))}
 
 
+def light_shaft_angle_deg(scene) -> float:
+    """Image angle (deg) between light tip → target and target → trocar, from the scene's projections."""
+    from eyels import geometry as g
+
+    t = g.project(scene.camera, np.asarray(scene.target.xyz, dtype=float))
+    a = t - g.project(scene.camera, scene.L)
+    b = g.project(scene.camera, np.asarray(scene.rcm, dtype=float)) - t
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b) / float(np.linalg.norm(a) * np.linalg.norm(b))))))
+
+
+def angle_table(results_csv: str, edges=(0.0, 10.0, 15.0, 20.0, 25.0, 180.0)) -> list[dict]:
+    """Episodes and successes of a benchmark results.csv per light–shaft angle bin."""
+    import csv
+
+    cfg = SceneConfig()
+    rows = list(csv.DictReader(open(results_csv)))
+    ang = np.array([light_shaft_angle_deg(sample_scene(episode_rng(BENCHMARK_SEED, int(r["episode"])), cfg))
+                    for r in rows])
+    ok = np.array([r["outcome"] == "success" for r in rows])
+    return [{"angle_deg": f"[{lo:g}, {hi:g})", "n": int(((ang >= lo) & (ang < hi)).sum()),
+             "success": int(ok[(ang >= lo) & (ang < hi)].sum())} for lo, hi in zip(edges[:-1], edges[1:])]
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--controller", default="servo")
@@ -80,7 +109,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--max-steps", type=int, default=1500)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--angles", default=None, help="a benchmark results.csv: tally it by light–shaft angle")
     a = ap.parse_args(argv)
+    if a.angles:
+        table = angle_table(a.angles)
+        print(json.dumps(table, indent=1))
+        return {"angles": table}
     over = {}
     for kv in a.set:
         k, v = kv.split("=", 1)
