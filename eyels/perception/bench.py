@@ -1,0 +1,66 @@
+"""Speed of the segmenter and of one learned closed-loop step (for ``make bench``; not a test)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from eyels.perception.learned import LearnedPerception, resolve_checkpoint
+from eyels.perception.segmenter import Segmenter, preprocess
+from eyels.scene import SceneConfig, episode_rng, sample_scene
+
+DEFAULT_CHECKPOINT = "checkpoints/segmenter.pt"
+
+
+def _frame(seed: int = 0) -> np.ndarray:
+    from eyels.render import Renderer, RenderConfig
+
+    scene = sample_scene(episode_rng(seed, 0), SceneConfig())
+    return Renderer(RenderConfig()).render(scene, np.random.default_rng(seed)).image
+
+
+def measure_inference(backend: str = "torch", threads: int = 2, n_frames: int = 200,
+                      checkpoint: str = DEFAULT_CHECKPOINT) -> dict:
+    """Frames/s of the net alone at its input size (batch 1), and of a whole 512-px frame → class map."""
+    seg = Segmenter(resolve_checkpoint(checkpoint), backend=backend, threads=threads)
+    image = _frame()
+    x = preprocess(image, seg.input_size)
+    for _ in range(10):
+        seg.run(x)
+    t0 = time.perf_counter()
+    for _ in range(n_frames):
+        seg.run(x)
+    net_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(max(n_frames // 4, 10)):
+        seg.predict(image)
+    full_s = (time.perf_counter() - t0) / max(n_frames // 4, 10)
+    return {"backend": backend, "threads": threads, "input_size": seg.input_size, "frames": n_frames,
+            "fps": n_frames / net_s, "frame_to_labels_fps": 1.0 / full_s}
+
+
+def measure_learned_loop(n_steps: int = 300, threads: int = 2, controller: str = "paper",
+                         checkpoint: str = DEFAULT_CHECKPOINT) -> dict:
+    """Steps/s of the learned loop (render + segment + extract + decide + robot step) at 512 px."""
+    from eyels.closed_loop import EpisodeConfig, compose_config, run_episode
+    from eyels.control import make_controller
+    from eyels.robot import robot_config_from
+
+    cfg = compose_config([f"controller={controller}"])
+    ctrl = make_controller(dict(cfg.controller))
+    perception = LearnedPerception(checkpoint=checkpoint, threads=threads)
+    ep_cfg = EpisodeConfig(max_steps=n_steps, robot=robot_config_from(dict(cfg.robot)))
+    steps, k = 0, 0
+    t0 = time.perf_counter()
+    while steps < n_steps:
+        scene = sample_scene(episode_rng(0, k), SceneConfig())
+        res = run_episode(scene, ctrl, perception, ep_cfg, np.random.default_rng(k), episode=k)
+        steps += max(res.steps, 1)
+        k += 1
+    wall = time.perf_counter() - t0
+    tm = perception.timings
+    n = max(tm["frames"], 1)
+    breakdown = (f"per frame: render {1e3 * tm['render'] / n:.1f} ms, segment {1e3 * tm['segment'] / n:.1f} ms, "
+                 f"features {1e3 * tm['features'] / n:.1f} ms; {k} episodes")
+    return {"steps": steps, "seconds": wall, "steps_per_s": tm["frames"] / wall, "breakdown": breakdown}
