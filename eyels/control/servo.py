@@ -438,6 +438,10 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             dd = -_waypoint_reach(cfg, obs.size, target, light) - d
         else:
             dd = 0.0  # knocked off the ray mid-slide: back onto it where we are
+        if floor > -math.inf and retinal and on_ray and v[2] - floor < 0.02:
+            # the slide reached the floor before its shadow hid (a large standoff): finish on the joints
+            return _endgame(cfg, th, replace(mem, phase="endgame"), joints, tip_raw, sh_raw, v, e_tip, goal, floor,
+                            retinal)
         if floor > -math.inf:
             max_down = cfg.descent_frac * max(v[2] - floor, 0.0)
         elif fit is not None and fit.n >= 3:
