@@ -17,7 +17,7 @@ install: $(STAMP)
 
 ## demo: closed-loop run on shipped defaults (table, plots, episode GIF in outputs/demo)
 demo: $(STAMP)
-	$(BIN)/python -m eyels.demo out_dir=outputs/demo
+	$(BIN)/python -m eyels.closed_loop experiment=demo
 
 ## test: the whole test suite (fast; a few minutes on 2 cores)
 test: $(STAMP)

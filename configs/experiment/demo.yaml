@@ -1,0 +1,13 @@
+# @package _global_
+# make demo: a short closed loop with the shipped segmenter reading rendered frames (≤ 3 min on 2 cores).
+# Writes results.csv, summary.json, table.md, the Fig. 7/8-style plots and an episode GIF to out_dir.
+defaults:
+  - override /perception: learned
+  - override /controller: servo
+eval:
+  num_targets: 16
+  seed: 7
+  n_jobs: 2
+perception:
+  threads: 1     # one torch thread per worker process
+out_dir: outputs/demo
