@@ -14,8 +14,14 @@ temporal:                   # eyels.perception.temporal.TemporalConfig
   command_margin: 1.5       # × the commanded motion (actuation noise, backlash)
   history: 3                # bound over the last this many commands (covers latency ≤ 2 frames)
   reacquire_frames: 3       # rejected measurements that agree this many frames in a row become the track
-  average_px: 0.0           # average keypoints while the motion bound since the window start ≤ this (0: off)
-  average_max: 8
+  smooth: true              # Kalman-filter each keypoint on the joint readings (image Jacobian learned online, RLS)
+  meas_px: 2.0              # initial measurement-noise std (px at 1024), adapted online
+  gate_sigma: 3.0           # the gate also admits this many std of the innovation noise
+  model_frac: 0.2           # prediction error std / predicted image motion
+  forget: 0.95              # RLS forgetting factor
+  noise_adapt: 0.05         # rate of the measurement-noise estimate
+  clip_sigma: 0.0           # > 0: the filtered keypoint stays within this many noise std of the measurement
+  smooth_shadow: true       # filter the shadow tip too (else it passes the gate raw)
 degenerate:                 # eyels.control.robust.DegenerateConfig
   enabled: true
   min_sin: 0.25             # |sin| between the light line and the cannula's image line below this: degenerate

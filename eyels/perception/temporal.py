@@ -1,25 +1,35 @@
-"""Temporal keypoint filtering: outlier gating against what the last commands can explain.
+"""Temporal keypoint filtering: outlier gating against what the last commands can explain, and a
+Kalman filter on the robot's joint readings.
 
-A measured keypoint (cannula tip, cannula-shadow tip; px) is accepted only if it lies within the image
-motion the robot's recent commands can cause since the last accepted measurement, plus a slack:
+**Gate.** A measured keypoint (cannula tip, cannula-shadow tip; px) is accepted only if it lies within
+the image motion the robot's recent commands can cause since the last accepted measurement, plus a
+slack and the filter's own noise:
 
     bound_tip = margin · px_per_mm · max_i |Δtip(command_i)|          (px, per frame)
     |Δtip|   ≤ |ΔR| + (r + |ΔR|) · (|ΔV| + |ΔH|) · π/180               (mm; r from ``obs.joints`` or a
                                                                          conservative default)
     bound_sh = bound_tip · shadow_gain · max(1, |cs − lp| / |c − lp|)   (the shadow moves more than
-                                                                         the tip by the light's lever)
+                                                                         the tip by the light's lever;
+                                                                         until measured, lever = gain)
+    accept  ⇔ |z − prediction| ≤ Σ bounds since the last accept + slack + gate_sigma · √(P + R)
 
 ``max_i`` runs over the last ``history`` commands (a command may take effect up to ``history − 1``
-frames late: robot latency); bounds add up over frames without an accepted measurement. Pixel values
-in :class:`TemporalConfig` are given at 1024 px and scaled to the frame (``geometry.px_scale``).
+frames late: robot latency). A rejected keypoint is reported as missing (``None``), never replaced by
+a guess; the caller decides to hold. ``reacquire_frames`` rejected measurements in a row that agree
+with each other become the new track — a persistent measurement is the truth, a one-frame jump is not.
 
-A rejected keypoint is reported as missing (``None``), never replaced by a guess; the caller decides
-to hold. ``reacquire_frames`` rejected measurements in a row that agree with each other (within their
-own bound) become the new track — a persistent measurement is the truth, a one-frame jump is not.
-Optionally (``average_px`` > 0) accepted measurements are averaged while the accumulated motion bound
-stays below ``average_px``: near-stationary phases (the fine approach) see less noise.
+**Filter** (``smooth``, needs ``obs.joints``). Each keypoint's image Jacobian with respect to the
+joint readings (px per mm of r, per degree of azimuth and polar) is learned online by recursive least
+squares (forgetting ``forget``) from consecutive accepted measurements; the keypoint is then a scalar-
+covariance Kalman filter: predict x⁻ = x + J·Δq (Δq from the readings, so latency and actuation noise
+are measured, not assumed), P⁻ = P + (model_frac·|J·Δq|)² + 2R·Δqᵀ·P_J·Δq (J's own uncertainty),
+update with gain P⁻ / (P⁻ + R) (with ``clip_sigma`` > 0 the result is kept within clip_sigma·√R of the
+measurement, so a wrong J cannot drag a keypoint). The measurement variance R starts at ``meas_px``² and adapts to the
+innovations of slow frames (capped at (slack/2)²). Fast moves follow the measurement; slow and still
+phases (the fine approach) average the noise away.
 
-Pure functions over a frozen :class:`FilterState`; no 3-D truth is read.
+Pixel values in :class:`TemporalConfig` are given at 1024 px and scaled to the frame
+(``geometry.px_scale``). Pure functions over a frozen :class:`FilterState`; no 3-D truth is read.
 """
 
 from __future__ import annotations
@@ -49,8 +59,14 @@ class TemporalConfig:
     command_margin: float = 1.5  # × the commanded motion (actuation noise, backlash)
     history: int = 3  # per-frame bound = the largest of the last this many commands (covers latency ≤ history − 1)
     reacquire_frames: int = 3  # rejected measurements agreeing with each other this many frames in a row: new track
-    average_px: float = 0.0  # average accepted keypoints while the motion bound since the window start ≤ this (0: off)
-    average_max: int = 8  # ... over at most this many frames
+    smooth: bool = True  # Kalman-filter each keypoint on the joint readings (image Jacobian learned online)
+    meas_px: float = 2.0  # initial measurement-noise std (px at 1024); adapted online
+    gate_sigma: float = 3.0  # the gate also admits this many std of the innovation noise
+    model_frac: float = 0.2  # prediction error std as a fraction of the predicted image motion
+    forget: float = 0.95  # RLS forgetting factor of the learned image Jacobian
+    noise_adapt: float = 0.05  # rate of the measurement-noise estimate's updates
+    clip_sigma: float = 0.0  # > 0: the filtered keypoint stays within this many noise std of the measurement
+    smooth_shadow: bool = True  # filter the shadow tip too (else it passes the gate raw)
 
     def validate(self) -> "TemporalConfig":
         def chk(cond, name, allowed):
@@ -65,8 +81,12 @@ class TemporalConfig:
         chk(isinstance(self.history, int) and 1 <= self.history <= 100, "history", "integer [1, 100] frames")
         chk(isinstance(self.reacquire_frames, int) and 1 <= self.reacquire_frames <= 1000, "reacquire_frames",
             "integer [1, 1000] frames")
-        chk(0.0 <= self.average_px <= 100.0, "average_px", "[0, 100] px at 1024")
-        chk(isinstance(self.average_max, int) and 1 <= self.average_max <= 1000, "average_max", "integer [1, 1000]")
+        chk(0.0 <= self.meas_px <= 100.0, "meas_px", "[0, 100] px at 1024")
+        chk(0.0 <= self.gate_sigma <= 20.0, "gate_sigma", "[0, 20]")
+        chk(0.0 <= self.model_frac <= 5.0, "model_frac", "[0, 5]")
+        chk(0.5 <= self.forget <= 1.0, "forget", "[0.5, 1]")
+        chk(0.0 < self.noise_adapt <= 1.0, "noise_adapt", "(0, 1]")
+        chk(0.0 <= self.clip_sigma <= 10.0, "clip_sigma", "[0, 10]")
         return self
 
 
@@ -79,7 +99,11 @@ def temporal_config_from(mapping: Mapping | None) -> TemporalConfig:
         raise TemporalConfigError(f"unknown temporal config key(s) {unknown}; allowed: {sorted(known)}")
     out = {}
     for k, v in d.items():
-        if isinstance(known[k].default, int):
+        if isinstance(known[k].default, bool):
+            if not isinstance(v, bool):
+                raise TemporalConfigError(f"temporal.{k} = {v!r}: expected true/false")
+            out[k] = v
+        elif isinstance(known[k].default, int):
             if isinstance(v, bool) or float(v) != int(v):
                 raise TemporalConfigError(f"temporal.{k} = {v!r}: expected an integer")
             out[k] = int(v)
@@ -90,21 +114,27 @@ def temporal_config_from(mapping: Mapping | None) -> TemporalConfig:
 
 @dataclass(frozen=True)
 class KeypointTrack:
-    """One keypoint's gate state (px of the frame).
+    """One keypoint's filter and gate state (px of the frame; joints r mm, azimuth deg, polar deg).
 
-    ``xy`` the last accepted (output) position; ``budget`` the image motion the commands since then
-    can explain; ``cand``/``cand_n``/``cand_budget`` the run of rejected measurements agreeing with
-    each other; ``mean``/``n``/``win`` the averaging window; ``rejected`` the count of rejections.
+    ``xy``/``P``/``q_xy`` the filtered position, its variance and the joints it belongs to; ``budget``
+    the image motion the commands since the last accept can explain; ``cand``/``cand_n``/
+    ``cand_budget`` the run of rejected measurements agreeing with each other; ``J``/``PJ`` the learned
+    image Jacobian (2×3) and its RLS covariance (3×3), row-major; ``z_prev``/``q_prev`` the last
+    accepted raw measurement and its joints; ``R`` the measurement-noise variance estimate (px²).
     """
 
     xy: tuple[float, float] | None = None
+    P: float = 0.0
+    q_xy: tuple[float, float, float] | None = None
     budget: float = 0.0
     cand: tuple[float, float] | None = None
     cand_n: int = 0
     cand_budget: float = 0.0
-    mean: tuple[float, float] | None = None
-    n: int = 0
-    win: float = 0.0
+    J: tuple | None = None
+    PJ: tuple | None = None
+    z_prev: tuple[float, float] | None = None
+    q_prev: tuple[float, float, float] | None = None
+    R: float | None = None
     rejected: int = 0
 
 
@@ -142,29 +172,80 @@ def frame_bounds_px(cfg: TemporalConfig, state: FilterState, obs: Observation) -
     return tip, tip * cfg.shadow_gain * max(1.0, ratio)
 
 
-def _gate(cfg: TemporalConfig, tr: KeypointTrack, z: tuple[float, float] | None, bound: float,
-          slack: float, avg_px: float) -> tuple[tuple[float, float] | None, KeypointTrack, str | None]:
-    """One keypoint through the gate: (output or None, new track, rejection message or None)."""
-    tr = replace(tr, budget=tr.budget + bound, cand_budget=tr.cand_budget + bound, win=tr.win + bound)
-    if z is None:
-        return None, tr, None
+def _dq(q, q0) -> np.ndarray:
+    """Joint difference (Δr mm, Δazimuth deg wrapped to (−180, 180], Δpolar deg)."""
+    return np.array([q[0] - q0[0], (q[1] - q0[1] + 180.0) % 360.0 - 180.0, q[2] - q0[2]])
+
+
+_PJ0 = 1e3  # initial RLS covariance: a weak prior, the first informative move sets J
+
+
+def _gate(cfg: TemporalConfig, tr: KeypointTrack, z: tuple[float, float] | None, q, bound: float,
+          slack: float, r0: float) -> tuple[tuple[float, float] | None, KeypointTrack, str | None]:
+    """One keypoint through the filter and the gate: (output or None, new track, rejection or None)."""
+    tr = replace(tr, budget=tr.budget + bound, cand_budget=tr.cand_budget + bound)
+    R = tr.R if tr.R is not None else r0
+    pred, P_pred, by_j = None, None, False
     if tr.xy is not None:
-        jump = math.hypot(z[0] - tr.xy[0], z[1] - tr.xy[1])
-        if jump > tr.budget + slack:
+        by_j = cfg.smooth and q is not None and tr.q_xy is not None and tr.J is not None
+        if by_j:
+            dq = _dq(q, tr.q_xy)
+            J, PJ = np.array(tr.J).reshape(2, 3), np.array(tr.PJ).reshape(3, 3)
+            move = J @ dq
+            pred = (tr.xy[0] + float(move[0]), tr.xy[1] + float(move[1]))
+            P_pred = tr.P + (cfg.model_frac * float(np.hypot(*move))) ** 2 + 2.0 * R * float(dq @ PJ @ dq)
+        else:
+            pred, P_pred = tr.xy, tr.P + tr.budget ** 2  # motion unknown: as far as the commands allow
+    if z is None:
+        if by_j:  # carry the estimate along with the measured joints
+            tr = replace(tr, xy=pred, P=P_pred, q_xy=tuple(q))
+        return None, tr, None
+    if pred is not None:
+        jump = math.hypot(z[0] - pred[0], z[1] - pred[1])
+        limit = tr.budget + slack + cfg.gate_sigma * math.sqrt(max(P_pred, 0.0) + R)
+        if jump > limit:
             agrees = tr.cand is not None and math.hypot(z[0] - tr.cand[0], z[1] - tr.cand[1]) <= tr.cand_budget + slack
             n = tr.cand_n + 1 if agrees else 1
             if n < cfg.reacquire_frames:
-                msg = f"jump {jump:.1f} px > {tr.budget + slack:.1f} px the last commands can explain"
-                return None, replace(tr, cand=z, cand_n=n, cand_budget=0.0, rejected=tr.rejected + 1), msg
-            tr = replace(tr, mean=None, n=0)  # a persistent measurement: the new track
-    if tr.mean is not None and tr.win <= avg_px and tr.n < cfg.average_max:
-        n = tr.n + 1
-        mean = (tr.mean[0] + (z[0] - tr.mean[0]) / n, tr.mean[1] + (z[1] - tr.mean[1]) / n)
-        win = tr.win
+                msg = f"jump {jump:.1f} px > {limit:.1f} px the last commands can explain"
+                tr = replace(tr, cand=z, cand_n=n, cand_budget=0.0, rejected=tr.rejected + 1)
+                if by_j:
+                    tr = replace(tr, xy=pred, P=P_pred, q_xy=tuple(q))
+                return None, tr, msg
+            pred, by_j = None, False  # a persistent measurement: the new track (J is kept)
+            tr = replace(tr, z_prev=None, q_prev=None)
+    if not by_j:
+        x, P = z, R
     else:
-        mean, n, win = z, 1, 0.0
-    return mean, replace(tr, xy=mean, budget=0.0, cand=None, cand_n=0, cand_budget=0.0, mean=mean, n=n,
-                         win=win), None
+        K = P_pred / (P_pred + R)
+        x = (pred[0] + K * (z[0] - pred[0]), pred[1] + K * (z[1] - pred[1]))
+        P = (1.0 - K) * P_pred
+        # the filter may remove noise, never hold a bias: stay within clip_sigma·√R of the measurement
+        cap = cfg.clip_sigma * math.sqrt(R)
+        off = math.hypot(x[0] - z[0], x[1] - z[1])
+        if cfg.clip_sigma > 0.0 and off > cap:
+            x = (z[0] + (x[0] - z[0]) * cap / off, z[1] + (x[1] - z[1]) * cap / off)
+        if P_pred <= 4.0 * R:  # a slow frame: its innovation measures the noise
+            nu2 = 0.5 * ((z[0] - pred[0]) ** 2 + (z[1] - pred[1]) ** 2)
+            r_new = min(max(nu2 - P_pred, 1e-4), (0.5 * slack) ** 2 if slack > 0 else nu2)
+            R = (1.0 - cfg.noise_adapt) * R + cfg.noise_adapt * r_new
+    J, PJ = tr.J, tr.PJ
+    if cfg.smooth and q is not None and tr.z_prev is not None and tr.q_prev is not None:
+        dq = _dq(q, tr.q_prev)
+        if float(dq @ dq) > 1e-12:  # recursive least squares on the raw increments
+            Jm = np.zeros((2, 3)) if J is None else np.array(J).reshape(2, 3)
+            Pm = np.eye(3) * _PJ0 if PJ is None else np.array(PJ).reshape(3, 3)
+            dz = np.array([z[0] - tr.z_prev[0], z[1] - tr.z_prev[1]])
+            Pd = Pm @ dq
+            k = Pd / (cfg.forget + float(dq @ Pd))
+            Jm = Jm + np.outer(dz - Jm @ dq, k)
+            Pm = (Pm - np.outer(k, Pd)) / cfg.forget
+            Pm = 0.5 * (Pm + Pm.T)
+            if float(np.trace(Pm)) > 3 * _PJ0:  # forgetting in unexcited directions: keep the prior's size
+                Pm *= 3 * _PJ0 / float(np.trace(Pm))
+            J, PJ = tuple(Jm.ravel()), tuple(Pm.ravel())
+    return x, replace(tr, xy=x, P=P, q_xy=None if q is None else tuple(q), budget=0.0, cand=None, cand_n=0,
+                      cand_budget=0.0, J=J, PJ=PJ, z_prev=z, q_prev=None if q is None else tuple(q), R=R), None
 
 
 def _pt(p) -> tuple[float, float] | None:
@@ -173,18 +254,20 @@ def _pt(p) -> tuple[float, float] | None:
 
 def filter_observation(cfg: TemporalConfig, state: FilterState,
                        obs: Observation) -> tuple[Observation, FilterState, dict]:
-    """Gate (and optionally average) the tip and shadow-tip keypoints of ``obs``.
+    """Gate (and with ``smooth`` filter) the tip and shadow-tip keypoints of ``obs``.
 
     Returns the filtered Observation (a rejected keypoint and its direction become ``None``; the
     reasons go to ``info["gate"]``), the new state and ``{"tip"|"shadow": message}`` for rejections.
     """
     b_tip, b_sh = frame_bounds_px(cfg, state, obs)
     s = g.px_scale(obs.size)
-    slack, avg = cfg.slack_px * s, cfg.average_px * s
+    slack, r0 = cfg.slack_px * s, (cfg.meas_px * s) ** 2
+    q = None if obs.joints is None else tuple(float(v) for v in obs.joints)
     z_tip = _pt(obs.tip) if obs.cannula_visible else None
     z_sh = _pt(obs.shadow_tip) if obs.shadow_visible else None
-    tip, tr_tip, m_tip = _gate(cfg, state.tip, z_tip, b_tip, slack, avg)
-    sh, tr_sh, m_sh = _gate(cfg, state.shadow, z_sh, b_sh, slack, avg)
+    tip, tr_tip, m_tip = _gate(cfg, state.tip, z_tip, q, b_tip, slack, r0)
+    sh, tr_sh, m_sh = _gate(cfg if cfg.smooth_shadow else replace(cfg, smooth=False), state.shadow, z_sh, q, b_sh,
+                            slack, r0)
     ratio = state.shadow_ratio
     if tip is not None and sh is not None:
         lp = obs.light_tip

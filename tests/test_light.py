@@ -1,0 +1,85 @@
+"""The light probe as an RCM instrument, separability, light_control=auto on degenerate scenes."""
+
+import numpy as np
+import pytest
+
+from eyels import geometry as g
+from eyels.closed_loop import EpisodeConfig, build_perception, compose_config, make_payload, run_episode, run_rng
+from eyels.control import make_controller
+from eyels.light import (LightControlConfig, LightControlConfigError, aim_point, degenerate_scene, degenerate_set,
+                         light_control_config_from, light_joints, light_sine, reposition, separability)
+from eyels.perception.marks import hand_marks
+from eyels.scene import SceneConfig, episode_rng, sample_scene
+
+AUTO = LightControlConfig(mode="auto")
+
+
+def test_light_sine():
+    trocar = np.array([0.0, 0.0])
+    s, c = light_sine((10.0, 0.0), (20.0, 0.0), trocar)  # light ahead on the line: shadow falls back under it
+    assert s == pytest.approx(0.0) and c == pytest.approx(1.0)
+    s, c = light_sine((10.0, 0.0), (10.0, 10.0), trocar)
+    assert s == pytest.approx(1.0) and c == pytest.approx(0.0)
+    s, c = light_sine((10.0, 0.0), (-10.0, 0.0), trocar)  # behind the trocar: along the line, shadow ahead
+    assert s == pytest.approx(0.0) and c == pytest.approx(-1.0)
+
+
+def test_degenerate_scenes_are_degenerate_and_reposition_separates_them():
+    moved = 0
+    for k, kind, scene in degenerate_set(6):
+        m = hand_marks(scene)
+        tip = g.project(scene.camera, scene.tip)
+        assert light_sine(m.target, m.light_tip, m.trocar)[0] < 0.25, (k, kind)  # the detector's min_sin
+        move = reposition(scene, tip, AUTO)
+        if move is None:
+            continue
+        moved += 1
+        new = move.scene
+        L = np.asarray(new.light.position)
+        assert new.light.trocar == scene.light.trocar  # pivots about its own trocar
+        assert np.linalg.norm(L) <= new.eye_radius - AUTO.margin_mm
+        assert np.allclose(aim_point(new.light), aim_point(scene.light), atol=1e-6)  # beam still on its retina point
+        m2 = hand_marks(new)
+        assert separability(tip, m2.target, m2.light_tip, m2.trocar, AUTO.separable_tip_sin, AUTO.separable_sin) >= 1.0
+        assert move.steps >= 1 and move.after > move.before
+        assert light_joints(new.light).r_mm == pytest.approx(light_joints(scene.light).r_mm)
+    assert moved >= 5
+
+
+def test_a_normal_scene_needs_no_move():
+    scene = sample_scene(episode_rng(1926, 0), SceneConfig())
+    tip = g.project(scene.camera, scene.tip)
+    move = reposition(scene, tip, AUTO)
+    assert move is not None and move.steps == 0 and move.scene is scene
+
+
+def _episode(overrides, scene, k):
+    payload, _ = make_payload(compose_config(["controller=servo"] + overrides))
+    ctl = make_controller(payload["controller"])
+    per = build_perception(payload["perception"], payload["render"])
+    return run_episode(scene, ctl, per, EpisodeConfig(600), run_rng(1926, k), episode=k)
+
+
+def test_light_control_recovers_degenerate_episodes():
+    ahead = [(k, s) for k, kind, s in degenerate_set(6) if kind == "ahead"][:3]
+    ok = 0
+    for k, scene in ahead:
+        stopped = _episode(["robust=on"], scene, k)
+        assert stopped.outcome == "lost" and stopped.reason.startswith("degenerate light") and stopped.steps == 0
+        res = _episode(["light_control=auto"], scene, k)
+        assert res.outcome != "contact"
+        assert res.extra["light_moves"] >= 1
+        assert res.scene.light.position != scene.light.position
+        ok += res.outcome == "success"
+    assert ok >= 2
+
+
+def test_degenerate_scene_and_config_validation():
+    base = sample_scene(episode_rng(1926, 3), SceneConfig())
+    with pytest.raises(ValueError, match="kind"):
+        degenerate_scene(base, "sideways")
+    with pytest.raises(LightControlConfigError, match="step_deg"):
+        light_control_config_from({"step_deg": 0.0})
+    with pytest.raises(LightControlConfigError, match="unknown light_control"):
+        light_control_config_from({"stepdeg": 1.0})
+    assert light_control_config_from({"mode": False}).mode == "off"  # YAML's bare off

@@ -1,0 +1,174 @@
+"""RobustController: holds (never a blind motion), lost with a reason, gating, the degenerate detector, wiring."""
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from eyels.closed_loop import compose_config, make_payload
+from eyels.control import ControlConfigError, make_controller
+from eyels.control.command import Command
+from eyels.control.robust import (DegenerateConfig, RobustConfig, RobustController, degenerate_reason,
+                                  needs_shadow, resolve_auto, robust_config_from, target_degenerate)
+from eyels.perception.observation import Observation
+from eyels.perception.temporal import TemporalConfig
+
+SIZE = 512
+TROCAR = np.array([-240.0, 255.5])
+
+
+def obs(tip=(150.0, 255.5), shadow=(200.0, 300.0), light=(300.0, 20.0), target=(300.0, 260.0), joints=(10.0, 0.0, 40.0)):
+    """A normal frame: the light tip far off the cannula's image line (trocar → tip is horizontal)."""
+    return Observation(size=SIZE, tip=None if tip is None else np.array(tip, float),
+                       tip_dir=None if tip is None else np.array([1.0, 0.0]),
+                       shadow_tip=None if shadow is None else np.array(shadow, float),
+                       shadow_dir=None if shadow is None else np.array([0.6, 0.8]),
+                       target=np.array(target, float), target_shadow=np.array(target, float) + [10.0, 20.0],
+                       light_tip=np.array(light, float), trocar=TROCAR, joints=joints)
+
+
+@dataclass(frozen=True)
+class Mem:
+    calls: int = 0
+    shadow_seen: bool = False
+    esp: tuple | None = (1.0, 2.0)
+
+
+class Stub:
+    """Always moves ΔV down; counts its calls; needs the shadow once seen (an own ``needs_shadow``)."""
+
+    name = "stub"
+
+    def __init__(self, need: bool = True):
+        self.need = need
+
+    def init_memory(self, o):
+        return Mem()
+
+    def decide(self, o, m):
+        return Command(d_polar_deg=0.5, phase="move"), replace(m, calls=m.calls + 1,
+                                                              shadow_seen=m.shadow_seen or o.shadow_visible)
+
+    def needs_shadow(self, m):
+        return self.need and m.shadow_seen
+
+
+def wrapped(need=True, **kw):
+    cfg = RobustConfig(temporal=TemporalConfig(smooth=False), **kw)
+    return RobustController(Stub(need), cfg)
+
+
+def test_missing_needed_shadow_holds_then_lost():
+    ctl = wrapped(hold_patience=4)
+    m = ctl.init_memory(obs())
+    cmd, m = ctl.decide(obs(), m)
+    assert cmd.is_motion and m.inner.calls == 1
+    cmds = []
+    for _ in range(4):
+        cmd, m = ctl.decide(obs(shadow=None), m)
+        cmds.append(cmd)
+    assert [c.is_motion for c in cmds] == [False] * 4 and m.inner.calls == 1  # held: the inner never saw them
+    assert cmds[-1].abort and "cannula shadow missing for 4 frames" in cmds[-1].abort
+    assert all(c.abort is None for c in cmds[:-1])
+
+
+def test_shadow_not_needed_passes_through_and_hold_resets():
+    ctl = wrapped(need=False, hold_patience=3)
+    m = ctl.init_memory(obs())
+    _, m = ctl.decide(obs(), m)
+    cmd, m = ctl.decide(obs(shadow=None), m)
+    assert cmd.is_motion and m.inner.calls == 2
+    ctl = wrapped(hold_patience=3)
+    m = ctl.init_memory(obs())
+    _, m = ctl.decide(obs(), m)
+    for k in range(5):  # missing, missing, back, missing, missing: never 3 in a row
+        cmd, m = ctl.decide(obs(shadow=None if k != 2 else (200.0, 300.0)), m)
+        assert cmd.abort is None
+
+
+def test_missing_cannula_holds_then_lost_and_gate_rejection_holds():
+    ctl = wrapped(hold_patience=2)
+    m = ctl.init_memory(obs())
+    _, m = ctl.decide(obs(), m)
+    cmd, m = ctl.decide(obs(tip=(400.0, 255.5)), m)  # a 250 px jump after ΔV 0.5°: rejected → hold
+    assert not cmd.is_motion and cmd.abort is None and m.rejections == 1
+    cmd, m = ctl.decide(obs(tip=None), m)
+    assert cmd.abort and "cannula not visible for 2 frames" in cmd.abort
+
+
+def test_shadow_last_seen_at_the_rim_is_left_to_the_inner_controller():
+    ctl = wrapped(hold_patience=2)
+    m = ctl.init_memory(obs())
+    _, m = ctl.decide(obs(shadow=(255.5, 255.5 + 240.0)), m)  # 3 px inside the field-of-view rim
+    cmd, m = ctl.decide(obs(shadow=None), m)
+    assert cmd.is_motion and m.inner.calls == 2
+
+
+def test_degenerate_detector_on_constructed_observations():
+    cfg = DegenerateConfig()
+    # normal: light tip far off the cannula's line
+    assert target_degenerate(obs(), cfg, esp=True) is None
+    assert degenerate_reason(obs(shadow=None), cfg, need=True, esp=True) is None
+    # degenerate: the light tip on the cannula's image line ahead of the target / tip (shadow falls back under it)
+    bad = obs(shadow=None, light=(450.0, 258.0), target=(300.0, 256.0))
+    why = target_degenerate(bad, cfg, esp=False)
+    assert why and why.startswith("degenerate light") and "under the cannula" in why
+    why = degenerate_reason(bad, cfg, need=True, esp=False)
+    assert why and "hides under the cannula" in why
+    assert degenerate_reason(bad, cfg, need=False, esp=False) is None  # not needed now: not judged
+    # light behind the trocar: p_esp ill-defined (esp users only)
+    behind = obs(light=(-300.0, 255.0), target=(300.0, 254.0))
+    assert target_degenerate(behind, cfg, esp=True) and target_degenerate(behind, cfg, esp=False) is None
+    esp_bad = obs(shadow=(200.0, 300.0), light=(300.0, 20.0), target=(300.0, 260.0))
+    esp_bad = replace(esp_bad, shadow_dir=np.array([0.0, 1.0]))  # parallel to l_lp→t (vertical)
+    assert "p_esp ill-defined" in degenerate_reason(esp_bad, cfg, need=True, esp=True)
+
+
+def test_wrapper_stops_a_degenerate_light_on_the_first_frame():
+    ctl = wrapped()
+    m = ctl.init_memory(obs())
+    cmd, m = ctl.decide(obs(light=(450.0, 258.0), target=(300.0, 256.0)), m)
+    assert cmd.abort and cmd.abort.startswith("degenerate light") and m.inner.calls == 0
+
+
+def test_memory_forwards_to_the_inner_memory():
+    ctl = wrapped()
+    m = ctl.init_memory(obs())
+    assert m.esp == (1.0, 2.0) and m.light_moves == 0
+    with pytest.raises(AttributeError):
+        m.no_such_field
+
+
+def test_needs_shadow_adapters_for_paper_and_servo():
+    paper = make_controller({"name": "paper"})
+    from eyels.control.paper import PaperMemory
+
+    assert needs_shadow(paper, PaperMemory(shadow_seen=True, last_shadow_gap_px=200.0), obs(), True)
+    assert not needs_shadow(paper, PaperMemory(shadow_seen=True, last_shadow_gap_px=5.0), obs(), True)
+    assert not needs_shadow(paper, PaperMemory(), obs(), False)
+    servo = make_controller({"name": "servo"})
+    from eyels.control.servo import ServoMemory
+
+    assert not needs_shadow(servo, ServoMemory(shadow_seen=True, phase="endgame"), obs(), True)
+    assert not needs_shadow(servo, ServoMemory(shadow_seen=True, phase="slide", near_end=True), obs(), True)
+    assert needs_shadow(servo, ServoMemory(shadow_seen=True, phase="slide", last_gap=200.0), obs(), True)
+
+
+def test_config_wiring_and_auto():
+    assert isinstance(make_controller({"name": "paper", "robust": {"enabled": True}}), RobustController)
+    assert not isinstance(make_controller({"name": "paper", "robust": {"enabled": "auto"}}), RobustController)
+    d = resolve_auto({"name": "paper", "robust": {"enabled": "auto"}}, {"_target_": "x.LearnedPerception"})
+    assert d["robust"]["enabled"] is True
+    d = resolve_auto({"name": "paper", "robust": {"enabled": "auto"}}, {"_target_": "x.OraclePerception"})
+    assert d["robust"]["enabled"] is False
+    payload, _ = make_payload(compose_config(["controller=servo", "light_control=auto"]))
+    ctl = make_controller(payload["controller"])
+    assert isinstance(ctl, RobustController) and ctl.name == "servo" and ctl.cfg.light.mode == "auto"
+    payload, _ = make_payload(compose_config([]))
+    assert not isinstance(make_controller(payload["controller"]), RobustController)  # oracle: unchanged
+    with pytest.raises(ControlConfigError, match="hold_patience"):
+        robust_config_from({"hold_patience": 0})
+    with pytest.raises(ControlConfigError, match="unknown controller.robust"):
+        robust_config_from({"hold_patiense": 3})
+    with pytest.raises(ControlConfigError, match="light_control=auto needs"):
+        robust_config_from({"enabled": False, "light_control": {"mode": "auto"}})

@@ -1,0 +1,116 @@
+"""Temporal keypoint filter: the command-bound gate, reacquisition, latency, the Kalman filter."""
+
+import math
+
+import numpy as np
+import pytest
+
+from eyels.perception.observation import Observation
+from eyels.perception.temporal import (FilterState, TemporalConfig, TemporalConfigError, filter_observation,
+                                       frame_bounds_px, record_command, temporal_config_from, tip_motion_bound_mm)
+
+SIZE = 512
+RAW = TemporalConfig(smooth=False)
+
+
+def obs(tip=(100.0, 200.0), shadow=(150.0, 260.0), joints=(10.0, 0.0, 40.0)):
+    return Observation(size=SIZE, tip=None if tip is None else np.array(tip, float),
+                       tip_dir=None if tip is None else np.array([1.0, 0.0]),
+                       shadow_tip=None if shadow is None else np.array(shadow, float),
+                       shadow_dir=None if shadow is None else np.array([1.0, 0.0]),
+                       target=np.array([300.0, 250.0]), target_shadow=np.array([320.0, 280.0]),
+                       light_tip=np.array([300.0, 20.0]), trocar=np.array([-240.0, 255.5]), joints=joints)
+
+
+def step(cfg, state, o, cmd=(0.0, 0.0, 0.0)):
+    out, state, ev = filter_observation(cfg, state, o)
+    return out, record_command(cfg, state, *cmd), ev
+
+
+def test_motion_bound_of_a_step():
+    assert tip_motion_bound_mm(0.5, 0.0, 0.0, 10.0) == pytest.approx(0.5)
+    assert tip_motion_bound_mm(0.0, 1.0, 0.0, 10.0) == pytest.approx(10.0 * math.pi / 180.0)
+    assert tip_motion_bound_mm(-0.1, 0.0, -0.5, 10.0) == pytest.approx(0.1 + 10.1 * 0.5 * math.pi / 180.0)
+
+
+def test_gate_rejects_a_jump_a_hold_cannot_explain():
+    st = FilterState()
+    out, st, ev = step(RAW, st, obs())  # first frame: accepted, then a hold (no motion)
+    assert out.tip is not None and not ev
+    out, st, ev = step(RAW, st, obs(tip=(130.0, 200.0)))  # 30 px after a hold: slack is 6 px at 512
+    assert out.tip is None and out.tip_dir is None and "tip" in ev and "tip" in out.info["gate"]
+    assert out.shadow_tip is not None  # the shadow did not jump
+
+
+def test_gate_accepts_a_jump_the_last_command_explains():
+    cfg = TemporalConfig(smooth=False, history=1)  # no latency allowance: only the last command counts
+    st = FilterState()
+    _, st, _ = step(cfg, st, obs(), cmd=(0.5, 0.0, 0.0))  # ΔR 0.5 mm → ≤ 1.5·100·0.5·0.5 = 37.5 px + 6 px slack
+    out, st, ev = step(cfg, st, obs(tip=(140.0, 200.0)))
+    assert out.tip is not None and out.tip[0] == pytest.approx(140.0) and not ev
+    out, st, ev = step(cfg, st, obs(tip=(190.0, 200.0)))  # 50 px after a hold: rejected
+    assert out.tip is None
+    out, st, ev = step(cfg, st, obs(tip=(141.0, 200.0)), cmd=(0.0, 1.0, 0.0))  # back where it was: accepted
+    assert out.tip is not None
+    out, st, ev = step(cfg, st, obs(tip=(141.0, 170.0)))  # ΔV 1° at r = 10 mm: ≤ 1.5·100·0.5·0.175 ≈ 13 + 6 px
+    assert out.tip is not None
+
+
+def test_bound_covers_latency_and_accumulates_while_rejected():
+    st = FilterState()
+    _, st, _ = step(RAW, st, obs(), cmd=(0.5, 0.0, 0.0))
+    _, st, _ = step(RAW, st, obs())
+    out, st, _ = step(RAW, st, obs(tip=(135.0, 200.0)))  # the ΔR two frames back (latency 1) still explains it
+    assert out.tip is not None
+    b_tip, b_sh = frame_bounds_px(RAW, FilterState(commands=((0.5, 0.0, 0.0),)), obs())
+    assert b_tip == pytest.approx(37.5) and b_sh > b_tip
+
+
+def test_persistent_measurement_is_reacquired():
+    cfg = TemporalConfig(smooth=False, reacquire_frames=3)
+    st = FilterState()
+    _, st, _ = step(cfg, st, obs())
+    seen = []
+    for _ in range(3):
+        out, st, _ = step(cfg, st, obs(tip=(160.0, 200.0)))
+        seen.append(out.tip is not None)
+    assert seen == [False, False, True]
+
+
+def test_missing_keypoint_stays_missing_and_never_guessed():
+    st = FilterState()
+    _, st, _ = step(RAW, st, obs())
+    out, st, ev = step(RAW, st, obs(shadow=None))
+    assert out.shadow_tip is None and not ev
+
+
+def test_kalman_filter_reduces_noise_and_follows_motion():
+    cfg = TemporalConfig(smooth=True)
+    rng = np.random.default_rng(3)
+    J = np.array([[40.0, 0.0, 2.0], [0.0, -3.0, 1.5]])  # px per (mm, deg, deg)
+    q = np.array([10.0, 0.0, 40.0])
+    x0 = np.array([100.0, 200.0])
+    st = FilterState()
+    raw_err, filt_err = [], []
+    for k in range(120):
+        dq = rng.uniform(-1, 1, 3) * np.array([0.3, 0.5, 0.5]) if k < 60 else np.zeros(3)  # move, then hold
+        q = q + dq
+        true = x0 + J @ (q - np.array([10.0, 0.0, 40.0]))
+        z = true + rng.normal(0.0, 1.0, 2)
+        out, st, _ = step(cfg, st, obs(tip=tuple(z), joints=tuple(q)), cmd=(dq[0], dq[2], dq[1]))
+        if k >= 80:
+            raw_err.append(np.hypot(*(z - true)))
+            filt_err.append(np.hypot(*(out.tip - true)))
+    assert np.mean(filt_err) < 0.5 * np.mean(raw_err)
+    Jhat = np.array(st.tip.J).reshape(2, 3)
+    assert np.allclose(Jhat[:, 0], J[:, 0], atol=8.0)  # the learned image Jacobian's r column
+
+
+def test_config_validation_names_the_key():
+    with pytest.raises(TemporalConfigError, match="slack_px"):
+        temporal_config_from({"slack_px": -1})
+    with pytest.raises(TemporalConfigError, match="unknown temporal"):
+        temporal_config_from({"slak_px": 3})
+    with pytest.raises(TemporalConfigError, match="history"):
+        temporal_config_from({"history": 1.5})
+    assert temporal_config_from({"history": 4, "smooth": False}) == TemporalConfig(history=4, smooth=False)
