@@ -12,6 +12,7 @@ out_dir: null                     # where log.csv / last.pt / metrics.json go (n
 seed: 0                           # weights init and batch order
 threads: 2                        # torch.set_num_threads (the machine has 2 cores)
 backend: torch                    # eval: torch | onnx
+update_card: false                # eval: rewrite the checkpoint's model card with the figures measured here
 
 data:                             # train: the training frames; eval: the frames evaluated
   source: render                  # render | synthetic (toy frames for tests)

@@ -48,6 +48,7 @@ class FeatureConfig:
     cap_half_angle_deg: float = 75.0  # cap boundary points used: within this angle of the line's direction
     rim_margin: float = 4.0  # front end this close to the frame / FOV rim ⇒ the tip is cut off
     max_cap_residual: float = 3.0  # rms px (at 1024) of the cap's circle fit; worse ⇒ not a tip
+    min_partial_arc_deg: float = 100.0  # a cap seen on one side only needs this much arc
     min_cap_points: int = 12
 
     def validate(self) -> "FeatureConfig":
@@ -155,6 +156,21 @@ def fit_circle(pts: np.ndarray) -> tuple[np.ndarray, float, float]:
     return c, float(abs(r)), float(np.sqrt(np.mean(res**2)))
 
 
+def fit_circle_fixed(pts: np.ndarray, r: float, c0: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre of the circle of radius ``r`` closest (least squares) to points (N, 2), from ``c0``: centre, rms."""
+    c = np.asarray(c0, float).copy()
+    for _ in range(10):
+        d = pts - c
+        rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+        J = -d / rho[:, None]
+        step, *_ = np.linalg.lstsq(J, -(rho - r), rcond=None)
+        c += step
+        if np.abs(step).max() < 1e-4:
+            break
+    d = pts - c
+    return c, float(np.sqrt(np.mean((np.hypot(d[:, 0], d[:, 1]) - r) ** 2)))
+
+
 def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray | None = None,
                  elliptic_cap: bool = False, fov: tuple[float, float, float] | None = None,
                  cfg: FeatureConfig = FeatureConfig(), scale: float = 0.5) -> LineFeature | None:
@@ -197,6 +213,7 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
         outside &= np.hypot(gx - fov[0], gy - fov[1]) < fov[2] - 1.0
     bp_all = boundary_points(inside, outside) + np.array([x0, y0])
     res = float("inf")
+    partial = False
     for _ in range(3):
         # local centre line from the band just behind the cap
         sb = (xy - centre) @ u
@@ -213,10 +230,22 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
         if sel.sum() < cfg.min_cap_points:
             return None
         side = (d[sel, 0] * u[1] - d[sel, 1] * u[0]) / np.maximum(rho[sel], 1e-9)  # sin of the angle to u
-        if side.min() > -0.5 or side.max() < 0.5:  # the cap is not seen on both sides: hidden or cut
-            return None
+        if side.min() > -0.5 or side.max() < 0.5:
+            # the cap is seen on one side only (an occluder or the rim hides the rest): a circle of the
+            # band's half-width through the visible arc, if that arc spans enough angle
+            ang = np.degrees(np.arctan2(side, cosang[sel]))
+            if ang.max() - ang.min() < cfg.min_partial_arc_deg:
+                return None
+            sb = (xy - centre) @ u
+            band = (sb < -0.3 * r) & (sb > -2.3 * r)
+            r_band = float(band.sum()) / (2.0 * 2.0 * r) if band.any() else r
+            centre, res = fit_circle_fixed(bp_all[sel], r_band, centre)
+            r = r_band
+            partial = True
+            continue
         centre, r, res = fit_circle(bp_all[sel])
-    if elliptic_cap:
+        partial = False
+    if elliptic_cap and not partial:
         # the shadow's cap is a conic section of the light's cone around the tip, not a circle:
         # a direct least-squares ellipse on the front half (±90°) of the cap locates its centre
         d = bp_all - centre

@@ -319,7 +319,7 @@ frame. Tips come from the masks (`eyels.perception.features`), not from a keypoi
 
 Model config: `{json.dumps(model_cfg)}`
 
-## Held-out metrics (seed {meta['val']['seed']}, {meta['val']['num_frames']} frames, {metrics.get('num_frames')} evaluated) {eval_note}
+## Held-out metrics (seed {meta['val']['seed']}, {metrics.get('num_frames')} frames){eval_note}
 
 | class | IoU | Dice |
 |---|---|---|
@@ -359,6 +359,10 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
     m["eval_seconds"] = round(time.perf_counter() - t, 1)
     m["frames_per_s"] = measure_fps(seg)
     m["frames_per_s_batch8"] = measure_fps(seg, n=10, batch=8)
+    other = "onnx" if str(cfg.backend) == "torch" else "torch"
+    m["frames_per_s_by_backend"] = {str(cfg.backend): m["frames_per_s"],
+                                    other: measure_fps(Segmenter(cfg.checkpoint, backend=other,
+                                                                 threads=int(cfg.threads)))}
     # per-frame cost of the whole perception step: preprocess + net + upsample + argmax + features
     kp = fs.keypoints[0]
     t = time.perf_counter()
@@ -371,9 +375,31 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
               "data": {"source": cfg.data.source, "seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)},
               "input_size": seg.input_size, "versions": library_versions()})
     write_json(out_dir / "metrics.json", m)
-    print(json.dumps({k: m[k] for k in ("iou", "map50", "map50_95", "tip_px", "shadow_tip_px", "frames_per_s")},
-                     indent=1))
+    print(json.dumps({k: m[k] for k in ("iou", "map50", "map50_95", "tip_px", "shadow_tip_px", "frames_per_s",
+                                        "frames_per_s_by_backend")}, indent=1))
+    if cfg.get("update_card"):
+        _card_with_eval(Path(cfg.checkpoint), m, cfg)
     return m
+
+
+def _card_with_eval(ckpt: Path, m: dict, cfg: DictConfig) -> None:
+    """Rewrite the checkpoint's model card with these held-out figures as its headline."""
+    from eyels.perception.segmenter import load_checkpoint
+
+    blob = load_checkpoint(ckpt)
+    meta = dict(blob.get("train_meta") or {})
+    meta["val"] = {"seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)}
+    fps = m.get("frames_per_s_by_backend", {})
+    note = (f"\n\nMeasured with `python train/seg.py mode=eval checkpoint={ckpt} data.seed={cfg.data.seed} "
+            f"data.num_frames={cfg.data.num_frames} out_dir=... update_card=true` ({m['threads']} threads). "
+            f"Net alone at {m['input_size']}×{m['input_size']}, batch 1: "
+            + ", ".join(f"{k} {v:.0f} frames/s" for k, v in fps.items())
+            + f"; whole perception step (resize + net + upsample + argmax + tips, torch): "
+            f"{m['perception_frames_per_s']:.0f} frames/s. The training-time validation (seed "
+            f"{blob.get('train_meta', {}).get('val', {}).get('seed')}) is in `metrics` inside the checkpoint.")
+    text = model_card(m, meta, blob.get("train_cfg", ""), ckpt, dict(blob["model_cfg"]), int(blob["input_size"]),
+                      eval_note=note)
+    write_text(ckpt.with_suffix(".md"), text)
 
 
 def run(cfg: DictConfig, out_dir: str | Path) -> dict:
