@@ -172,3 +172,14 @@ def test_config_wiring_and_auto():
         robust_config_from({"hold_patiense": 3})
     with pytest.raises(ControlConfigError, match="light_control=auto needs"):
         robust_config_from({"enabled": False, "light_control": {"mode": "auto"}})
+
+
+def test_smoothing_auto_follows_the_perception():
+    rb = {"enabled": "auto", "temporal": {"smooth": "auto"}}
+    exact = resolve_auto({"name": "servo", "robust": rb}, {"_target_": "a.OraclePerception", "noise_px": 0.0})
+    noisy = resolve_auto({"name": "servo", "robust": rb}, {"_target_": "a.OraclePerception", "noise_px": 2.0})
+    learned = resolve_auto({"name": "servo", "robust": rb}, {"_target_": "a.LearnedPerception"})
+    assert exact["robust"]["temporal"]["smooth"] is False and noisy["robust"]["temporal"]["smooth"] is True
+    assert learned["robust"]["temporal"]["smooth"] is True and learned["robust"]["enabled"] is True
+    payload, _ = make_payload(compose_config(["controller=servo", "robust=on", "perception.noise_px=1"]))
+    assert make_controller(payload["controller"]).cfg.temporal.smooth is True

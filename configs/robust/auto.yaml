@@ -5,6 +5,8 @@
 # whenever light_control=auto. Pixel values at 1024 px.
 enabled: auto
 hold_patience: 8            # frames a needed keypoint may stay missing (held, no motion) before outcome lost
+fov_radius_frac: 0.95       # the field-of-view circle, radius / half frame
+rim_margin_px: 16.0         # a shadow last seen this close to the rim (+ 2× its last motion) may have left the field (px at 1024)
 temporal:                   # eyels.perception.temporal.TemporalConfig
   enabled: true
   slack_px: 12.0            # jitter allowed on top of what the last commands explain (px at 1024)
@@ -14,13 +16,14 @@ temporal:                   # eyels.perception.temporal.TemporalConfig
   command_margin: 1.5       # × the commanded motion (actuation noise, backlash)
   history: 3                # bound over the last this many commands (covers latency ≤ 2 frames)
   reacquire_frames: 3       # rejected measurements that agree this many frames in a row become the track
-  smooth: true              # Kalman-filter each keypoint on the joint readings (image Jacobian learned online, RLS)
+  smooth: auto              # Kalman-filter each keypoint on the joint readings (image Jacobian learned online, RLS);
+                            # auto: on unless the perception is the noise-free oracle (exact keypoints)
   meas_px: 2.0              # initial measurement-noise std (px at 1024), adapted online
   gate_sigma: 3.0           # the gate also admits this many std of the innovation noise
   model_frac: 0.2           # prediction error std / predicted image motion
   forget: 0.95              # RLS forgetting factor
   noise_adapt: 0.05         # rate of the measurement-noise estimate
-  clip_sigma: 0.0           # > 0: the filtered keypoint stays within this many noise std of the measurement
+  clip_sigma: 1.5           # the filtered keypoint stays within this many noise std of the measurement (0: off)
   smooth_shadow: true       # filter the shadow tip too (else it passes the gate raw)
 degenerate:                 # eyels.control.robust.DegenerateConfig
   enabled: true

@@ -72,7 +72,7 @@ class RobustConfig:
     light: LightControlConfig = field(default_factory=LightControlConfig)
     hold_patience: int = 8  # frames a needed keypoint may stay missing (held) before outcome lost
     fov_radius_frac: float = 0.95  # the image's field-of-view circle, radius / half frame
-    rim_margin_px: float = 16.0  # a shadow last seen this close to the rim (+ its motion bound) may have left (px at 1024)
+    rim_margin_px: float = 16.0  # a shadow last seen this close to the rim (+ 2× its last motion) may have left (px at 1024)
 
     def validate(self) -> "RobustConfig":
         if not (isinstance(self.hold_patience, int) and 1 <= self.hold_patience <= 10_000):
@@ -106,6 +106,8 @@ def robust_config_from(mapping: Mapping | None) -> tuple[bool | str, RobustConfi
     if enabled not in (True, False, "auto"):
         raise ControlConfigError(f"controller.robust.enabled = {enabled!r}: allowed true, false, auto")
     tmp = dict(d.get("temporal") or {})
+    if tmp.get("smooth") == "auto":  # unresolved (no perception known): the exact case, no filter
+        tmp["smooth"] = False
     t_on = tmp.pop("enabled", True)
     if not isinstance(t_on, bool):
         raise ControlConfigError(f"controller.robust.temporal.enabled = {t_on!r}: allowed true, false")
@@ -132,15 +134,28 @@ def robust_config_from(mapping: Mapping | None) -> tuple[bool | str, RobustConfi
 
 
 def resolve_auto(controller_cfg: dict, perception_cfg: Mapping | None) -> dict:
-    """``controller.robust.enabled: auto`` → true unless the perception is the oracle (so oracle
-    results do not change), or true whenever ``light_control.mode`` is auto. Returns a new dict."""
+    """Resolve the ``auto`` switches of ``controller.robust`` from the perception config; a new dict.
+
+    ``enabled: auto`` → true unless the perception is the oracle (so oracle results do not change),
+    and true whenever ``light_control.mode`` is auto. ``temporal.smooth: auto`` → true unless the
+    perception is the noise-free oracle (exact keypoints: a filter could only add lag).
+    """
     d = dict(controller_cfg)
     rb = d.get("robust")
-    if not isinstance(rb, Mapping) or rb.get("enabled", "auto") != "auto":
+    if not isinstance(rb, Mapping):
         return d
-    target = str((perception_cfg or {}).get("_target_", ""))
-    light_auto = str((rb.get("light_control") or {}).get("mode", "off")) == "auto"
-    d["robust"] = {**rb, "enabled": light_auto or not target.endswith("OraclePerception")}
+    rb = dict(rb)
+    p = dict(perception_cfg or {})
+    oracle = str(p.get("_target_", "")).endswith("OraclePerception")
+    from eyels.perception.noisy import NOISE_KEYS
+
+    exact = oracle and not any(float(p.get(k) or 0.0) != 0.0 for k in NOISE_KEYS)
+    if rb.get("enabled", "auto") == "auto":
+        rb["enabled"] = str((rb.get("light_control") or {}).get("mode", "off")) == "auto" or not oracle
+    tmp = rb.get("temporal")
+    if isinstance(tmp, Mapping) and tmp.get("smooth", True) == "auto":
+        rb["temporal"] = {**tmp, "smooth": not exact}
+    d["robust"] = rb
     return d
 
 
@@ -263,6 +278,8 @@ class RobustMemory:
     rejections: int = 0
     last_tip: tuple[float, float] | None = None
     last_shadow: tuple[float, float] | None = None  # last visible (accepted) shadow tip, px
+    shadow_step: float = 0.0  # its last frame-to-frame image motion (px), while visible in consecutive frames
+    shadow_frame: int = -1  # the frame it was last visible in
     retract_left: int = 0  # light control: ΔR-out frames still to go before the degenerate abort
     pending_abort: str | None = None
     light_moves: int = 0
@@ -312,7 +329,11 @@ class RobustController:
         mem = replace(mem, last_tip=(float(obs.tip[0]), float(obs.tip[1])),
                       shadow_seen=mem.shadow_seen or obs.shadow_visible)
         if obs.shadow_visible:
-            mem = replace(mem, last_shadow=(float(obs.shadow_tip[0]), float(obs.shadow_tip[1])))
+            sh = (float(obs.shadow_tip[0]), float(obs.shadow_tip[1]))
+            step = mem.shadow_step
+            if mem.last_shadow is not None and mem.shadow_frame == mem.frames - 1:
+                step = math.hypot(sh[0] - mem.last_shadow[0], sh[1] - mem.last_shadow[1])
+            mem = replace(mem, last_shadow=sh, shadow_step=step, shadow_frame=mem.frames)
         need = (needs_shadow(self.inner, mem.inner, obs, mem.shadow_seen) and not obs.shadow_visible
                 and not self._may_have_left(obs, mem))
         dcfg = cfg.degenerate
@@ -349,15 +370,15 @@ class RobustController:
         return d_rim > 2.0 * step + scale_px(self.cfg.rim_margin_px, obs.size)
 
     def _may_have_left(self, obs: Observation, mem: RobustMemory) -> bool:
-        """Was the missing shadow last seen close enough to the field-of-view rim to have left the field?
-        (Then it is the inner controller's business — e.g. the paper re-enables it — not a dropout.)"""
+        """Was the missing shadow last seen close enough to the field-of-view rim to have left the field
+        (within twice its last measured frame-to-frame motion plus the rim margin)? Then it is the
+        inner controller's business — e.g. the paper re-enables it — not a dropout."""
         if mem.last_shadow is None:
             return False
         c = (obs.size - 1) / 2.0
         rim = self.cfg.fov_radius_frac * obs.size / 2.0
         d = rim - math.hypot(mem.last_shadow[0] - c, mem.last_shadow[1] - c)
-        moved = mem.filt.shadow.budget if self.cfg.temporal is not None else 0.0
-        return d <= moved + scale_px(self.cfg.rim_margin_px, obs.size)
+        return d <= 2.0 * mem.shadow_step + scale_px(self.cfg.rim_margin_px, obs.size)
 
     def _emit(self, mem: RobustMemory, cmd: Command) -> tuple[Command, RobustMemory]:
         if self.cfg.temporal is not None:

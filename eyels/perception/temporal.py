@@ -23,8 +23,9 @@ joint readings (px per mm of r, per degree of azimuth and polar) is learned onli
 squares (forgetting ``forget``) from consecutive accepted measurements; the keypoint is then a scalar-
 covariance Kalman filter: predict x⁻ = x + J·Δq (Δq from the readings, so latency and actuation noise
 are measured, not assumed), P⁻ = P + (model_frac·|J·Δq|)² + 2R·Δqᵀ·P_J·Δq (J's own uncertainty),
-update with gain P⁻ / (P⁻ + R) (with ``clip_sigma`` > 0 the result is kept within clip_sigma·√R of the
-measurement, so a wrong J cannot drag a keypoint). The measurement variance R starts at ``meas_px``² and adapts to the
+update with gain P⁻ / (P⁻ + R), the result kept within ``clip_sigma``·√R of the measurement (the
+filter removes noise, it never holds a bias: a wrong J cannot drag a keypoint — without the clip it
+did, and servo landed on the retina once in 50 episodes at 2 px noise and 1 frame of latency). The measurement variance R starts at ``meas_px``² and adapts to the
 innovations of slow frames (capped at (slack/2)²). Fast moves follow the measurement; slow and still
 phases (the fine approach) average the noise away.
 
@@ -65,7 +66,7 @@ class TemporalConfig:
     model_frac: float = 0.2  # prediction error std as a fraction of the predicted image motion
     forget: float = 0.95  # RLS forgetting factor of the learned image Jacobian
     noise_adapt: float = 0.05  # rate of the measurement-noise estimate's updates
-    clip_sigma: float = 0.0  # > 0: the filtered keypoint stays within this many noise std of the measurement
+    clip_sigma: float = 1.5  # the filtered keypoint stays within this many noise std of the measurement (0: no clip)
     smooth_shadow: bool = True  # filter the shadow tip too (else it passes the gate raw)
 
     def validate(self) -> "TemporalConfig":
