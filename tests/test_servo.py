@@ -137,20 +137,26 @@ def test_missing_cannula_holds_then_gives_up():
     assert cmd.abort and "cannula not visible" in cmd.abort
 
 
+def _after(q, cmd):
+    return (q[0] + cmd.d_r_mm, q[1] + cmd.d_azimuth_deg, q[2] + cmd.d_polar_deg)
+
+
 def test_first_three_frames_probe_down_then_sideways():
     mem = ServoMemory()
     cmds = []
+    q = JOINTS
     for _ in range(3):
-        cmd, mem = decide(CFG, _obs(), mem)
+        cmd, mem = decide(CFG, _obs(joints=q), mem)
         cmds.append(cmd)
+        q = _after(q, cmd)
     assert [c.phase for c in cmds] == ["probe"] * 3
     q = JOINTS
     # probe 1 lowers the tip, probes 2 and 3 keep its height
     v0 = rcm.tip_offset(q)
     v1 = rcm.tip_offset((q[0] + cmds[0].d_r_mm, q[1] + cmds[0].d_azimuth_deg, q[2] + cmds[0].d_polar_deg))
     assert v1[2] == pytest.approx(v0[2] - CFG.probe_mm, abs=1e-9)
-    v2 = rcm.tip_offset((q[0] + cmds[1].d_r_mm, q[1] + cmds[1].d_azimuth_deg, q[2] + cmds[1].d_polar_deg))
-    assert v2[2] == pytest.approx(v0[2], abs=1e-9) and abs(v2[0] - v0[0]) == pytest.approx(CFG.probe_mm)
+    v2 = rcm.tip_offset(_after(_after(q, cmds[0]), cmds[1]))
+    assert v2[2] == pytest.approx(v1[2], abs=1e-9) and abs(v2[0] - v1[0]) == pytest.approx(CFG.probe_mm)
 
 
 def _probed_memory() -> ServoMemory:
@@ -200,7 +206,7 @@ def test_repeated_retreats_without_samples_abort_as_degenerate_light():
 def test_a_joint_that_does_not_move_aborts():
     v = tuple(rcm.tip_offset(JOINTS))
     mem = dataclasses.replace(_probed_memory(), prev=((255.0, 200.0), None, v, JOINTS), prev_dv=(0.3, 0.0, 0.0),
-                              stalled_frames=CFG.limit_patience - 1)
+                              stalled_frames=CFG.limit_patience - 1, latency=0)
     cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
     assert cmd.abort and "joint limit" in cmd.abort
     # the same frame after an executed command is fine

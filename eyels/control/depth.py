@@ -33,13 +33,15 @@ class RayFit:
     quadratic: bool
     beta: float = 0.0
     end_se: np.ndarray | None = None  # standard errors of ``end`` (mm) from the residuals
+    end_se_noise: np.ndarray | None = None  # ... propagated from known per-sample stds (``sample_sigma``)
 
     def at(self, d: float) -> np.ndarray:
         return self.end + d * self.w1 + d * d * self.w2
 
 
 def fit_ray_end(points, d, weights=None, quadratic_min_n: int = 4, quadratic_min_span_px: float = 20.0,
-                offsets=None, beta_prior: float = 0.0, beta_prior_weight: float = 0.0) -> RayFit | None:
+                offsets=None, beta_prior: float = 0.0, beta_prior_weight: float = 0.0,
+                sample_sigma=None) -> RayFit | None:
     """Fit tip positions ``points`` (n×3, mm) against their image distance ``d`` (px) to the goal.
 
     Along the light ray through a target, the tip's 3-D position is an affine function of its image
@@ -48,8 +50,9 @@ def fit_ray_end(points, d, weights=None, quadratic_min_n: int = 4, quadratic_min
     which the shadow hides under the cannula. ``offsets`` (n×3, optional) are per-sample directions
     of a known shape but unknown common scale β (how far off the ray a sample lies per unit of its
     measured shadow error): the model is points = end + d·w1 + d²·w2 + β·offsets, β fitted with a
-    ridge towards ``beta_prior`` of weight ``beta_prior_weight``. None with fewer than 2 samples or
-    no spread in d.
+    ridge towards ``beta_prior`` of weight ``beta_prior_weight``. ``sample_sigma`` (n,, mm, optional):
+    each sample's noise std (every coordinate), propagated through the weighted fit to ``end_se_noise``.
+    None with fewer than 2 samples or no spread in d.
     """
     P = np.asarray(points, dtype=float)
     d = np.asarray(d, dtype=float)
@@ -93,4 +96,17 @@ def fit_ray_end(points, d, weights=None, quadratic_min_n: int = 4, quadratic_min
         se = np.sqrt(np.maximum(np.diag(cov)[:3], 0.0))
     except np.linalg.LinAlgError:
         se = np.full(3, np.inf)
-    return RayFit(C[0].copy(), C[1].copy(), np.asarray(w2).copy(), int(n), span, rms, quad, float(coef[-1]), se)
+    se_noise = None
+    if sample_sigma is not None:
+        sig = np.asarray(sample_sigma, dtype=float)
+        if sig.shape != d.shape:
+            raise ValueError(f"fit_ray_end: sample_sigma {sig.shape} must be (n,) like d {d.shape}")
+        try:  # the sandwich (MᵀM)⁻¹ Xwᵀ diag(w σ²) Xw (MᵀM)⁻¹ of the weighted least squares
+            inv = np.linalg.inv(M.T @ M + 1e-12 * np.eye(M.shape[1]))
+            XtD = Xw.T * np.repeat(w * sig * sig, 3)[None, :]
+            cov_n = inv @ (XtD @ Xw) @ inv
+            se_noise = np.sqrt(np.maximum(np.diag(cov_n)[:3], 0.0))
+        except np.linalg.LinAlgError:
+            se_noise = np.full(3, np.inf)
+    return RayFit(C[0].copy(), C[1].copy(), np.asarray(w2).copy(), int(n), span, rms, quad, float(coef[-1]), se,
+                  se_noise)

@@ -8,6 +8,8 @@ so a few probes plus rank-one Broyden corrections track it well.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -59,3 +61,33 @@ def null_direction(B: np.ndarray) -> np.ndarray:
 def pinv_solve(J: np.ndarray, rhs: np.ndarray, rcond: float = 1e-6) -> np.ndarray:
     """Minimum-norm least-squares solution of J x = rhs."""
     return np.linalg.lstsq(np.asarray(J, dtype=float), np.asarray(rhs, dtype=float), rcond=rcond)[0]
+
+
+def local_affine_fit(V, F, v_now, sigma: float, curvature: float, J_prior=None, prior_std: float = math.inf):
+    """Locally weighted affine fit of image points ``F`` (n×m, px) at offsets ``V`` (n×3, mm) around ``v_now``.
+
+    Model F_i ≈ f + J (V_i − v_now); sample weights 1 / (σ² + (curvature·|V_i − v_now|²)²): the
+    noise (σ px) plus the affine model's own error (``curvature`` px/mm²). ``J_prior`` (m×3) with
+    ``prior_std`` (px/mm per entry) regularises directions the samples do not explore. Returns
+    (f (m,), J (m×3), se_f (px, per coordinate)) or None when under-determined.
+    """
+    V = np.asarray(V, dtype=float)
+    F = np.asarray(F, dtype=float)
+    D = V - np.asarray(v_now, dtype=float)
+    r2 = np.sum(D * D, axis=1)
+    w = 1.0 / (sigma * sigma + (curvature * r2) ** 2)
+    X = np.hstack([np.ones((len(D), 1)), D])
+    N = (X * w[:, None]).T @ X
+    rhs = (X * w[:, None]).T @ F
+    if J_prior is not None and math.isfinite(prior_std) and prior_std > 0:
+        lam = 1.0 / (prior_std * prior_std)
+        N[1:, 1:] += lam * np.eye(3)
+        rhs[1:, :] += lam * np.asarray(J_prior, dtype=float).T
+    try:
+        cov = np.linalg.inv(N)
+    except np.linalg.LinAlgError:
+        return None
+    sol = cov @ rhs
+    if not np.all(np.isfinite(sol)):
+        return None
+    return sol[0], sol[1:].T, math.sqrt(max(float(cov[0, 0]), 0.0))

@@ -39,7 +39,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from eyels.control import depth, jacobian, rcm
+from eyels.control import depth, jacobian, projective, rcm
 from eyels.control.base import check, config_from_mapping, scale_px
 from eyels.control.command import Command
 from eyels.perception.observation import Observation
@@ -87,6 +87,22 @@ class ServoConfig:
     filter_gain: float = 1.0
     dropout_frames: int = 1
     broyden_min_step_mm: float = 0.01
+    # measured noise (keypoint noise σ from the tip's projective model, eyels.control.projective) and
+    # latency (frames before a move shows in the joint readings and the image)
+    noise_floor_px: float = 0.6  # σ below this (px at 1024): the noise-free logic, unchanged
+    noise_sigmas: float = 3.0  # noise-aware tolerances: this many standard errors of the estimates
+    tip_model_min_n: int = 10  # frames before the tip's projective model is fitted
+    tip_model_span_mm: float = 0.3  # ... and √n × the samples' spread (std, mm) in their least explored direction
+    max_tip_samples: int = 300
+    max_shadow_samples: int = 80
+    shadow_curvature_px: float = 16.0  # noisy shadow fit: the affine model's error per mm² of distance (px at 1024)
+    shadow_prior_frac: float = 0.3  # ... and B's prior std, as a fraction of its rms entry
+    broyden_noise_k: float = 4.0  # noisy Broyden gain |J dv|² / (|J dv|² + k·2σ²)
+    max_latency_frames: int = 4  # frames a move may take to show before it counts as not executed
+    settle_mm: float = 0.01  # noisy: hold still before a light-ray sample until its height std is below this ...
+    settle_max_frames: int = 8  # ... for at most this many frames
+    sample_px: float = 4.0  # noisy: a light-ray sample needs |shadow − target shadow| below this (px at 1024) ...
+    noisy_max_unc_mm: float = 1.0  # noisy: the endgame needs the ray end this certain (else back up the ray)
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -118,6 +134,26 @@ class ServoConfig:
         check(0 <= self.dropout_frames <= 100, "controller.dropout_frames", self.dropout_frames, "[0, 100] frames")
         check(0.0 <= self.broyden_min_step_mm <= 1.0, "controller.broyden_min_step_mm", self.broyden_min_step_mm,
               "[0, 1] mm")
+        check(0.0 < self.noise_floor_px <= 20.0, "controller.noise_floor_px", self.noise_floor_px, "(0, 20] px at 1024")
+        check(1.0 <= self.noise_sigmas <= 10.0, "controller.noise_sigmas", self.noise_sigmas, "[1, 10]")
+        check(8 <= self.tip_model_min_n <= self.max_tip_samples, "controller.tip_model_min_n", self.tip_model_min_n,
+              "[8, max_tip_samples]")
+        check(16 <= self.max_tip_samples <= 10_000, "controller.max_tip_samples", self.max_tip_samples, "[16, 10000]")
+        check(0.0 <= self.tip_model_span_mm <= 5.0, "controller.tip_model_span_mm", self.tip_model_span_mm, "[0, 5] mm")
+        check(8 <= self.max_shadow_samples <= 10_000, "controller.max_shadow_samples", self.max_shadow_samples,
+              "[8, 10000]")
+        check(0.0 < self.shadow_curvature_px <= 1000.0, "controller.shadow_curvature_px", self.shadow_curvature_px,
+              "(0, 1000] px/mm² at 1024")
+        check(0.01 <= self.shadow_prior_frac <= 10.0, "controller.shadow_prior_frac", self.shadow_prior_frac,
+              "[0.01, 10]")
+        check(0.0 <= self.broyden_noise_k <= 100.0, "controller.broyden_noise_k", self.broyden_noise_k, "[0, 100]")
+        check(0.0 < self.settle_mm <= 1.0, "controller.settle_mm", self.settle_mm, "(0, 1] mm")
+        check(0 <= self.settle_max_frames <= 1000, "controller.settle_max_frames", self.settle_max_frames,
+              "[0, 1000] frames")
+        check(0.0 < self.sample_px <= 200.0, "controller.sample_px", self.sample_px, "(0, 200] px at 1024")
+        check(0.0 < self.noisy_max_unc_mm <= 10.0, "controller.noisy_max_unc_mm", self.noisy_max_unc_mm, "(0, 10] mm")
+        check(0 <= self.max_latency_frames <= 100, "controller.max_latency_frames", self.max_latency_frames,
+              "[0, 100] frames")
         return self
 
 
@@ -156,6 +192,13 @@ class ServoMemory:
     retreat_samples: int = -1
     shadow_lost_frames: int = 0
     stalled_frames: int = 0
+    tip_samples: tuple = ()  # (v mm ×3, tip px ×2) of every frame: the tip's projective model
+    sigma: float = 0.0  # the keypoint noise in use (px of the frame)
+    sigma_fit: float | None = None  # the tip model's last residual σ (px)
+    sh_samples: tuple = ()  # noisy: (v mm ×3, shadow tip px ×2) of the recent frames with a shadow
+    latency: int | None = None  # frames the first move took to show (None: no move yet)
+    waits: int = 0  # still frames waited for the last move
+    settle: int = 0  # still frames held in a row to average the noise
     phase: str = "probe"
 
 
@@ -214,10 +257,14 @@ def _mat(t) -> np.ndarray | None:
     return None if t is None else np.array(t, dtype=float).reshape(2, 3)
 
 
-def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple) -> tuple[depth.RayFit | None, float]:
+def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip_fit=None,
+             target=None) -> tuple[depth.RayFit | None, float]:
     """The light ray's fitted end and an uncertainty of its height (mm): the linear and quadratic
     models' disagreement, or ``linear_unc_frac`` of the extrapolated height for a linear fit alone,
-    and at least ``unc_sigmas`` standard errors of the end (the samples' noise)."""
+    and at least ``unc_sigmas`` standard errors of the end (the samples' noise). ``noisy``: a linear
+    fit only (a d² term fitted to noisy samples extrapolates their noise), and with the tip's projective
+    model ``tip_fit`` the end is where the 3-D light ray (the samples as points) meets the camera ray
+    through ``target`` (exact perspective, no extrapolation in d), with its propagated uncertainty."""
     if len(samples) < 2:
         return None, math.inf
     S = np.array(samples)
@@ -226,15 +273,33 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple) -> tuple[depth.RayFit | 
     beta0 = float(np.mean(S[:, 7]))
     kw = dict(offsets=S[:, 4:7], beta_prior=beta0, beta_prior_weight=cfg.beta_prior_weight)
     # the d² term only once the samples cover most of the way to the end (else it extrapolates wildly)
-    fit = depth.fit_ray_end(S[:, :3], S[:, 3], w, quadratic_min_span_px=max(th.wfit, 0.6 * dmax), **kw)
+    qkw = dict(quadratic_min_n=10**9) if noisy else dict(quadratic_min_span_px=max(th.wfit, 0.6 * dmax))
+    fit = depth.fit_ray_end(S[:, :3], S[:, 3], w, **qkw, **kw)
     # usable only if the samples spread along the ray and its end lies below them (the ray descends to the goal)
     if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= (S[:, 2] - fit.beta * S[:, 6]).min():
         return None, math.inf
     stat = cfg.unc_sigmas * float(fit.end_se[2]) if fit.n >= 4 else 0.0  # noise: a few standard errors
+    if S.shape[1] >= 10 and float(S[:, 8:10].max()) > 0.0:
+        # measured noise: each sample's std (mm) from its shadow and tip estimates, and d's std (px) × the
+        # ray's height per px, propagated through the fit
+        sig = np.hypot(S[:, 8], S[:, 9] * float(np.linalg.norm(fit.w1)))
+        fit_n = depth.fit_ray_end(S[:, :3], S[:, 3], w, sample_sigma=sig, **qkw, **kw)
+        stat = max(stat, cfg.unc_sigmas * float(fit_n.end_se_noise[2]))
     if cfg.noise_px > 0.0:  # expected noise: σ of d (px) × height per px, amplified by the extrapolation
         d_near = float(np.abs(S[:, 3]).min())
         sigma = scale_px(cfg.noise_px, th.size) * abs(float(fit.w1[2]))
         stat = max(stat, cfg.unc_sigmas * sigma * (1.0 + 2.0 * d_near / max(fit.span_px, 1e-9)))
+    if noisy and tip_fit is not None and target is not None and fit.n >= 3:
+        ray = projective.camera_ray(tip_fit, target)
+        if ray is not None:
+            pts = S[:, :3] - S[:, 7:8] * S[:, 4:7]  # the samples moved onto the ray (β = 1/k_z of each)
+            sig = np.hypot(S[:, 8], 0.3 * S[:, 7] * np.linalg.norm(S[:, 4:7], axis=1))
+            J = tip_fit.jacobian(fit.end)
+            s_min = float(np.linalg.svd(J, compute_uv=False)[-1])
+            ray_sigma = tip_fit.se(fit.end) / max(s_min, 1e-9)
+            res = projective.line_ray_end(pts, sig, ray, ray_sigma)
+            if res is not None and res[0][2] < pts[:, 2].min():
+                return replace(fit, end=res[0]), cfg.unc_sigmas * float(res[1][2])
     if fit.quadratic:
         lin = depth.fit_ray_end(S[:, :3], S[:, 3], w, quadratic_min_n=10**9, **kw)
         return fit, max(abs(float(fit.end[2] - lin.end[2])), stat)
@@ -272,7 +337,25 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     ts = np.asarray(obs.target_shadow, dtype=float)
     light = np.asarray(obs.light_tip, dtype=float)
     sh_raw = np.asarray(obs.shadow_tip, dtype=float) if obs.shadow_visible else None
-    mem = replace(mem, lost_frames=0, shadow_gone=0 if sh_raw is not None else mem.shadow_gone + 1)
+
+    # --- latency: a frame that cannot show the last move yet (the joints have not changed since it was
+    # commanded) is a still frame of the old pose: average it in, hold, and decide nothing on it
+    moved = mem.prev is not None and mem.prev_dv is not None and any(q != 0.0 for q in mem.prev_dv)
+    if moved and joints == mem.prev[3]:
+        if (mem.latency is None or mem.latency > 0) and mem.waits < cfg.max_latency_frames:
+            mem = _still_frame(cfg, mem, v, tip_raw, sh_raw, obs.size)
+            return Command(phase="wait"), replace(mem, waits=mem.waits + 1, lost_frames=0)
+    if moved and mem.latency is None:
+        mem = replace(mem, latency=mem.waits)  # the first move showed after this many frames
+    mem = replace(mem, waits=0, lost_frames=0, shadow_gone=0 if sh_raw is not None else mem.shadow_gone + 1)
+
+    # --- keypoint noise: the tip's projective model gives σ (0 for oracle keypoints), a denoised tip and A
+    mem = _add_tip_sample(cfg, mem, v, tip_raw)
+    fit_tip = _tip_fit(cfg, mem)
+    sigma = max(scale_px(cfg.noise_px, obs.size), fit_tip.sigma_px if fit_tip is not None else 0.0)
+    noisy = sigma > scale_px(cfg.noise_floor_px, obs.size)
+    use_model = noisy and fit_tip is not None and fit_tip.span_mm * math.sqrt(fit_tip.n) >= cfg.tip_model_span_mm
+    mem = replace(mem, sigma=sigma)
 
     # --- a joint that stops following its commands: a limit (or a jam); never push on blindly
     A, B = _mat(mem.A), _mat(mem.B)
@@ -287,23 +370,42 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         if mem.stalled_frames >= cfg.limit_patience:
             return Command(abort=f"the robot did not follow {mem.stalled_frames} commands in a row "
                                  "(joint limit: target out of reach?)", phase="lost"), mem
-        # --- Jacobians: probes, then Broyden on every move
+        # --- Jacobians: probes, then Broyden on every move (with noise: gains that weigh the move's
+        # expected image motion against the noise of a difference of two frames)
         dpx = tip_raw - np.asarray(mem.prev[0])
         ms = cfg.broyden_min_step_mm
         if A is None:
             mem = replace(mem, probes_a=mem.probes_a + ((tuple(dv_done), tuple(dpx)),))
         else:
-            A = jacobian.broyden_update(A, dv_done, dpx, min_step=ms)
+            if not use_model:
+                A = _broyden(A, dv_done, dpx, ms, sigma if noisy else 0.0, cfg.broyden_noise_k)
             if sh_raw is not None and mem.prev[1] is not None:
                 dsh = sh_raw - np.asarray(mem.prev[1])
                 if B is None:
                     mem = replace(mem, probes_b=mem.probes_b + ((tuple(dv_done), tuple(dsh)),))
-                else:
+                elif not noisy:
                     B = jacobian.broyden_update(B, dv_done, dsh, min_step=ms)
-    # --- motion-compensated α filter of the features (α = 1: the raw measurements)
+    if use_model and A is not None:
+        A = fit_tip.jacobian(v)
+    # --- the features: noise-free, the measurements (or the legacy α filter); noisy, the tip from its model
+    # and the shadow from a Kalman filter on the joint readings (motion predicted by B)
     tip, sh = tip_raw, sh_raw
+    se_tip = se_sh = 0.0
     a = cfg.filter_gain
-    if a < 1.0 and mem.filt is not None and mem.prev is not None and A is not None:
+    if noisy:
+        if use_model:
+            tip, se_tip = fit_tip.predict(v), min(fit_tip.se(v), sigma)
+        else:
+            se_tip = sigma
+        mem = _add_shadow_sample(cfg, mem, v, sh_raw)
+        if sh_raw is not None:
+            est = _shadow_fit(cfg, mem, v, B, sigma, obs.size)
+            if est is not None:
+                sh, B_loc, se_sh = est
+                B = B_loc if B is not None else None
+            else:
+                se_sh = sigma
+    elif a < 1.0 and mem.filt is not None and mem.prev is not None and A is not None:
         dv_done = v - np.asarray(mem.prev[2])
         pred = np.asarray(mem.filt[0]) + A @ dv_done
         tip = pred + a * (tip_raw - pred)
@@ -311,6 +413,13 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             pred_s = np.asarray(mem.filt[1]) + B @ dv_done
             sh = pred_s + a * (sh_raw - pred_s)
     mem = replace(mem, filt=(tuple(tip), None if sh is None else tuple(sh)))
+    settle_px = th.on_ray
+    if noisy:
+        # noise-aware tolerances: a few standard errors of the estimates. A light-ray sample needs the shadow
+        # on the target shadow within ``sample_px`` (+ its errors); within a few raw σ, first hold still
+        settle_px = max(th.on_ray, cfg.noise_sigmas * sigma)
+        th = replace(th, tol=max(th.tol, cfg.noise_sigmas * max(se_tip, se_sh)),
+                     on_ray=min(th.on_ray, max(scale_px(cfg.sample_px, obs.size), cfg.noise_sigmas * se_sh)))
     e_tip = tip - target
     if A is None and len(mem.probes_a) >= 3:
         try:
@@ -353,16 +462,24 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         c, m, p, k_z, k_d = frame
         f3 = float((sh - ts) @ u_t)
         f1 = float(e_tip @ _perp(u_t))
+        if (noisy and float(np.hypot(*(sh - ts))) <= settle_px and se_sh > cfg.settle_mm * k_z
+                and mem.settle < cfg.settle_max_frames):
+            # a light-ray sample is only as good as its shadow: hold still and average a few frames first
+            return _hold_still(mem, joints, tip_raw, sh_raw, v)
         if float(np.hypot(*(sh - ts))) <= th.on_ray:
             # the light-ray point seen at the same d lies ≈ −f3/k_z along the camera ray c; k_z is refitted
-            # with the ray (β), since B's estimate of it lags
+            # with the ray (β), since B's estimate of it lags. With noise, the sample's std (mm) from the
+            # shadow's and the tip's standard errors, and the std of d (px)
             P = v + p * (-f1)
             o = c * f3  # P = ray point + β·o with β = 1/k_z
-            mem = replace(mem, samples=(mem.samples + ((*P, float(e_tip @ u_t), *o, 1.0 / k_z),))[-cfg.max_samples:])
-    fit, unc = _ray_fit(cfg, th, mem.samples)
+            s_mm = math.hypot(se_sh / k_z * float(np.linalg.norm(c)), se_tip * float(np.linalg.norm(p)))
+            mem = replace(mem, samples=(mem.samples + ((*P, float(e_tip @ u_t), *o, 1.0 / k_z, s_mm, se_tip),))[
+                -cfg.max_samples:])
+    fit, unc = _ray_fit(cfg, th, mem.samples, noisy, fit_tip if use_model else None, target)
     goal = None
     floor = -math.inf
-    if fit is not None and fit.n >= 3:
+    unc_bad = noisy and unc > cfg.noisy_max_unc_mm  # noisy: too few samples yet for the fit to guard or aim
+    if fit is not None and fit.n >= 3 and not unc_bad:
         # retinal: never below the ray's end + min clearance + its uncertainty; floating: not far below the goal
         floor = float(fit.end[2]) + (cfg.min_clearance_mm + unc if retinal else -cfg.standoff_mm)
     if fit is not None:
@@ -387,9 +504,11 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
 
     # --- the endgame (sticky): the shadow hid near the end of the light ray; descend on the joint readings
     d_min = min((abs(q[3]) for q in mem.samples), default=math.inf)  # the closest sample to the end (px)
+    too_uncertain = unc_bad and retinal
     if (sh is None and mem.phase == "slide" and mem.near_end and fit is not None and fit.n >= 3
-            and fit.span_px < cfg.widen_ratio * d_min and mem.widen < cfg.max_widen):
-        mem = replace(mem, widen=mem.widen + 1, phase="widen")  # extrapolating further than sampled: back up the ray
+            and (fit.span_px < cfg.widen_ratio * d_min or too_uncertain) and mem.widen < cfg.max_widen):
+        # extrapolating further than sampled (or, with noise, too uncertain): back up the ray for more samples
+        mem = replace(mem, widen=mem.widen + 1, phase="widen")
     if sh is None and mem.phase == "widen" and fit is not None:
         # back along the fitted ray to where the shadow showed, (1 + widen_ratio) × the closest sample's distance
         back = fit.at(-(1.0 + cfg.widen_ratio) * d_min)
@@ -400,6 +519,9 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         return _move(mem, joints, tip_raw, sh_raw, v, dv, "widen")
     if mem.phase == "endgame" or (sh is None and mem.shadow_seen and mem.near_end and fit is not None
                                   and fit.n >= 3 and mem.phase != "widen"):
+        if too_uncertain and mem.phase != "endgame":
+            return Command(abort=f"the light ray's end is too uncertain under keypoint noise (±{unc:.2f} mm after "
+                                 f"{mem.widen} passes; σ = {sigma:.1f} px)", phase="lost"), mem
         return _endgame(cfg, th, mem, joints, tip_raw, sh_raw, v, e_tip, goal, floor, retinal)
 
     # --- shadow visible: probe it, then the two-task servo along the light ray
@@ -566,10 +688,63 @@ def _lateral(A: np.ndarray, e_tip: np.ndarray, dz: float) -> np.ndarray:
         return jacobian.damped_solve(A[:, :2], rhs, damping=1e-3)
 
 
+def _add_tip_sample(cfg: ServoConfig, mem: ServoMemory, v: np.ndarray, tip: np.ndarray) -> ServoMemory:
+    return replace(mem, tip_samples=(mem.tip_samples + ((*map(float, v), float(tip[0]), float(tip[1])),))[
+        -cfg.max_tip_samples:])
+
+
+def _tip_fit(cfg: ServoConfig, mem: ServoMemory) -> projective.ProjectiveFit | None:
+    """The tip's projective model from the samples so far (None before ``tip_model_min_n`` of them)."""
+    n = len(mem.tip_samples)
+    if n < cfg.tip_model_min_n:
+        return None
+    S = np.array(mem.tip_samples)
+    return projective.fit_projective(S[:, :3], S[:, 3:5])
+
+
+def _still_frame(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw, size: int) -> ServoMemory:
+    """A frame of the same pose as the last one (the robot's latency): one more sample of each keypoint."""
+    return _add_shadow_sample(cfg, _add_tip_sample(cfg, mem, v, tip_raw), v, sh_raw)
+
+
+def _add_shadow_sample(cfg: ServoConfig, mem: ServoMemory, v, sh_raw) -> ServoMemory:
+    if sh_raw is None:
+        return mem
+    return replace(mem, sh_samples=(mem.sh_samples + ((*map(float, v), float(sh_raw[0]), float(sh_raw[1])),))[
+        -cfg.max_shadow_samples:])
+
+
+def _shadow_fit(cfg: ServoConfig, mem: ServoMemory, v, B, sigma: float, size: int):
+    """Noisy: the shadow tip at the current readings and its Jacobian from a locally weighted affine fit
+    of the recent shadow samples (:func:`eyels.control.jacobian.local_affine_fit`); B regularises it."""
+    S = np.array(mem.sh_samples)
+    prior_std = cfg.shadow_prior_frac * float(np.sqrt(np.mean(B * B))) if B is not None else math.inf
+    if B is None and len(S) < 4:
+        return None
+    return jacobian.local_affine_fit(S[:, :3], S[:, 3:5], v, sigma, scale_px(cfg.shadow_curvature_px, size),
+                                     B, prior_std)
+
+
+def _broyden(J: np.ndarray, dv: np.ndarray, df: np.ndarray, min_step: float, sigma: float, k: float) -> np.ndarray:
+    """Broyden's update; with noise σ > 0 its gain is |J dv|² / (|J dv|² + k·2σ²) (small moves carry mostly noise)."""
+    if sigma <= 0.0:
+        return jacobian.broyden_update(J, dv, df, min_step=min_step)
+    pred = J @ dv
+    s2 = float(pred @ pred)
+    return jacobian.broyden_update(J, dv, df, gain=s2 / (s2 + 2.0 * k * sigma * sigma + 1e-12), min_step=min_step)
+
+
+def _hold_still(mem: ServoMemory, joints, tip, sh, v) -> tuple[Command, ServoMemory]:
+    """No motion this frame, so the next one is a still frame of the same pose (noise averaging)."""
+    mem = replace(mem, prev=(tuple(tip), None if sh is None else tuple(sh), tuple(v), tuple(joints)),
+                  prev_dv=(0.0, 0.0, 0.0), settle=mem.settle + 1)
+    return Command(phase="settle"), mem
+
+
 def _move(mem: ServoMemory, joints, tip, sh, v, dv: np.ndarray, phase: str) -> tuple[Command, ServoMemory]:
     dr, dp, dh = rcm.joint_step(joints, dv)
     mem = replace(mem, prev=(tuple(tip), None if sh is None else tuple(sh), tuple(v), tuple(joints)),
-                  prev_dv=(float(dr), float(dp), float(dh)), phase=phase)
+                  prev_dv=(float(dr), float(dp), float(dh)), phase=phase, settle=0)
     return Command(d_r_mm=float(dr), d_polar_deg=float(dp), d_azimuth_deg=float(dh), phase=phase), mem
 
 
