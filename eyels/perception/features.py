@@ -49,6 +49,7 @@ class FeatureConfig:
     rim_margin: float = 4.0  # front end this close to the frame / FOV rim ⇒ the tip is cut off
     max_cap_residual: float = 3.0  # rms px (at 1024) of the cap's circle fit; worse ⇒ not a tip
     min_partial_arc_deg: float = 100.0  # a cap seen on one side only needs this much arc
+    shadow_ellipse: bool = True  # refine the shadow tip by an ellipse fit (else: the cap's circle fit)
     min_cap_points: int = 12
 
     def validate(self) -> "FeatureConfig":
@@ -105,8 +106,12 @@ def blob_centroid(mask: np.ndarray, min_area: float) -> np.ndarray | None:
     return np.array([cols.mean(), rows.mean()])
 
 
-def boundary_points(inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
-    """Sub-pixel boundary samples (col, row): midpoints between 4-neighbour pixel pairs (inside, outside)."""
+def boundary_points(inside: np.ndarray, outside: np.ndarray, score: np.ndarray | None = None) -> np.ndarray:
+    """Sub-pixel boundary samples (col, row) between 4-neighbour pixel pairs (inside, outside).
+
+    Without ``score`` the sample is the pair's midpoint; with ``score`` (> 0 inside, e.g. a logit margin)
+    it is the linear interpolation of the score's zero crossing between the two pixel centres.
+    """
     pts = []
     for axis in (0, 1):
         a = [slice(None), slice(None)]
@@ -116,11 +121,23 @@ def boundary_points(inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
         a, b = tuple(a), tuple(b)
         hit = (inside[a] & outside[b]) | (outside[a] & inside[b])
         r, c = np.nonzero(hit)
+        t = np.full(len(r), 0.5)
+        if score is not None and len(r):
+            sa, sb = score[a][r, c].astype(float), score[b][r, c].astype(float)
+            den = sa - sb
+            ok = (sa * sb < 0) & (np.abs(den) > 1e-9)
+            t[ok] = np.clip(sa[ok] / den[ok], 0.0, 1.0)
         if axis == 0:
-            pts.append(np.stack([c, r + 0.5], 1))
+            pts.append(np.stack([c, r + t], 1))
         else:
-            pts.append(np.stack([c + 0.5, r], 1))
+            pts.append(np.stack([c + t, r], 1))
     return np.concatenate(pts, 0).astype(float) if pts else np.zeros((0, 2))
+
+
+def class_margin(logits: np.ndarray, c: int) -> np.ndarray:
+    """(h, w, C) logits → logit of class ``c`` minus the largest other logit (> 0 where c wins)."""
+    others = np.delete(logits, c, axis=2).max(axis=2)
+    return logits[..., c] - others
 
 
 def _pca(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -173,12 +190,14 @@ def fit_circle_fixed(pts: np.ndarray, r: float, c0: np.ndarray) -> tuple[np.ndar
 
 def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray | None = None,
                  elliptic_cap: bool = False, fov: tuple[float, float, float] | None = None,
-                 cfg: FeatureConfig = FeatureConfig(), scale: float = 0.5) -> LineFeature | None:
+                 cfg: FeatureConfig = FeatureConfig(), scale: float = 0.5,
+                 score=None) -> LineFeature | None:
     """Tip and direction of the line object in boolean ``mask`` (see the module docstring).
 
     ``trocar``: image point (col, row) the object comes from. ``occluder``: pixels that may hide the
     object (their edges are not used). ``fov``: (col, row, radius) px of the field-of-view circle.
-    ``scale``: frame size / 1024 (the thresholds in ``cfg`` are given at 1024 px).
+    ``scale``: frame size / 1024 (the thresholds in ``cfg`` are given at 1024 px). ``score``: optional
+    ``score(y0, y1, x0, x1) -> (h, w)`` soft margin of the class (> 0 inside) for sub-pixel edges.
     """
     H, W = mask.shape
     comp = largest_component(mask, cfg.min_line_area * scale * scale)
@@ -211,7 +230,7 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     if fov is not None:  # beyond the field-of-view rim nothing is seen: no edge there
         gy, gx = np.mgrid[y0:y1, x0:x1]
         outside &= np.hypot(gx - fov[0], gy - fov[1]) < fov[2] - 1.0
-    bp_all = boundary_points(inside, outside) + np.array([x0, y0])
+    bp_all = boundary_points(inside, outside, None if score is None else score(y0, y1, x0, x1)) + np.array([x0, y0])
     res = float("inf")
     partial = False
     for _ in range(3):
@@ -273,10 +292,13 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
 
 
 def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, float, float] | None = None,
-                     cfg: FeatureConfig = FeatureConfig(), blobs: bool = True) -> Features:
+                     cfg: FeatureConfig = FeatureConfig(), blobs: bool = True,
+                     logits: np.ndarray | None = None) -> Features:
     """All features of a (H, W) label mask (DESIGN §2 classes); ``trocar`` (col, row) px.
 
     ``blobs=False`` skips the target / target-shadow centroids (hand-marked in the closed loop).
+    ``logits``: the (H, W, C) frame logits the labels came from; their class margins place the edges
+    at sub-pixel positions (without them an edge sits midway between its two pixels).
     """
     labels = np.asarray(labels)
     if labels.ndim != 2:
@@ -284,9 +306,15 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
     scale = labels.shape[0] / 1024.0
     trocar = np.asarray(trocar, float)
     can = labels == CANNULA
-    tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale)
-    sh = extract_line(labels == CANNULA_SHADOW, trocar, occluder=can, elliptic_cap=True, fov=fov, cfg=cfg,
-                      scale=scale)
+
+    def score(c):
+        if logits is None:
+            return None
+        return lambda y0, y1, x0, x1: class_margin(logits[y0:y1, x0:x1], c)
+
+    tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale, score=score(CANNULA))
+    sh = extract_line(labels == CANNULA_SHADOW, trocar, occluder=can, elliptic_cap=cfg.shadow_ellipse, fov=fov,
+                      cfg=cfg, scale=scale, score=score(CANNULA_SHADOW))
     if not blobs:
         return Features(tip, sh, None, None)
     amin = cfg.min_blob_area * scale * scale
