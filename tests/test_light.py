@@ -83,3 +83,12 @@ def test_degenerate_scene_and_config_validation():
     with pytest.raises(LightControlConfigError, match="unknown light_control"):
         light_control_config_from({"stepdeg": 1.0})
     assert light_control_config_from({"mode": False}).mode == "off"  # YAML's bare off
+
+
+def test_light_control_never_moves_a_calibrated_light():
+    k, kind, scene = degenerate_set(1)[0]
+    payload, _ = make_payload(compose_config(["controller=metric", "light_control=auto"]))
+    ctl = make_controller(payload["controller"])
+    res = run_episode(scene, ctl, build_perception(payload["perception"], payload["render"]), EpisodeConfig(300),
+                      run_rng(1926, k), episode=k)
+    assert res.extra["light_moves"] == 0 and res.scene.light == scene.light

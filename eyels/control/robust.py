@@ -408,11 +408,14 @@ class RobustController:
         the hand marks (``perception.reset`` on the new scene) and restart the inner controller.
 
         Returns (new scene, new memory), or None to let the abort stand (light control off, moves
-        used up, another reason, or no separable light placement found).
+        used up, another reason, an inner controller calibrated to the light position — ``metric``,
+        or one with ``uses_light_position`` — or no separable light placement found).
         """
         lc = self.cfg.light
         if lc.mode != "auto" or not cmd.abort or DEGENERATE not in cmd.abort or mem.light_moves >= lc.max_moves:
             return None
+        if getattr(self.inner, "uses_light_position", getattr(self.inner, "name", "") == "metric"):
+            return None  # a controller calibrated to the light's position (metric) must not have it moved
         from eyels import geometry as g
         from eyels.light import reposition
 
