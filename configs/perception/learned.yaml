@@ -3,7 +3,7 @@
 _target_: eyels.perception.learned.LearnedPerception
 checkpoint: checkpoints/segmenter.pt   # relative paths: working directory first, then the repository root
 backend: torch            # torch | onnx (ONNX Runtime; exported from the checkpoint on first use)
-threads: 2                # CPU threads of the net
+threads: 1                # CPU threads of the net (1: torch with 2 threads stalls badly on a busy 2-core machine)
 onnx_path: null           # cache the exported ONNX model here (null: in memory)
 trocar: given             # given (hand-marked) | estimated (least squares from probing lines)
 mark_error_px: 0.0        # Gaussian error of the hand marks (px of the actual frame)

@@ -48,7 +48,7 @@ class LearnedPerception:
     closed loop passes ``cfg.render``).
     """
 
-    def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 2,
+    def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 1,
                  onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
                  probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None, **_ignored):
         if _ignored:
@@ -116,3 +116,38 @@ class LearnedPerception:
 
 
 __all__ = ["LearnedPerception", "LearnedPerceptionError", "SegmenterError", "resolve_checkpoint"]
+
+
+def _bench(argv: list[str] | None = None) -> None:
+    """``python -m eyels.perception.learned [--backend torch|onnx] [--steps N] [--threads T]``: per-step cost
+    of learned perception (render + segment + features) on one scene whose cannula advances step by step."""
+    import argparse
+    import json
+
+    from eyels.scene import SceneConfig, episode_rng, sample_scene
+
+    ap = argparse.ArgumentParser(description=_bench.__doc__)
+    ap.add_argument("--backend", default="torch", choices=["torch", "onnx"])
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--checkpoint", default="checkpoints/segmenter.pt")
+    a = ap.parse_args(argv)
+    p = LearnedPerception(checkpoint=a.checkpoint, backend=a.backend, threads=a.threads)
+    rng = episode_rng(2024, 0)
+    scene = sample_scene(rng, SceneConfig())
+    p.reset(scene, rng)
+    p.observe(scene, rng)  # warm-up: texture, caches
+    p.timings = {k: 0.0 for k in p.timings}
+    t = time.perf_counter()
+    for k in range(a.steps):
+        scene = scene.with_pose(g.step_pose(scene.pose, d_r_mm=0.02))
+        p.observe(scene, rng)
+    wall = time.perf_counter() - t
+    n = p.timings["frames"]
+    out = {"backend": a.backend, "threads": a.threads, "steps": n, "steps_per_s": n / wall,
+           **{f"{k}_ms": 1000 * v / n for k, v in p.timings.items() if k != "frames"}}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    _bench()
