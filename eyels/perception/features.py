@@ -281,10 +281,11 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     sb = (xy - centre) @ u
     if np.count_nonzero((sb < -0.2 * r) & (sb > -1.2 * r)) < 1.0 * r * r:
         return None
-    tip_end = centre + r * u
-    if not (margin <= tip_end[0] <= W - 1 - margin and margin <= tip_end[1] <= H - 1 - margin):
+    # the tip point itself must be in view; a cap cut by the frame or the rim is fine as long as enough
+    # of its arc was seen (checked above: edges beyond the rim or the frame are never used)
+    if not (margin <= centre[0] <= W - 1 - margin and margin <= centre[1] <= H - 1 - margin):
         return None
-    if fov is not None and math.hypot(tip_end[0] - fov[0], tip_end[1] - fov[1]) > fov[2] - margin:
+    if fov is not None and math.hypot(centre[0] - fov[0], centre[1] - fov[1]) > fov[2] - margin:
         return None
     if res > cfg.max_cap_residual * max(scale * 2, 0.5):
         return None
