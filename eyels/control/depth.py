@@ -34,6 +34,7 @@ class RayFit:
     beta: float = 0.0
     end_se: np.ndarray | None = None  # standard errors of ``end`` (mm) from the residuals
     end_se_noise: np.ndarray | None = None  # ... propagated from known per-sample stds (``sample_sigma``)
+    sin_cross: float | None = None  # when the end is a light ray × camera ray crossing: the sine of their angle
 
     def at(self, d: float) -> np.ndarray:
         return self.end + d * self.w1 + d * d * self.w2

@@ -169,7 +169,12 @@ def line_ray_end(points, sigmas, ray: tuple[np.ndarray, np.ndarray], ray_sigma_m
     b = (float(n @ r) - un * float(u @ r)) / den
     end = 0.5 * ((c + a * u) + (q0 + b * n))
     t = D @ u
-    lat2 = 1.0 / w.sum() + (a - 0.0) ** 2 / max(float((w * t * t).sum()), 1e-12)
+    lat2 = 1.0 / w.sum() + a * a / max(float((w * t * t).sum()), 1e-12)
+    n_pts = P.shape[0]
+    if n_pts > 2:  # the points scatter more about the line than their stds say: scale up (χ² per dof)
+        perp = D - np.outer(t, u)
+        chi2 = float((w * np.sum(perp * perp, axis=1)).sum()) / (2 * (n_pts - 2))
+        lat2 *= max(1.0, chi2)
     sin = math.sqrt(den)
     se_along = math.sqrt(lat2 + ray_sigma_mm ** 2) / sin
     se = np.sqrt(lat2 + (se_along * u) ** 2)

@@ -103,6 +103,10 @@ class ServoConfig:
     settle_max_frames: int = 8  # ... for at most this many frames
     sample_px: float = 4.0  # noisy: a light-ray sample needs |shadow − target shadow| below this (px at 1024) ...
     noisy_max_unc_mm: float = 1.0  # noisy: the endgame needs the ray end this certain (else back up the ray)
+    parallel_sin: float = 0.1  # a light ray this close to the view direction (sine) is a degenerate light
+    rough_frac: float = 0.03  # measured actuation noise (relative std of executed steps) above this: careful samples
+    rough_sample_px: float = 8.0  # ... within this of the target shadow (px at 1024)
+    sample_floor_mm: float = 0.005  # careful: a light-ray sample's smallest std (mm)
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -152,6 +156,11 @@ class ServoConfig:
               "[0, 1000] frames")
         check(0.0 < self.sample_px <= 200.0, "controller.sample_px", self.sample_px, "(0, 200] px at 1024")
         check(0.0 < self.noisy_max_unc_mm <= 10.0, "controller.noisy_max_unc_mm", self.noisy_max_unc_mm, "(0, 10] mm")
+        check(0.0 <= self.parallel_sin < 1.0, "controller.parallel_sin", self.parallel_sin, "[0, 1)")
+        check(0.0 < self.rough_frac <= 1.0, "controller.rough_frac", self.rough_frac, "(0, 1]")
+        check(0.0 < self.rough_sample_px <= 200.0, "controller.rough_sample_px", self.rough_sample_px,
+              "(0, 200] px at 1024")
+        check(0.0 < self.sample_floor_mm <= 1.0, "controller.sample_floor_mm", self.sample_floor_mm, "(0, 1] mm")
         check(0 <= self.max_latency_frames <= 100, "controller.max_latency_frames", self.max_latency_frames,
               "[0, 100] frames")
         return self
@@ -198,6 +207,9 @@ class ServoMemory:
     sh_samples: tuple = ()  # noisy: (v mm ×3, shadow tip px ×2) of the recent frames with a shadow
     latency: int | None = None  # frames the first move took to show (None: no move yet)
     waits: int = 0  # still frames waited for the last move
+    wait_ref: tuple | None = None  # joints of the last waited frame
+    act_sq: float = 0.0  # Σ (relative deviation of an executed joint step)² ...
+    act_n: int = 0  # ... over this many steps
     settle: int = 0  # still frames held in a row to average the noise
     phase: str = "probe"
 
@@ -293,13 +305,13 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
         ray = projective.camera_ray(tip_fit, target)
         if ray is not None:
             pts = S[:, :3] - S[:, 7:8] * S[:, 4:7]  # the samples moved onto the ray (β = 1/k_z of each)
-            sig = np.hypot(S[:, 8], 0.3 * S[:, 7] * np.linalg.norm(S[:, 4:7], axis=1))
+            sig = np.hypot(np.hypot(S[:, 8], 0.3 * S[:, 7] * np.linalg.norm(S[:, 4:7], axis=1)), cfg.sample_floor_mm)
             J = tip_fit.jacobian(fit.end)
             s_min = float(np.linalg.svd(J, compute_uv=False)[-1])
             ray_sigma = tip_fit.se(fit.end) / max(s_min, 1e-9)
             res = projective.line_ray_end(pts, sig, ray, ray_sigma)
             if res is not None and res[0][2] < pts[:, 2].min():
-                return replace(fit, end=res[0]), cfg.unc_sigmas * float(res[1][2])
+                return replace(fit, end=res[0], sin_cross=float(res[2])), cfg.unc_sigmas * float(res[1][2])
     if fit.quadratic:
         lin = depth.fit_ray_end(S[:, :3], S[:, 3], w, quadratic_min_n=10**9, **kw)
         return fit, max(abs(float(fit.end[2] - lin.end[2])), stat)
@@ -338,23 +350,30 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     light = np.asarray(obs.light_tip, dtype=float)
     sh_raw = np.asarray(obs.shadow_tip, dtype=float) if obs.shadow_visible else None
 
-    # --- latency: a frame that cannot show the last move yet (the joints have not changed since it was
-    # commanded) is a still frame of the old pose: average it in, hold, and decide nothing on it
+    # --- latency: a frame that cannot show the last move yet (the joints have not made it since it was
+    # commanded) is a frame of the old pose: average it in, hold, and decide nothing on it. Latency is
+    # measured on the first move; a robot without it never waits (a clamped move is the stall check's)
     moved = mem.prev is not None and mem.prev_dv is not None and any(q != 0.0 for q in mem.prev_dv)
-    if moved and joints == mem.prev[3]:
-        if (mem.latency is None or mem.latency > 0) and mem.waits < cfg.max_latency_frames:
+    if moved and (mem.latency is None or mem.latency > 0):
+        ref = mem.wait_ref if mem.wait_ref is not None else mem.prev[3]
+        if not _shows(joints, ref, mem.prev_dv) and mem.waits < cfg.max_latency_frames:
+            # (joints that moved otherwise — an older command still in the queue — become the new reference)
             mem = _still_frame(cfg, mem, v, tip_raw, sh_raw, obs.size)
-            return Command(phase="wait"), replace(mem, waits=mem.waits + 1, lost_frames=0)
+            return Command(phase="wait"), replace(mem, waits=mem.waits + 1, lost_frames=0, wait_ref=joints)
     if moved and mem.latency is None:
         mem = replace(mem, latency=mem.waits)  # the first move showed after this many frames
-    mem = replace(mem, waits=0, lost_frames=0, shadow_gone=0 if sh_raw is not None else mem.shadow_gone + 1)
+    mem = replace(mem, waits=0, wait_ref=None, lost_frames=0,
+                  shadow_gone=0 if sh_raw is not None else mem.shadow_gone + 1)
 
     # --- keypoint noise: the tip's projective model gives σ (0 for oracle keypoints), a denoised tip and A
     mem = _add_tip_sample(cfg, mem, v, tip_raw)
     fit_tip = _tip_fit(cfg, mem)
     sigma = max(scale_px(cfg.noise_px, obs.size), fit_tip.sigma_px if fit_tip is not None else 0.0)
     noisy = sigma > scale_px(cfg.noise_floor_px, obs.size)
-    use_model = noisy and fit_tip is not None and fit_tip.span_mm * math.sqrt(fit_tip.n) >= cfg.tip_model_span_mm
+    model_ok = fit_tip is not None and fit_tip.span_mm * math.sqrt(fit_tip.n) >= cfg.tip_model_span_mm
+    use_model = noisy and model_ok
+    act = math.sqrt(mem.act_sq / mem.act_n) if mem.act_n >= 6 else 0.0
+    careful = noisy or act > cfg.rough_frac  # noisy keypoints or a rough robot: tight light-ray samples
     mem = replace(mem, sigma=sigma)
 
     # --- a joint that stops following its commands: a limit (or a jam); never push on blindly
@@ -367,6 +386,12 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         stalled = any(abs(a) > tol and d * a < 0.2 * a * a
                       for a, d, tol in ((asked[0], done[0], 1e-4), (asked[1], done[1], 1e-4)))
         mem = replace(mem, stalled_frames=mem.stalled_frames + 1 if stalled else 0)
+        # actuation noise, measured: the executed steps' relative deviation from the commanded ones
+        dz_az = (joints[1] - mem.prev[3][1] + 180.0) % 360.0 - 180.0
+        rel = [min(abs(d - a) / abs(a), 1.0) for a, d in ((asked[0], done[0]), (asked[1], done[1]), (asked[2], dz_az))
+               if abs(a) > 1e-3]
+        if rel:
+            mem = replace(mem, act_sq=mem.act_sq + sum(r * r for r in rel), act_n=mem.act_n + len(rel))
         if mem.stalled_frames >= cfg.limit_patience:
             return Command(abort=f"the robot did not follow {mem.stalled_frames} commands in a row "
                                  "(joint limit: target out of reach?)", phase="lost"), mem
@@ -413,7 +438,10 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             pred_s = np.asarray(mem.filt[1]) + B @ dv_done
             sh = pred_s + a * (sh_raw - pred_s)
     mem = replace(mem, filt=(tuple(tip), None if sh is None else tuple(sh)))
-    settle_px = th.on_ray
+    settle_px = on_ray_loose = th.on_ray
+    if careful:
+        samp = cfg.sample_px if noisy else cfg.rough_sample_px
+        th = replace(th, on_ray=min(th.on_ray, max(scale_px(samp, obs.size), cfg.noise_sigmas * se_sh)))
     if noisy:
         # noise-aware tolerances: a few standard errors of the estimates. A light-ray sample needs the shadow
         # on the target shadow within ``sample_px`` (+ its errors); within a few raw σ, first hold still
@@ -475,14 +503,14 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             s_mm = math.hypot(se_sh / k_z * float(np.linalg.norm(c)), se_tip * float(np.linalg.norm(p)))
             mem = replace(mem, samples=(mem.samples + ((*P, float(e_tip @ u_t), *o, 1.0 / k_z, s_mm, se_tip),))[
                 -cfg.max_samples:])
-    fit, unc = _ray_fit(cfg, th, mem.samples, noisy, fit_tip if use_model else None, target)
+    fit, unc = _ray_fit(cfg, th, mem.samples, careful, fit_tip if careful and model_ok else None, target)
     goal = None
     floor = -math.inf
-    unc_bad = noisy and unc > cfg.noisy_max_unc_mm  # noisy: too few samples yet for the fit to guard or aim
+    unc_bad = careful and unc > cfg.noisy_max_unc_mm  # noisy: too few samples yet for the fit to guard or aim
     if fit is not None and fit.n >= 3 and not unc_bad:
         # retinal: never below the ray's end + min clearance + its uncertainty; floating: not far below the goal
         floor = float(fit.end[2]) + (cfg.min_clearance_mm + unc if retinal else -cfg.standoff_mm)
-    if fit is not None:
+    if fit is not None and not unc_bad:
         goal = fit.end + (np.array([0.0, 0.0, cfg.standoff_mm]) if retinal else 0.0)
         if retinal and goal[2] < floor + cfg.tol_mm:
             goal[2] = floor + cfg.tol_mm
@@ -504,7 +532,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
 
     # --- the endgame (sticky): the shadow hid near the end of the light ray; descend on the joint readings
     d_min = min((abs(q[3]) for q in mem.samples), default=math.inf)  # the closest sample to the end (px)
-    too_uncertain = unc_bad and retinal
+    too_uncertain = unc_bad
     if (sh is None and mem.phase == "slide" and mem.near_end and fit is not None and fit.n >= 3
             and (fit.span_px < cfg.widen_ratio * d_min or too_uncertain) and mem.widen < cfg.max_widen):
         # extrapolating further than sampled (or, with noise, too uncertain): back up the ray for more samples
@@ -519,9 +547,12 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         return _move(mem, joints, tip_raw, sh_raw, v, dv, "widen")
     if mem.phase == "endgame" or (sh is None and mem.shadow_seen and mem.near_end and fit is not None
                                   and fit.n >= 3 and mem.phase != "widen"):
-        if too_uncertain and mem.phase != "endgame":
-            return Command(abort=f"the light ray's end is too uncertain under keypoint noise (±{unc:.2f} mm after "
-                                 f"{mem.widen} passes; σ = {sigma:.1f} px)", phase="lost"), mem
+        if unc_bad:  # (also mid-endgame: never descend on an end that cannot be certified)
+            sin = getattr(fit, "sin_cross", None) if fit is not None else None
+            why = "" if sin is None or sin >= cfg.parallel_sin else (
+                f"degenerate light: the light ray meets the microscope's view ray at {math.degrees(math.asin(sin)):.1f}°; ")
+            return Command(abort=f"{why}the light ray's end is too uncertain (±{unc:.2f} mm after {mem.widen} passes; "
+                                 f"keypoint σ = {sigma:.1f} px, actuation noise {act:.2f})", phase="lost"), mem
         return _endgame(cfg, th, mem, joints, tip_raw, sh_raw, v, e_tip, goal, floor, retinal)
 
     # --- shadow visible: probe it, then the two-task servo along the light ray
@@ -546,7 +577,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         f1 = float(e_tip @ _perp(u_t))  # tip off the light line (px)
         d = float(e_tip @ u_t)  # tip short of (−) the target along the light line (px)
         on_ray = float(np.hypot(*e_sh)) <= th.on_ray
-        mem = replace(mem, near_end=on_ray and gap <= 3.0 * th.occ, last_gap=gap)
+        # (near the end: on the ray within the loose threshold; the tight one only decides the samples)
+        mem = replace(mem, near_end=float(np.hypot(*e_sh)) <= on_ray_loose and gap <= 3.0 * th.occ, last_gap=gap)
         # progress along the line only once the shadow is on the target shadow (the tip on the light ray)
         # (at most ``slide_frac`` of the remaining image distance per frame, so the ray is sampled densely near its end)
         # before that (acquiring the ray), hold the tip's image at the waypoint's distance along the line
@@ -686,6 +718,14 @@ def _lateral(A: np.ndarray, e_tip: np.ndarray, dz: float) -> np.ndarray:
         return np.linalg.solve(A[:, :2], rhs)
     except np.linalg.LinAlgError:
         return jacobian.damped_solve(A[:, :2], rhs, damping=1e-3)
+
+
+def _shows(joints, ref, asked) -> bool:
+    """Do ``joints`` show the step ``asked`` = (Δr, Δpolar, Δazimuth) taken from ``ref``, within half
+    of it (actuation noise)? Joints are (r, azimuth, polar)."""
+    dq = np.array([joints[0] - ref[0], joints[2] - ref[2], (joints[1] - ref[1] + 180.0) % 360.0 - 180.0])
+    a = np.asarray(asked, dtype=float)
+    return float(np.linalg.norm(dq - a)) <= 0.5 * float(np.linalg.norm(a)) + 1e-12
 
 
 def _add_tip_sample(cfg: ServoConfig, mem: ServoMemory, v: np.ndarray, tip: np.ndarray) -> ServoMemory:
