@@ -409,7 +409,8 @@ class RobustController:
 
         Returns (new scene, new memory), or None to let the abort stand (light control off, moves
         used up, another reason, an inner controller calibrated to the light position — ``metric``,
-        or one with ``uses_light_position`` — or no separable light placement found).
+        or one with ``uses_light_position`` —, no separable light placement found, or — mid-approach —
+        an inner controller that would descend blindly until a shadow shows while none is visible yet).
         """
         lc = self.cfg.light
         if lc.mode != "auto" or not cmd.abort or DEGENERATE not in cmd.abort or mem.light_moves >= lc.max_moves:
@@ -434,6 +435,13 @@ class RobustController:
         if obs.joints is None:
             obs = replace(obs, joints=(r, az, polar))
         fresh = self.init_memory(obs)
+        if mem.frames > 1 and not obs.shadow_visible and waits_for_shadow(self.inner, fresh.inner):
+            # mid-approach (the tip may be low) and a controller that descends until the shadow shows
+            # (the paper's enabling shadow): without a visible shadow now that descent is blind — stop instead
+            perception.reset(scene, rng)
+            if trocar_est is not None:
+                perception.set_trocar(trocar_est)
+            return None
         return new_scene, replace(fresh, light_moves=mem.light_moves + 1, light_steps=mem.light_steps + move.steps,
                                   rejections=mem.rejections)
 
