@@ -102,8 +102,9 @@ def render_markdown(results: dict[str, dict]) -> str:
              "Slow measurements, not tests: `make bench` reruns them all; `python -m eyels.bench --only SECTION` one.",
              "Each section records the command, the date (UTC) and the machine it ran on.", ""]
     for name, rec in results.items():
+        load = f"; 1-min load average {rec['load']:.1f} at its start" if "load" in rec else ""
         lines += [f"## {name}", "", f"`{rec['command']}` — {rec['started']} UTC, {rec['wall_s']:.0f} s; "
-                  f"{rec['machine']}.", ""]
+                  f"{rec['machine']}{load}.", ""]
         if rec.get("error"):
             lines += [f"**FAILED**: {rec['error']}", ""]
             continue
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         started = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
         t0 = time.perf_counter()
         rec = {"command": f"python -m eyels.bench --only {name}", "started": started, "machine": machine,
-               "rows": [], "error": None}
+               "rows": [], "error": None, "load": os.getloadavg()[0]}
         try:
             rec["rows"] = SECTIONS[name]()
         except Exception as e:  # a failed section is reported in the file, never hidden
