@@ -5,9 +5,7 @@ defaults:
   - override /perception: learned
   - override /controller: servo
 eval:
-  num_targets: 16
+  num_targets: 8
   seed: 7
   n_jobs: 2
-perception:
-  threads: 1     # one torch thread per worker process
 out_dir: outputs/demo
