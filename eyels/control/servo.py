@@ -103,6 +103,10 @@ class ServoConfig:
     settle_max_frames: int = 8  # ... for at most this many frames
     sample_px: float = 4.0  # noisy: a light-ray sample needs |shadow − target shadow| below this (px at 1024) ...
     noisy_max_unc_mm: float = 1.0  # noisy: the endgame needs the ray end this certain (else back up the ray)
+    tight_samples: bool = False  # light-ray samples (and progress along the ray) only within sample_px, always
+    correction_unc: float = 0.3  # careful: relative error of the samples' off-ray corrections (in the end's uncertainty)
+    dead_reckoning: bool = True  # a lost shadow: descend only within the last visible certificate (joints)
+    second_opinion: bool = True  # retinal floor also above the light ray × camera ray end (tip model), when higher
     parallel_sin: float = 0.1  # a light ray this close to the view direction (sine) is a degenerate light
     rough_frac: float = 0.03  # measured actuation noise (relative std of executed steps) above this: careful samples
     rough_sample_px: float = 8.0  # ... within this of the target shadow (px at 1024)
@@ -208,6 +212,7 @@ class ServoMemory:
     latency: int | None = None  # frames the first move took to show (None: no move yet)
     waits: int = 0  # still frames waited for the last move
     wait_ref: tuple | None = None  # joints of the last waited frame
+    h_vis: tuple | None = None  # (certified height mm, z mm) of the last frame with the shadow visible
     act_sq: float = 0.0  # Σ (relative deviation of an executed joint step)² ...
     act_n: int = 0  # ... over this many steps
     settle: int = 0  # still frames held in a row to average the noise
@@ -291,6 +296,12 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
     if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= (S[:, 2] - fit.beta * S[:, 6]).min():
         return None, math.inf
     stat = cfg.unc_sigmas * float(fit.end_se[2]) if fit.n >= 4 else 0.0  # noise: a few standard errors
+    if noisy and cfg.correction_unc > 0.0:
+        # careful (noisy or rough): the off-ray corrections β·o carry β's error (B's k_z): this fraction of each, propagated to the end
+        sig_c = cfg.correction_unc * S[:, 7] * np.linalg.norm(S[:, 4:7], axis=1)
+        if float(sig_c.max()) > 0.0:
+            fit_c = depth.fit_ray_end(S[:, :3], S[:, 3], w, sample_sigma=np.maximum(sig_c, 1e-9), **qkw, **kw)
+            stat = max(stat, cfg.unc_sigmas * float(fit_c.end_se_noise[2]))
     if S.shape[1] >= 10 and float(S[:, 8:10].max()) > 0.0:
         # measured noise: each sample's std (mm) from its shadow and tip estimates, and d's std (px) × the
         # ray's height per px, propagated through the fit
@@ -301,7 +312,8 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
         d_near = float(np.abs(S[:, 3]).min())
         sigma = scale_px(cfg.noise_px, th.size) * abs(float(fit.w1[2]))
         stat = max(stat, cfg.unc_sigmas * sigma * (1.0 + 2.0 * d_near / max(fit.span_px, 1e-9)))
-    if noisy and tip_fit is not None and target is not None and fit.n >= 3:
+    res = None
+    if tip_fit is not None and target is not None and fit.n >= 3:
         ray = projective.camera_ray(tip_fit, target)
         if ray is not None:
             pts = S[:, :3] - S[:, 7:8] * S[:, 4:7]  # the samples moved onto the ray (β = 1/k_z of each)
@@ -310,12 +322,20 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
             s_min = float(np.linalg.svd(J, compute_uv=False)[-1])
             ray_sigma = tip_fit.se(fit.end) / max(s_min, 1e-9)
             res = projective.line_ray_end(pts, sig, ray, ray_sigma)
-            if res is not None and res[0][2] < pts[:, 2].min():
-                return replace(fit, end=res[0], sin_cross=float(res[2])), cfg.unc_sigmas * float(res[1][2])
+            if res is not None and res[0][2] >= pts[:, 2].min():
+                res = None
+    if noisy and res is not None:
+        return replace(fit, end=res[0], sin_cross=float(res[2])), cfg.unc_sigmas * float(res[1][2])
     if fit.quadratic:
         lin = depth.fit_ray_end(S[:, :3], S[:, 3], w, quadratic_min_n=10**9, **kw)
-        return fit, max(abs(float(fit.end[2] - lin.end[2])), stat)
-    return fit, max(cfg.linear_unc_frac * max(float((S[:, 2] - fit.beta * S[:, 6]).min() - fit.end[2]), 0.0), stat)
+        unc = max(abs(float(fit.end[2] - lin.end[2])), stat)
+    else:
+        unc = max(cfg.linear_unc_frac * max(float((S[:, 2] - fit.beta * S[:, 6]).min() - fit.end[2]), 0.0), stat)
+    if res is not None and cfg.second_opinion:
+        # a second opinion, exact in perspective: the light ray × the camera ray through the target; where it
+        # ends higher than the d-extrapolation, the extrapolation may be too low (a long, steep ray)
+        unc = max(unc, float(res[0][2] - fit.end[2]))
+    return fit, unc
 
 
 def _bounded(dv: np.ndarray, max_step: float) -> np.ndarray:
@@ -439,8 +459,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             sh = pred_s + a * (sh_raw - pred_s)
     mem = replace(mem, filt=(tuple(tip), None if sh is None else tuple(sh)))
     settle_px = on_ray_loose = th.on_ray
-    if careful:
-        samp = cfg.sample_px if noisy else cfg.rough_sample_px
+    if careful or cfg.tight_samples:
+        samp = cfg.sample_px if noisy or not careful else cfg.rough_sample_px
         th = replace(th, on_ray=min(th.on_ray, max(scale_px(samp, obs.size), cfg.noise_sigmas * se_sh)))
     if noisy:
         # noise-aware tolerances: a few standard errors of the estimates. A light-ray sample needs the shadow
@@ -503,7 +523,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             s_mm = math.hypot(se_sh / k_z * float(np.linalg.norm(c)), se_tip * float(np.linalg.norm(p)))
             mem = replace(mem, samples=(mem.samples + ((*P, float(e_tip @ u_t), *o, 1.0 / k_z, s_mm, se_tip),))[
                 -cfg.max_samples:])
-    fit, unc = _ray_fit(cfg, th, mem.samples, careful, fit_tip if careful and model_ok else None, target)
+    fit, unc = _ray_fit(cfg, th, mem.samples, careful, fit_tip if model_ok else None, target)
     goal = None
     floor = -math.inf
     unc_bad = careful and unc > cfg.noisy_max_unc_mm  # noisy: too few samples yet for the fit to guard or aim
@@ -528,7 +548,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         h_cert = max(gap, 0.0) / th.k_max
         if k_loc is not None:
             h_cert = max(h_cert, max(gap, 0.0) / (1.25 * k_loc))
-        mem = replace(mem, last_vis=(gap, float(v[2]), tuple(tip)), k_local=k_loc)
+        mem = replace(mem, last_vis=(gap, float(v[2]), tuple(tip)), k_local=k_loc, h_vis=(h_cert, float(v[2])))
 
     # --- the endgame (sticky): the shadow hid near the end of the light ray; descend on the joint readings
     d_min = min((abs(q[3]) for q in mem.samples), default=math.inf)  # the closest sample to the end (px)
@@ -624,6 +644,11 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     d_exit = ray_exit_distance(tip, u, (obs.size - 1) / 2.0, th.fov)
     hidden_max = hidden_below_px(tip, u, np.asarray(obs.trocar, dtype=float), th.occ)
     h_cert = d_exit / th.k_max if d_exit > 2.0 * hidden_max else 0.0
+    if mem.shadow_seen and mem.h_vis is not None and cfg.dead_reckoning:
+        # a shadow seen before and gone now may have left the lit part of the retina (a light cone narrower than
+        # the view): the rim certificate no longer holds; what does is the last visible certificate, less what
+        # the joints have descended since
+        h_cert = min(h_cert, max(mem.h_vis[0] - (mem.h_vis[1] - float(v[2])), 0.0))
     if mem.last_gap is not None and mem.last_gap < 3.0 * hidden_max:
         # last seen close to the tip: hidden under the cannula, so low — back up along the camera ray until it shows
         if mem.phase != "retreat":
