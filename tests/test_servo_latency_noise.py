@@ -1,0 +1,206 @@
+"""Servo under latency, keypoint noise and actuation noise: the estimators and the closed-loop behaviour."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from eyels import geometry as g
+from eyels import scene as S
+from eyels.closed_loop import EpisodeConfig, run_episode
+from eyels.control import depth, jacobian, make_controller, projective, rcm
+from eyels.control.servo import ServoConfig, ServoMemory, decide
+from eyels.perception.noisy import NoisyPerception
+from eyels.perception.observation import Observation
+from eyels.perception.oracle import OraclePerception
+from eyels.robot import RobotConfig
+
+JOINTS = (12.0, -5.0, 40.0)
+
+
+def _scene(k: int) -> S.Scene:
+    return S.sample_scene(S.episode_rng(S.BENCHMARK_SEED, k), S.SceneConfig())
+
+
+def _obs(tip=(200.0, 250.0), joints=JOINTS) -> Observation:
+    return Observation(size=512, tip=np.array(tip, float), tip_dir=np.array([1.0, 0.0]), shadow_tip=None,
+                       shadow_dir=None, target=np.array([260.0, 280.0]), target_shadow=np.array([300.0, 330.0]),
+                       light_tip=np.array([297.0, 25.0]), trocar=np.array([-230.0, 255.0]), joints=joints)
+
+
+def _after(q, cmd):
+    return (q[0] + cmd.d_r_mm, q[1] + cmd.d_azimuth_deg, q[2] + cmd.d_polar_deg)
+
+
+# --------------------------------------------------------------------------- estimators
+
+
+def _camera_samples(n, noise, seed=0):
+    sc = _scene(0)
+    rcm_ = np.asarray(sc.rcm)
+    rng = np.random.default_rng(seed)
+    v0 = g.tip_position(rcm_, sc.pose) - rcm_
+    V = v0 + rng.uniform(-1.5, 1.5, (n, 3))
+    U = np.array([g.project(sc.camera, rcm_ + v) for v in V])
+    return sc, rcm_, V, U, U + rng.normal(0.0, noise, U.shape)
+
+
+def test_projective_fit_is_exact_without_noise_and_measures_the_noise():
+    sc, rcm_, V, U, _ = _camera_samples(30, 0.0)
+    fit = projective.fit_projective(V, U)
+    assert fit.sigma_px < 0.05
+    v = V.mean(axis=0) + np.array([0.3, -0.2, 0.4])
+    np.testing.assert_allclose(fit.predict(v), g.project(sc.camera, rcm_ + v), atol=0.05)
+    J = np.array([(g.project(sc.camera, rcm_ + v + e * 1e-4) - g.project(sc.camera, rcm_ + v - e * 1e-4)) / 2e-4
+                  for e in np.eye(3)]).T
+    np.testing.assert_allclose(fit.jacobian(v), J, rtol=0.02, atol=0.2)
+    # with 2 px noise: σ is measured, and the model's prediction beats a single measurement
+    _, _, V, U, Un = _camera_samples(120, 2.0, seed=1)
+    fit = projective.fit_projective(V, Un)
+    assert 1.6 < fit.sigma_px < 2.4
+    err = np.linalg.norm(np.array([fit.predict(v) for v in V[:20]]) - U[:20], axis=1)
+    assert float(np.median(err)) < 1.0 and fit.se(V[0]) < 1.5
+    assert projective.fit_projective(V[:7], Un[:7]) is None  # under-determined
+
+
+def test_camera_ray_maps_to_its_pixel_and_line_ray_end_finds_the_crossing():
+    sc, rcm_, V, U, _ = _camera_samples(30, 0.0)
+    fit = projective.fit_projective(V, U)
+    px = np.array([250.0, 300.0])
+    p0, d = projective.camera_ray(fit, px)
+    for t in (-3.0, 0.0, 2.0):
+        np.testing.assert_allclose(fit.predict(p0 + t * d), px, atol=1e-6)
+    # a line through a known point of that ray, sampled with small noise: the crossing is that point
+    X = p0 + 1.0 * d
+    u = np.array([0.3, 0.2, -0.93]) / np.linalg.norm([0.3, 0.2, -0.93])
+    pts = X + np.outer(np.linspace(-4.0, -1.0, 12), u)
+    end, se, sin = projective.line_ray_end(pts, np.full(12, 0.002), (p0, d))
+    np.testing.assert_allclose(end, X, atol=1e-6)
+    assert 0.0 < sin <= 1.0 and np.all(se > 0)
+    # nearly parallel lines meet uncertainly
+    _, se_par, sin_par = projective.line_ray_end(X + np.outer(np.linspace(-4, -1, 12), d + 0.05 * u),
+                                                 np.full(12, 0.002), (p0, d))
+    assert sin_par < 0.1 and se_par[2] > 5 * se[2]
+
+
+def test_local_affine_fit_recovers_an_affine_map_and_averages_noise():
+    rng = np.random.default_rng(2)
+    J = np.array([[40.0, 3.0, -8.0], [-2.0, -45.0, 10.0]])
+    f0 = np.array([100.0, 200.0])
+    V = rng.normal(0.0, 0.3, (60, 3))
+    F = f0 + V @ J.T + rng.normal(0.0, 2.0, (60, 2))
+    f, Jf, se = jacobian.local_affine_fit(V, F, np.zeros(3), sigma=2.0, curvature=1e-6)
+    assert np.linalg.norm(f - f0) < 1.5 and se < 0.5
+    np.testing.assert_allclose(Jf, J, atol=4.0)
+
+
+def test_ray_fit_sample_sigma_propagates_linearly():
+    d = np.linspace(-60.0, -15.0, 8)
+    P = np.outer(d, [0.01, 0.0, -0.05]) + np.array([1.0, 2.0, -17.0])
+    a = depth.fit_ray_end(P, d, quadratic_min_n=10**9, sample_sigma=np.full(8, 0.01))
+    b = depth.fit_ray_end(P, d, quadratic_min_n=10**9, sample_sigma=np.full(8, 0.02))
+    assert a.end_se_noise[2] > 0 and b.end_se_noise[2] == pytest.approx(2 * a.end_se_noise[2], rel=1e-6)
+    np.testing.assert_allclose(a.end, [1.0, 2.0, -17.0], atol=1e-9)
+
+
+# --------------------------------------------------------------------------- latency, frame by frame
+
+
+def test_a_frame_that_cannot_show_the_last_move_is_waited_out():
+    cfg = ServoConfig()
+    mem = ServoMemory()
+    cmd, mem = decide(cfg, _obs(), mem)  # the first probe
+    assert cmd.is_motion
+    # the robot has latency: the next frame still shows the old joints -> hold, no decision
+    cmd2, mem2 = decide(cfg, _obs(), mem)
+    assert cmd2.phase == "wait" and not cmd2.is_motion and mem2.waits == 1
+    # now the move shows: a decision again, and the latency is known
+    cmd3, mem3 = decide(cfg, _obs(joints=_after(JOINTS, cmd)), mem2)
+    assert cmd3.phase == "probe" and cmd3.is_motion and mem3.latency == 1
+    # a robot without latency never waits: a frame with unchanged joints after a move goes to the stall check
+    mem0 = dataclasses.replace(mem, latency=0)
+    cmd4, _ = decide(cfg, _obs(), mem0)
+    assert cmd4.phase != "wait"
+
+
+def test_lost_shadow_descends_only_within_the_last_visible_certificate():
+    A = np.array([[41.0, 0.0, 0.5], [0.0, -41.0, 0.1]])
+    v = rcm.tip_offset(JOINTS)
+    # last seen 0.4 mm certified, 0.3 mm ago: at most descent_frac × 0.1 mm now
+    mem = ServoMemory(A=tuple(A.ravel()), probes_a=((0,) * 3,) * 3, shadow_seen=True, last_gap=200.0,
+                      phase="slide", shadow_gone=5, h_vis=(0.4, float(v[2]) + 0.3))
+    cfg = ServoConfig()
+    cmd, _ = decide(cfg, _obs(tip=(255.0, 200.0)), mem)
+    dv = rcm.tip_offset(_after(JOINTS, cmd)) - v
+    assert dv[2] >= -cfg.descent_frac * 0.1 - 1e-9
+    off = decide(dataclasses.replace(cfg, dead_reckoning=False), _obs(tip=(255.0, 200.0)), mem)[0]
+    assert rcm.tip_offset(_after(JOINTS, off))[2] - v[2] < dv[2] - 0.05  # the rim certificate alone goes deeper
+
+
+# --------------------------------------------------------------------------- closed loop
+
+
+def _run(k, perception, robot=RobotConfig(), steps=1500, **ctrl):
+    return run_episode(_scene(k), make_controller({"name": "servo", **ctrl}), perception,
+                       EpisodeConfig(steps, robot), np.random.default_rng(np.random.SeedSequence([1926, k, 1])))
+
+
+@pytest.mark.parametrize("k", [0, 4])
+def test_latency_costs_frames_not_precision(k):
+    base = _run(k, OraclePerception())
+    lag = _run(k, OraclePerception(), RobotConfig(latency_frames=1))
+    assert base.outcome == lag.outcome == "success"
+    assert lag.steps >= 1.5 * base.steps
+    assert abs(lag.metrics["dz"] - base.metrics["dz"]) < 0.01
+
+
+def test_two_px_noise_and_one_frame_latency_land_without_contact():
+    for k in (1, 2, 5):
+        res = _run(k, NoisyPerception(OraclePerception(), noise_px=2.0), RobotConfig(latency_frames=1))
+        assert res.outcome == "success", (k, res.reason)
+        assert res.metrics["min_clearance"] > 0.02
+        if res.kind == "floating":
+            assert abs(res.metrics["dz"]) < 0.2
+        else:
+            assert 0.02 < res.metrics["clearance"] < 0.6
+
+
+def test_noise_is_measured_from_the_tip_model():
+    sc = _scene(1)
+    ctrl = make_controller({"name": "servo"})
+    pert = NoisyPerception(OraclePerception(), noise_px=2.0)
+    rng = np.random.default_rng(0)
+    pert.reset(sc, rng)
+    from eyels.robot import SimRobot
+
+    robot = SimRobot.from_config(RobotConfig(), sc.rcm, sc.pose, rng)
+    obs = pert.observe(sc, rng)
+    obs = dataclasses.replace(obs, joints=robot.joints())
+    mem = ctrl.init_memory(obs)
+    for _ in range(25):
+        cmd, mem = ctrl.decide(obs, mem)
+        if cmd.arrive or cmd.abort:
+            break
+        robot.move(cmd)
+        obs = dataclasses.replace(pert.observe(sc.with_pose(robot.pose), rng), joints=robot.joints())
+    assert 1.3 < mem.sigma < 2.8
+    # oracle keypoints: no noise measured
+    mem0 = None
+    robot = SimRobot.from_config(RobotConfig(), sc.rcm, sc.pose, rng)
+    orc = OraclePerception()
+    orc.reset(sc, rng)
+    for _ in range(20):
+        obs = dataclasses.replace(orc.observe(sc.with_pose(robot.pose), rng), joints=robot.joints())
+        mem0 = mem0 or ctrl.init_memory(obs)
+        cmd, mem0 = ctrl.decide(obs, mem0)
+        robot.move(cmd)
+    assert mem0.sigma < 0.1
+
+
+def test_actuation_noise_is_measured_and_keeps_clear():
+    res = _run(3, OraclePerception(), RobotConfig(noise_frac=0.2))
+    assert res.outcome == "success" and res.metrics["min_clearance"] > 0.0
+    assert math.isfinite(res.metrics["dz"])
