@@ -40,3 +40,31 @@ noise_px: 0.0
 filter_gain: 1.0
 dropout_frames: 1
 broyden_min_step_mm: 0.01
+# measured noise and latency (no setting needed: servo measures both). Keypoint noise σ comes from the
+# residuals of the tip's projective model (image ≈ DLT camera of the joint-measured tip offset); above
+# noise_floor_px servo denoises the tip with that model, fits the shadow locally, holds still to average
+# before light-ray samples, and ends the ray at its crossing with the camera ray through the target.
+# Latency: the first move's delay is measured; later frames that cannot show the last move yet are
+# waited out (no decision, no Jacobian update). Actuation noise: measured from the executed steps.
+noise_floor_px: 0.6        # σ below this (px at 1024): the noise-free logic, unchanged
+noise_sigmas: 3.0          # noise-aware tolerances: this many standard errors
+tip_model_min_n: 10        # frames before the tip's projective model is fitted
+tip_model_span_mm: 0.3     # ... and √n × the samples' spread in their least explored direction
+max_tip_samples: 300
+max_shadow_samples: 80
+shadow_curvature_px: 16.0  # noisy shadow fit: affine model error per mm² (px at 1024)
+shadow_prior_frac: 0.3     # ... B's prior std as a fraction of its rms entry
+broyden_noise_k: 4.0       # noisy Broyden gain |J dv|² / (|J dv|² + k·2σ²)
+max_latency_frames: 4      # frames a move may take to show before it counts as not executed
+settle_mm: 0.01            # noisy: hold still before a light-ray sample until its height std is below this ...
+settle_max_frames: 8       # ... for at most this many frames
+sample_px: 4.0             # noisy: light-ray samples within this of the target shadow (px at 1024)
+noisy_max_unc_mm: 1.0      # careful: no endgame (back up the ray, then abort) while the end is less certain
+rough_frac: 0.03           # measured actuation noise above this: careful samples ...
+rough_sample_px: 8.0       # ... within this of the target shadow (px at 1024)
+sample_floor_mm: 0.005     # careful: a light-ray sample's smallest std (mm)
+correction_unc: 0.3        # careful: relative error of the samples' off-ray corrections
+tight_samples: false       # true: the tight sample threshold also without noise
+dead_reckoning: true       # a lost shadow: descend only within the last visible certificate less the descent since
+second_opinion: true       # retinal floor also above the light ray × camera ray end, when that is higher
+parallel_sin: 0.1          # light ray this close to the view direction (sine): degenerate light (abort reason)

@@ -30,6 +30,26 @@ before it first shows (d_exit = distance from the tip to the field-of-view rim a
 a shadow nearer than that would be visible); (2) no descent while low and off the target's ray;
 (3) every step ≤ ``max_step_mm``; a joint that stops following commands (a limit) aborts.
 Pixel thresholds are given at 1024 px and scaled by :func:`eyels.control.base.scale_px`.
+
+Imperfect perception and robots (measured, not configured):
+
+- *Latency.* The first move's delay (frames until the joints show it) is measured. With latency, a
+  frame whose joints have not made the last commanded step yet is a still frame of the old pose: it
+  is averaged into the estimators, the robot holds (phase ``wait``), and nothing is decided or
+  updated on it. Without latency nothing changes.
+- *Keypoint noise.* Every frame's (joint-measured tip offset, tip pixel) pair feeds a projective
+  model of the tip's image (:mod:`eyels.control.projective`); its residuals give the keypoint noise
+  σ (≈ 0 for oracle keypoints). Above ``noise_floor_px`` servo is *noisy*: the tip and A come from the
+  model, the shadow and B from a locally weighted affine fit of the recent shadow samples, the
+  tolerances widen to ``noise_sigmas`` standard errors, the robot holds still (``settle``) to average
+  before each light-ray sample, and the ray's end is where the 3-D light ray (the samples) crosses the
+  camera ray through the target (exact perspective, no extrapolation in d), with a propagated
+  uncertainty that raises the retinal floor. An end that stays too uncertain is never descended to
+  (abort; a light ray nearly along the view direction is reported as a degenerate light).
+- *Actuation noise* (executed steps ≠ commanded): measured from the joint readings; above
+  ``rough_frac`` the light-ray samples are taken closer to the target shadow (``careful``).
+- A shadow lost mid-approach is descended on only within its last visible certificate less the
+  descent since (joints): the light cone may not cover the whole view.
 """
 
 from __future__ import annotations
