@@ -149,6 +149,10 @@ def test_needs_shadow_adapters_for_paper_and_servo():
     servo = make_controller({"name": "servo"})
     from eyels.control.servo import ServoMemory
 
+    if getattr(servo.cfg, "dead_reckoning", False):  # servo certifies its own way without the shadow
+        assert not needs_shadow(servo, ServoMemory(shadow_seen=True, phase="slide", last_gap=200.0), obs(), True)
+        servo = make_controller({"name": "servo", "dead_reckoning": False})
+
     assert not needs_shadow(servo, ServoMemory(shadow_seen=True, phase="endgame"), obs(), True)
     assert not needs_shadow(servo, ServoMemory(shadow_seen=True, phase="slide", near_end=True), obs(), True)
     assert needs_shadow(servo, ServoMemory(shadow_seen=True, phase="slide", last_gap=200.0), obs(), True)

@@ -169,9 +169,11 @@ def needs_shadow(inner, memory, obs: Observation, seen: bool) -> bool:
 
     - ``paper``: once a shadow was seen — unless it was last seen within σ_merge of the cannula's image
       (it vanished under the cannula: the paper's own safety retreat handles that);
-    - ``servo``: while servoing on it (phases probe_shadow / slide / widen / guard) — not in its
-      endgame or near the end of the light ray (the shadow hides under the tip there by design), and
-      not when it was last seen closer than servo's own hiding distance (servo then backs up the ray);
+    - ``servo``: never with its ``dead_reckoning`` certificate on (it waits out dropouts and certifies
+      each descent without the shadow itself); otherwise while servoing on it (phases probe_shadow /
+      slide / widen / guard) — not in its endgame or near the end of the light ray (the shadow hides
+      under the tip there by design), and not when it was last seen closer than servo's own hiding
+      distance (servo then backs up the ray);
     - any other: once a shadow was seen (``memory.shadow_seen`` if it has one).
     """
     own = getattr(inner, "needs_shadow", None)
@@ -184,6 +186,8 @@ def needs_shadow(inner, memory, obs: Observation, seen: bool) -> bool:
         gap = getattr(memory, "last_shadow_gap_px", None)
         return gap is None or gap > scale_px(inner.cfg.sigma_merge, obs.size)
     if name == "servo":
+        if getattr(inner.cfg, "dead_reckoning", False):
+            return False  # servo certifies every descent without the shadow itself (dead-reckoned certificate)
         if not memory.shadow_seen or memory.phase in ("endgame", "arrive", "probe", "enable_shadow") or memory.near_end:
             return False
         if memory.last_gap is not None and obs.cannula_visible:
