@@ -125,6 +125,7 @@ class ServoConfig:
     noisy_max_unc_mm: float = 1.0  # noisy: the endgame needs the ray end this certain (else back up the ray)
     tight_samples: bool = False  # light-ray samples (and progress along the ray) only within sample_px, always
     correction_unc: float = 0.3  # careful: relative error of the samples' off-ray corrections (in the end's uncertainty)
+    near_light_px: float = 100.0  # enabling shadow: no blind descent with the tip's image this close to the light's
     dead_reckoning: bool = True  # a lost shadow: descend only within the last visible certificate (joints)
     second_opinion: bool = True  # retinal floor also above the light ray × camera ray end (tip model), when higher
     parallel_sin: float = 0.1  # a light ray this close to the view direction (sine) is a degenerate light
@@ -180,6 +181,7 @@ class ServoConfig:
               "[0, 1000] frames")
         check(0.0 < self.sample_px <= 200.0, "controller.sample_px", self.sample_px, "(0, 200] px at 1024")
         check(0.0 < self.noisy_max_unc_mm <= 10.0, "controller.noisy_max_unc_mm", self.noisy_max_unc_mm, "(0, 10] mm")
+        check(0.0 <= self.near_light_px <= 1000.0, "controller.near_light_px", self.near_light_px, "[0, 1000] px at 1024")
         check(0.0 <= self.parallel_sin < 1.0, "controller.parallel_sin", self.parallel_sin, "[0, 1)")
         check(0.0 < self.rough_frac <= 1.0, "controller.rough_frac", self.rough_frac, "(0, 1]")
         check(0.0 < self.rough_sample_px <= 200.0, "controller.rough_sample_px", self.rough_sample_px,
@@ -681,6 +683,10 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         dxy = _lateral(A, np.zeros(2), 0.5 * cfg.max_step_mm)
         return _move(mem, joints, tip_raw, sh_raw, v, np.array([dxy[0], dxy[1], 0.5 * cfg.max_step_mm]), "retreat")
     if mem.blind_descent_mm >= cfg.max_blind_descent_mm:
+        h_cert = 0.0
+    if not mem.shadow_seen and float(np.hypot(*(tip - light))) < scale_px(cfg.near_light_px, obs.size):
+        # the tip's image next to the light's: its shadow falls next to the tip at any height (and the light
+        # line's direction is ill-defined), so an unseen shadow certifies nothing — move sideways first
         h_cert = 0.0
     dz = -min(cfg.max_step_mm, cfg.descent_frac * h_cert)
     # aim at the image of a point of the light ray above the target (image fraction ``waypoint_frac`` of the
