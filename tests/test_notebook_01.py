@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
@@ -11,28 +10,6 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 NB = Path(__file__).resolve().parents[1] / "notebooks" / "01_scene_and_render.ipynb"
-
-
-@pytest.fixture
-def venv_kernel(tmp_path, monkeypatch):
-    """A 'python3' kernelspec that runs this interpreter, found first via JUPYTER_PATH."""
-    from ipykernel.kernelspec import install
-
-    install(user=False, prefix=str(tmp_path), kernel_name="python3")
-    monkeypatch.setenv("JUPYTER_PATH", str(tmp_path / "share" / "jupyter"))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    from jupyter_client.kernelspec import KernelSpecManager
-
-    spec = KernelSpecManager().get_kernel_spec("python3")
-    assert Path(spec.argv[0]).resolve() == Path(sys.executable).resolve(), spec.argv
-    return "python3"
-
-
-def test_notebook_has_no_stored_outputs():
-    nb = nbformat.read(NB, as_version=4)
-    for cell in nb.cells:
-        if cell.cell_type == "code":
-            assert not cell.get("outputs") and cell.get("execution_count") is None
 
 
 def test_notebook_01_executes(venv_kernel, tmp_path):

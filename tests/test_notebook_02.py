@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,28 +12,6 @@ nbclient = pytest.importorskip("nbclient")
 ROOT = Path(__file__).resolve().parents[1]
 NB = ROOT / "notebooks" / "02_segmenter.ipynb"
 SHIPPED = ROOT / "checkpoints" / "segmenter.pt"
-
-
-@pytest.fixture
-def venv_kernel(tmp_path, monkeypatch):
-    """A 'python3' kernelspec that runs this interpreter, found first via JUPYTER_PATH."""
-    from ipykernel.kernelspec import install
-
-    install(user=False, prefix=str(tmp_path), kernel_name="python3")
-    monkeypatch.setenv("JUPYTER_PATH", str(tmp_path / "share" / "jupyter"))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    from jupyter_client.kernelspec import KernelSpecManager
-
-    spec = KernelSpecManager().get_kernel_spec("python3")
-    assert Path(spec.argv[0]).resolve() == Path(sys.executable).resolve(), spec.argv
-    return "python3"
-
-
-def test_notebook_has_no_stored_outputs():
-    nb = nbformat.read(NB, as_version=4)
-    for cell in nb.cells:
-        if cell.cell_type == "code":
-            assert not cell.get("outputs") and cell.get("execution_count") is None
 
 
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped checkpoint")

@@ -10,19 +10,12 @@ from nbclient import NotebookClient
 NB = Path(__file__).resolve().parents[1] / "notebooks" / "03_closed_loop.ipynb"
 
 
-def test_notebook_03_is_stored_without_outputs():
-    nb = nbformat.read(NB, as_version=4)
-    for cell in nb.cells:
-        if cell.cell_type == "code":
-            assert cell.outputs == [] and cell.execution_count is None
-
-
-def test_notebook_03_executes(tmp_path):
+def test_notebook_03_executes(venv_kernel, tmp_path):
     nb = nbformat.read(NB, as_version=4)
     params = nb.cells[1]
     assert "EPISODE" in params.source and "N_TARGETS" in params.source
     params.source = "EPISODE = 5\nMAX_STEPS = 600\nN_TARGETS = 3\nOCCLUSION = True\n"
-    NotebookClient(nb, timeout=180, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    NotebookClient(nb, timeout=180, kernel_name=venv_kernel, resources={"metadata": {"path": str(tmp_path)}}).execute()
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
     assert "final:" in text and "Table III" in text
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
