@@ -17,7 +17,7 @@ import json
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,7 @@ from eyels.control.trocar import TrocarEstimateError, probe_trocar
 from eyels.metrics import final_metrics, shaft_clearance_f, summarize, tip_clearance_f
 from eyels.robot import RobotConfig, SimRobot, robot_config_from
 from eyels.scene import BENCHMARK_SEED, BENCHMARK_SIZE, Scene, episode_rng, sample_scene, scene_config_from
+from eyels.config_keys import known_fields
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
@@ -97,11 +98,7 @@ class EvalConfig:
 
 def eval_config_from(mapping: Mapping | None) -> EvalConfig:
     """:class:`EvalConfig` from a mapping (e.g. Hydra's ``cfg.eval``); unknown keys fail by name."""
-    d = dict(mapping or {})
-    known = {f.name: f for f in fields(EvalConfig)}
-    unknown = sorted(set(d) - set(known))
-    if unknown:
-        raise ClosedLoopConfigError(f"unknown eval config key(s) {unknown}; allowed: {sorted(known)}")
+    d, known = known_fields(EvalConfig, mapping, "eval", ClosedLoopConfigError)
     out = {}
     for k, v in d.items():
         default = known[k].default

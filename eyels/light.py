@@ -31,13 +31,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from eyels import geometry as g
 from eyels.perception.marks import hand_marks
 from eyels.scene import LightProbe, Scene, SceneError, sphere_point
+from eyels.config_keys import known_fields
 
 LIGHT_MODES = ("off", "auto")
 
@@ -90,11 +91,7 @@ class LightControlConfig:
 
 def light_control_config_from(mapping: Mapping | None) -> LightControlConfig:
     """:class:`LightControlConfig` from a mapping; unknown keys fail by name."""
-    d = dict(mapping or {})
-    known = {f.name: f for f in fields(LightControlConfig)}
-    unknown = sorted(set(d) - set(known))
-    if unknown:
-        raise LightControlConfigError(f"unknown light_control config key(s) {unknown}; allowed: {sorted(known)}")
+    d, known = known_fields(LightControlConfig, mapping, "light_control", LightControlConfigError)
     out = {}
     for k, v in d.items():
         default = known[k].default

@@ -12,13 +12,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from eyels import geometry as g
 from eyels.control.command import Command
+from eyels.config_keys import known_fields
 
 
 class RobotConfigError(ValueError):
@@ -81,11 +82,7 @@ class RobotConfig:
 
 def robot_config_from(mapping: Mapping | None) -> RobotConfig:
     """:class:`RobotConfig` from a mapping (e.g. Hydra's ``cfg.robot``); unknown keys fail by name."""
-    d = dict(mapping or {})
-    known = {f.name: f for f in fields(RobotConfig)}
-    unknown = sorted(set(d) - set(known))
-    if unknown:
-        raise RobotConfigError(f"unknown robot config key(s) {unknown}; allowed: {sorted(known)}")
+    d, known = known_fields(RobotConfig, mapping, "robot", RobotConfigError)
     out = {}
     for k, v in d.items():
         if k == "latency_frames":

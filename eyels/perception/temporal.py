@@ -37,12 +37,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from eyels import geometry as g
 from eyels.perception.observation import Observation
+from eyels.config_keys import known_fields
 
 
 class TemporalConfigError(ValueError):
@@ -93,11 +94,7 @@ class TemporalConfig:
 
 def temporal_config_from(mapping: Mapping | None) -> TemporalConfig:
     """:class:`TemporalConfig` from a mapping; unknown keys fail by name, ints accepted for floats."""
-    d = dict(mapping or {})
-    known = {f.name: f for f in fields(TemporalConfig)}
-    unknown = sorted(set(d) - set(known))
-    if unknown:
-        raise TemporalConfigError(f"unknown temporal config key(s) {unknown}; allowed: {sorted(known)}")
+    d, known = known_fields(TemporalConfig, mapping, "temporal", TemporalConfigError)
     out = {}
     for k, v in d.items():
         if isinstance(known[k].default, bool):
