@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from eyels.perception.onnx_export import export_onnx, main, max_logit_diff
-from eyels.perception.segmenter import Segmenter, load_checkpoint, model_from_checkpoint, save_checkpoint
+from eyels.perception.segmenter import Segmenter, load_checkpoint, model_from_checkpoint, preprocess, save_checkpoint
 from eyels.perception.model import build_model
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "segmenter.pt"
@@ -38,6 +38,10 @@ def test_backend_switch_gives_the_same_masks(tmp_path):
     so = Segmenter(tmp_path / "s.pt", backend="onnx", threads=1, onnx_path=tmp_path / "s.onnx", frame_size=128)
     assert (tmp_path / "s.onnx").is_file()
     assert np.max(np.abs(st.logits(img) - so.logits(img))) <= 1e-4
+    # logits come from a logits-only session (ONNX Runtime runs the whole graph); it matches the labels graph's
+    x = preprocess(img, so.input_size)
+    assert so._net_session is not so._session
+    assert np.max(np.abs(so._session.run(["logits"], {"image": x})[0] - so.run(x))) <= 1e-5
     a, b = st.predict(img), so.predict(img)  # onnx: upsample + argmax inside the graph
     assert a.shape == b.shape == (128, 128)
     assert np.mean(a == b) > 0.999

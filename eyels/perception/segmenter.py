@@ -155,11 +155,18 @@ class Segmenter:
             self._input_name = self._session.get_inputs()[0].name
             outs = [o.name for o in self._session.get_outputs()]
             self._label_size = frame_size if "labels" in outs else None
+            # ONNX Runtime runs every node of the graph whatever outputs are asked for, so logits alone
+            # (run / logits / frame_logits) come from a second session without the frame-size labels
+            self._net_session = self._session
+            if self._label_size is not None:
+                buf = io.BytesIO()
+                export_onnx(self.model, self.input_size, buf, frame_size=None)
+                self._net_session = ort.InferenceSession(buf.getvalue(), so, providers=["CPUExecutionProvider"])
 
     def run(self, x: np.ndarray) -> np.ndarray:
         """(N, 3, S, S) float32 → (N, C, S, S) float32 logits at the net's input size."""
         if self._session is not None:
-            return self._session.run(["logits"], {self._input_name: np.ascontiguousarray(x, np.float32)})[0]
+            return self._net_session.run(["logits"], {self._input_name: np.ascontiguousarray(x, np.float32)})[0]
         with torch.inference_mode():
             t = torch.from_numpy(np.ascontiguousarray(x, np.float32)).contiguous(memory_format=torch.channels_last)
             return self.model(t).float().contiguous().numpy()
