@@ -32,16 +32,10 @@ def ds_conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 _BLOCKS: dict[str, Callable[[int, int, int], nn.Module]] = {"conv": conv_bn_relu, "dsconv": ds_conv}
 
 
-HEADS = ("bilinear", "shuffle", "pixel")
-
-
 class UNet(nn.Module):
     """U-Net with ``len(channels)`` levels; level 0 works at ``input / unshuffle``.
 
-    ``head="shuffle"`` adds a learned sub-cell residual (PixelShuffle) to the bilinear logits;
-    ``head="pixel"`` does the same with a 1×1 MLP that also sees the cell's raw input pixels
-    (``PixelUnshuffle`` of the input), so small objects keep edges at input resolution although the
-    decoder ends at ``input / unshuffle``.
+    ``head="shuffle"`` adds a learned sub-cell residual (PixelShuffle) to the bilinear logits.
     The stem is a space-to-depth (``PixelUnshuffle``) of the input followed by a 3×3 conv, so the
     first level keeps every input pixel's value in its channels while running at a lower, cheaper
     resolution (narrow convs at high resolution are slow on CPUs). The level-0 logits are upsampled
@@ -51,7 +45,7 @@ class UNet(nn.Module):
 
     def __init__(self, channels: Sequence[int] = (32, 48, 64, 96), num_classes: int = NUM_CLASSES,
                  block: str = "conv", unshuffle: int = 2, enc_convs: int = 2, dec_convs: int = 1,
-                 head: str = "bilinear", head_hidden: int = 64):
+                 head: str = "bilinear"):
         super().__init__()
         if block not in _BLOCKS:
             raise ValueError(f"model.block = {block!r}; allowed: {sorted(_BLOCKS)}")
@@ -59,10 +53,8 @@ class UNet(nn.Module):
             raise ValueError(f"model.unshuffle = {unshuffle}; allowed: 1, 2 or 4")
         if len(channels) < 2 or any(int(c) <= 0 for c in channels):
             raise ValueError(f"model.channels = {list(channels)}; need ≥ 2 positive widths")
-        if head not in HEADS:
-            raise ValueError(f"model.head = {head!r}; allowed: {list(HEADS)}")
-        if not (isinstance(head_hidden, int) and head_hidden >= 1):
-            raise ValueError(f"model.head_hidden = {head_hidden!r}; allowed: an integer ≥ 1")
+        if head not in ("bilinear", "shuffle"):
+            raise ValueError(f"model.head = {head!r}; allowed: 'bilinear', 'shuffle'")
         if enc_convs < 1 or dec_convs < 1:
             raise ValueError(f"model.enc_convs = {enc_convs}, model.dec_convs = {dec_convs}; both must be ≥ 1")
         b = _BLOCKS[block]
@@ -82,14 +74,8 @@ class UNet(nn.Module):
         # "shuffle": a sub-cell residual — a 1×1 conv predicts unshuffle² logits per level-0 cell,
         # PixelShuffle puts them at input resolution, added to the bilinear coarse logits
         self.fine = None
-        self.pixel_head = head == "pixel" and unshuffle > 1
-        sub = num_classes * unshuffle * unshuffle
         if head == "shuffle" and unshuffle > 1:
-            self.fine = nn.Sequential(nn.Conv2d(ch[0], sub, 1), nn.PixelShuffle(unshuffle))
-        elif self.pixel_head:
-            self.cells = nn.PixelUnshuffle(unshuffle)
-            self.fine = nn.Sequential(nn.Conv2d(ch[0] + 3 * unshuffle * unshuffle, head_hidden, 1),
-                                      nn.ReLU(inplace=True), nn.Conv2d(head_hidden, sub, 1),
+            self.fine = nn.Sequential(nn.Conv2d(ch[0], num_classes * unshuffle * unshuffle, 1),
                                       nn.PixelShuffle(unshuffle))
 
     @property
@@ -109,9 +95,7 @@ class UNet(nn.Module):
         out = self.head(y)
         if self.unshuffle > 1:
             out = F.interpolate(out, size=size, mode="bilinear", align_corners=False)
-            if self.pixel_head:
-                out = out + self.fine(torch.cat([y, self.cells(x - 0.5)], 1))
-            elif self.fine is not None:
+            if self.fine is not None:
                 out = out + self.fine(y)
         return out
 
