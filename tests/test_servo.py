@@ -240,6 +240,22 @@ def test_floating_arrival_when_both_errors_vanish():
     assert not cmd.arrive and cmd.is_motion
 
 
+def test_floating_arrival_ignores_a_shadow_bias_across_the_light_line_only():
+    # measured keypoints may be inconsistent (a segmenter's bias): across the light line no motion removes it
+    mem = _probed_memory()
+    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
+    mem = dataclasses.replace(mem, B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True)
+    u = np.array([260.0 - 297.0, 280.0 - 25.0])
+    u /= np.linalg.norm(u)
+    across, ts = np.array([-u[1], u[0]]), np.array([300.0, 330.0])
+    cmd, _ = decide(CFG, _obs(tip=(260.0, 280.0), shadow=tuple(ts + 1.5 * across)), mem)
+    assert cmd.arrive
+    cmd, _ = decide(CFG, _obs(tip=(260.0, 280.0), shadow=tuple(ts + 1.5 * u)), mem)  # along: a depth error
+    assert not cmd.arrive
+    cmd, _ = decide(CFG, _obs(tip=(260.0, 280.0), shadow=tuple(ts + 10.0 * across)), mem)  # beyond on_ray_px
+    assert not cmd.arrive
+
+
 # --------------------------------------------------------------------------- closed loop on benchmark scenes
 
 

@@ -612,10 +612,15 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             mem = replace(mem, probes_b_issued=k + 1)
             return _move(mem, joints, tip_raw, sh_raw, v, step, "probe_shadow")
         e_sh = sh - ts
-        if (not retinal and float(np.hypot(*e_tip)) <= th.tol and float(np.hypot(*e_sh)) <= th.tol):
+        f3 = float(e_sh @ u_t)  # shadow beyond (+) or short of (−) the target shadow along the light line
+        # arrival: the tip on the target and the shadow on the target shadow *along the light line* (its depth
+        # cue). Across the line the shadow error is no task of the servo: with the tip on the target it is zero
+        # for exact keypoints, and for measured ones it is their inconsistency (a segmenter's bias), which no
+        # motion removes — required within ``on_ray_px`` only
+        if (not retinal and float(np.hypot(*e_tip)) <= th.tol and abs(f3) <= th.tol
+                and abs(float(e_sh @ _perp(u_t))) <= th.on_ray):
             return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
         c, m, p, k_z, k_d = frame
-        f3 = float(e_sh @ u_t)  # shadow beyond (+) or short of (−) the target shadow along the light line
         f1 = float(e_tip @ _perp(u_t))  # tip off the light line (px)
         d = float(e_tip @ u_t)  # tip short of (−) the target along the light line (px)
         on_ray = float(np.hypot(*e_sh)) <= th.on_ray
