@@ -20,6 +20,8 @@ data:                             # train: the training frames; eval: the frames
   num_frames: 1200
   cache_dir: data/seg             # rendered frames are cached here (.npz); null = no cache
   frames_per_texture: 20          # frames sharing one procedural fundus texture
+  ray_fraction: 0.0               # poses near the light ray through the target (the servo's final approach);
+                                  # 0.35 was tried: better shadow-tip p95 there, worse medians and retinal loop
   synthetic_size: 128
 val:                              # held-out frames (another seed), evaluated during and after training
   seed: 90001

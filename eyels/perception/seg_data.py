@@ -46,12 +46,14 @@ def _key(d: dict) -> str:
 
 def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = None,
               render_cfg: dict | None = None, cache_dir: str | Path | None = None, size: int = 512,
-              progress: bool = True, frames_per_texture: int = 20) -> FrameSet:
+              progress: bool = True, frames_per_texture: int = 20, ray_fraction: float = 0.0) -> FrameSet:
     """``num_frames`` frames from ``source`` ('render' | 'synthetic') with ``seed``; cached if ``cache_dir``.
 
     Rendered frames share a fundus texture in runs of ``frames_per_texture`` (a new texture costs
     ~0.3 s, a frame with a cached one ~12 ms); every run of a different seed has its own textures.
     """
+    if not 0.0 <= float(ray_fraction) <= 1.0:
+        raise ValueError(f"data.ray_fraction = {ray_fraction!r}; allowed: [0, 1]")
     if not (isinstance(frames_per_texture, int) and frames_per_texture >= 1):
         raise ValueError(f"data.frames_per_texture = {frames_per_texture!r}; allowed: an integer ≥ 1")
     if source not in ("render", "synthetic"):
@@ -60,7 +62,7 @@ def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = 
         raise ValueError(f"data.num_frames = {num_frames!r}; allowed: an integer ≥ 1")
     spec = {"v": CACHE_VERSION, "source": source, "seed": int(seed), "n": int(num_frames),
             "scene": dict(scene_cfg or {}), "render": dict(render_cfg or {}), "size": int(size),
-            "fpt": int(frames_per_texture)}
+            "fpt": int(frames_per_texture), "ray": float(ray_fraction)}
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"{source}-s{seed}-n{num_frames}-{_key(spec)}.npz"
@@ -91,7 +93,7 @@ def _render_frames(spec: dict, progress: bool) -> FrameSet:
     for k in tqdm(range(n), desc=f"render seed {spec['seed']}", disable=not progress, leave=False):
         rng = episode_rng(spec["seed"], k)
         tex = int(np.random.default_rng([spec["seed"], k // spec["fpt"], 5]).integers(0, 2**31 - 1))
-        scene = sample_pose_variety(rng, sample_scene(rng, scfg, texture_seed=tex))
+        scene = sample_pose_variety(rng, sample_scene(rng, scfg, texture_seed=tex), spec["ray"])
         fr = renderer.render(scene, rng)
         if imgs is None:
             H, W = fr.mask.shape
@@ -106,20 +108,26 @@ def _render_frames(spec: dict, progress: bool) -> FrameSet:
     return FrameSet(imgs, masks, kps, fov)
 
 
-def sample_pose_variety(rng: np.random.Generator, scene):
+def sample_pose_variety(rng: np.random.Generator, scene, ray_fraction: float = 0.0):
     """Move the cannula to a random pose along an approach: the closed loop visits every stage from the
     start pose (shadow outside the view) to the tip just above the target, so training frames must too.
 
     The tip is put at a random blend between the start tip and a point above the target (plus noise),
-    keeping at least 0.15 mm above the retina.
+    or (``ray_fraction`` of the frames) near the light ray through the target, where the servo's final
+    approach runs: there the cannula's shadow tip meets the target's shadow, the hardest place to
+    segment and the one the closed loop needs most. At least 0.15 mm above the retina.
     """
     from eyels import geometry as g
 
     start = scene.tip
     tgt = np.asarray(scene.target.xyz, float)
-    above = tgt + np.array([0.0, 0.0, rng.uniform(0.0, 2.5)])
-    w = rng.uniform(0.0, 1.0) ** 0.7
-    tip = (1 - w) * start + w * above + rng.normal(0.0, 0.4, 3)
+    if ray_fraction > 0.0 and rng.uniform() < ray_fraction:  # (0: no draw, the frames of version 1)
+        to_light = np.asarray(scene.light.position, float) - tgt
+        tip = tgt + to_light / np.linalg.norm(to_light) * rng.uniform(0.0, 1.0) ** 1.5 * 3.0 + rng.normal(0.0, 0.12, 3)
+    else:
+        above = tgt + np.array([0.0, 0.0, rng.uniform(0.0, 2.5)])
+        w = rng.uniform(0.0, 1.0) ** 0.7
+        tip = (1 - w) * start + w * above + rng.normal(0.0, 0.4, 3)
     r = np.hypot(tip[0], tip[1])
     if r > 5.8:
         tip[:2] *= 5.8 / r

@@ -26,7 +26,7 @@ from tqdm import tqdm
 from eyels.io import write_json, write_text, write_with
 from eyels.perception.features import FeatureConfig, extract_features
 from eyels.perception.model import CLASS_NAMES, NUM_CLASSES, build_model, count_parameters
-from eyels.perception.seg_data import KEYPOINT_ORDER, FrameSet, build_augment, frame_set
+from eyels.perception.seg_data import CACHE_VERSION, KEYPOINT_ORDER, FrameSet, build_augment, frame_set
 from eyels.perception.seg_metrics import SegMetrics, keypoint_summary
 from eyels.perception.segmenter import Segmenter, library_versions, preprocess, save_checkpoint, upsample_logits
 
@@ -48,7 +48,8 @@ def _frames(cfg: DictConfig, seed: int, n: int, progress: bool = True) -> FrameS
     return frame_set(cfg.data.source, int(seed), int(n), scene, render, cfg.data.get("cache_dir"),
                      size=int(scene.get("image_size", 512)) if cfg.data.source == "render"
                      else int(cfg.data.get("synthetic_size", 128)), progress=progress,
-                     frames_per_texture=int(cfg.data.get("frames_per_texture", 20)))
+                     frames_per_texture=int(cfg.data.get("frames_per_texture", 20)),
+                     ray_fraction=float(cfg.data.get("ray_fraction", 0.0)))
 
 
 def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
@@ -194,6 +195,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     key_cfg = OmegaConf.to_container(cfg, resolve=True)
     key_cfg["train"] = {k: v for k, v in key_cfg["train"].items() if k not in ("max_minutes", "resume")}
     key_cfg.pop("out_dir", None)
+    key_cfg["data_version"] = CACHE_VERSION  # frames of another data version are another run
     resume_key = json.dumps(key_cfg, sort_keys=True, default=str)
     last = out_dir / "last.pt"
     step, elapsed, best = 0, 0.0, None
