@@ -156,12 +156,15 @@ class Segmenter:
             outs = [o.name for o in self._session.get_outputs()]
             self._label_size = frame_size if "labels" in outs else None
             # ONNX Runtime runs every node of the graph whatever outputs are asked for, so logits alone
-            # (run / logits / frame_logits) come from a second session without the frame-size labels
+            # (run / logits / frame_logits) come from a second session on the graph pruned to its logits
             self._net_session = self._session
             if self._label_size is not None:
-                buf = io.BytesIO()
-                export_onnx(self.model, self.input_size, buf, frame_size=None)
-                self._net_session = ort.InferenceSession(buf.getvalue(), so, providers=["CPUExecutionProvider"])
+                import onnx
+                from onnx.utils import Extractor
+
+                net = Extractor(onnx.load_from_string(data)).extract_model([self._input_name], ["logits"])
+                self._net_session = ort.InferenceSession(net.SerializeToString(), so,
+                                                         providers=["CPUExecutionProvider"])
 
     def run(self, x: np.ndarray) -> np.ndarray:
         """(N, 3, S, S) float32 → (N, C, S, S) float32 logits at the net's input size."""
