@@ -367,11 +367,9 @@ class RobustController:
         restarted controller must still see it) — two of its last steps plus the rim margin away."""
         if not obs.cannula_visible:
             return False
-        c = (obs.size - 1) / 2.0
         tip = obs.tip
         step = 0.0 if mem.last_tip is None else math.hypot(tip[0] - mem.last_tip[0], tip[1] - mem.last_tip[1])
-        d_rim = self.cfg.fov_radius_frac * obs.size / 2.0 - math.hypot(tip[0] - c, tip[1] - c)
-        return d_rim > 2.0 * step + scale_px(self.cfg.rim_margin_px, obs.size)
+        return not self._near_rim(tip, step, obs.size)
 
     def _may_have_left(self, obs: Observation, mem: RobustMemory) -> bool:
         """Was the missing shadow last seen close enough to the field-of-view rim to have left the field
@@ -379,10 +377,14 @@ class RobustController:
         inner controller's business — e.g. the paper re-enables it — not a dropout."""
         if mem.last_shadow is None:
             return False
-        c = (obs.size - 1) / 2.0
-        rim = self.cfg.fov_radius_frac * obs.size / 2.0
-        d = rim - math.hypot(mem.last_shadow[0] - c, mem.last_shadow[1] - c)
-        return d <= 2.0 * mem.shadow_step + scale_px(self.cfg.rim_margin_px, obs.size)
+        return self._near_rim(mem.last_shadow, mem.shadow_step, obs.size)
+
+    def _near_rim(self, p, step: float, size: int) -> bool:
+        """Is image point ``p`` within two of its frame-to-frame ``step`` (px) plus the rim margin of the
+        field-of-view rim?"""
+        c = (size - 1) / 2.0
+        d_rim = self.cfg.fov_radius_frac * size / 2.0 - math.hypot(p[0] - c, p[1] - c)
+        return d_rim <= 2.0 * step + scale_px(self.cfg.rim_margin_px, size)
 
     def _emit(self, mem: RobustMemory, cmd: Command) -> tuple[Command, RobustMemory]:
         if self.cfg.temporal is not None:
