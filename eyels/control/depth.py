@@ -93,21 +93,20 @@ def fit_ray_end(points, d, weights=None, quadratic_min_n: int = 4, quadratic_min
     dof = max(3 * n - (3 * k + (1 if offsets is not None else 0)), 1)
     s2 = float(np.sum((yw - Xw @ coef) ** 2)) / dof
     try:
-        cov = s2 * np.linalg.inv(M.T @ M + 1e-12 * np.eye(M.shape[1]))
-        se = np.sqrt(np.maximum(np.diag(cov)[:3], 0.0))
+        inv = np.linalg.inv(M.T @ M + 1e-12 * np.eye(M.shape[1]))
     except np.linalg.LinAlgError:
-        se = np.full(3, np.inf)
+        inv = None
+    se = np.full(3, np.inf) if inv is None else np.sqrt(np.maximum(np.diag(s2 * inv)[:3], 0.0))
     se_noise = None
     if sample_sigma is not None:
         sig = np.asarray(sample_sigma, dtype=float)
         if sig.shape != d.shape:
             raise ValueError(f"fit_ray_end: sample_sigma {sig.shape} must be (n,) like d {d.shape}")
-        try:  # the sandwich (MᵀM)⁻¹ Xwᵀ diag(w σ²) Xw (MᵀM)⁻¹ of the weighted least squares
-            inv = np.linalg.inv(M.T @ M + 1e-12 * np.eye(M.shape[1]))
+        if inv is None:
+            se_noise = np.full(3, np.inf)
+        else:  # the sandwich (MᵀM)⁻¹ Xwᵀ diag(w σ²) Xw (MᵀM)⁻¹ of the weighted least squares
             XtD = Xw.T * np.repeat(w * sig * sig, 3)[None, :]
             cov_n = inv @ (XtD @ Xw) @ inv
             se_noise = np.sqrt(np.maximum(np.diag(cov_n)[:3], 0.0))
-        except np.linalg.LinAlgError:
-            se_noise = np.full(3, np.inf)
     return RayFit(C[0].copy(), C[1].copy(), np.asarray(w2).copy(), int(n), span, rms, quad, float(coef[-1]), se,
                   se_noise)
