@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from typing import Any, Protocol
 
 from eyels import geometry as g
+from eyels.config_keys import known_fields
 from eyels.control.command import Command
 from eyels.perception.observation import Observation
 
@@ -45,10 +45,7 @@ def config_from_mapping(cls: type, mapping: Mapping | None, group: str = "contro
     """
     d = dict(mapping or {})
     d.pop("name", None)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - set(fields))
-    if unknown:
-        raise ControlConfigError(f"unknown {group} config key(s) {unknown}; allowed: {sorted(fields)}")
+    d, fields = known_fields(cls, d, group, ControlConfigError)
     out = {}
     for k, v in d.items():
         typ = fields[k].type if isinstance(fields[k].type, type) else str(fields[k].type)
