@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from eyels.perception.learned import LearnedPerception, resolve_checkpoint
-from eyels.perception.segmenter import Segmenter, preprocess
+from eyels.perception.segmenter import Segmenter, measure_fps, preprocess
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
 DEFAULT_CHECKPOINT = "checkpoints/segmenter.pt"
@@ -25,19 +25,13 @@ def measure_inference(backend: str = "torch", threads: int = 2, n_frames: int = 
     """Frames/s of the net alone at its input size (batch 1), and of a whole 512-px frame → class map."""
     seg = Segmenter(resolve_checkpoint(checkpoint), backend=backend, threads=threads)
     image = _frame()
-    x = preprocess(image, seg.input_size)
-    for _ in range(10):
-        seg.run(x)
-    t0 = time.perf_counter()
-    for _ in range(n_frames):
-        seg.run(x)
-    net_s = time.perf_counter() - t0
+    fps = measure_fps(seg, n=n_frames, warmup=10, x=preprocess(image, seg.input_size))
     t0 = time.perf_counter()
     for _ in range(max(n_frames // 4, 10)):
         seg.predict(image)
     full_s = (time.perf_counter() - t0) / max(n_frames // 4, 10)
     return {"backend": backend, "threads": threads, "input_size": seg.input_size, "frames": n_frames,
-            "fps": n_frames / net_s, "frame_to_labels_fps": 1.0 / full_s}
+            "fps": fps, "frame_to_labels_fps": 1.0 / full_s}
 
 
 def measure_learned_loop(n_steps: int = 300, threads: int = 2, controller: str = "paper",

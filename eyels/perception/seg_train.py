@@ -28,7 +28,8 @@ from eyels.perception.features import FeatureConfig, extract_features
 from eyels.perception.model import CLASS_NAMES, NUM_CLASSES, build_model, count_parameters
 from eyels.perception.seg_data import CACHE_VERSION, KEYPOINT_ORDER, FrameSet, build_augment, frame_set
 from eyels.perception.seg_metrics import SegMetrics, keypoint_summary
-from eyels.perception.segmenter import Segmenter, library_versions, preprocess, save_checkpoint, upsample_logits
+from eyels.perception.segmenter import (Segmenter, library_versions, measure_fps, preprocess, save_checkpoint,
+                                        upsample_logits)
 
 TIP, SHADOW_TIP, TROCAR = KEYPOINT_ORDER.index("cannula_tip"), KEYPOINT_ORDER.index("cannula_shadow_tip"), \
     KEYPOINT_ORDER.index("trocar")
@@ -153,17 +154,6 @@ def _torch_seg_fn(model: torch.nn.Module, size: int):
             lg = model(torch.from_numpy(preprocess(image, size)))[0].numpy()
         return upsample_logits(lg, image.shape[:2])
     return fn
-
-
-def measure_fps(seg: Segmenter, n: int = 50, batch: int = 1) -> float:
-    """Frames per second of the net alone at its input size (after a warm-up)."""
-    x = np.random.default_rng(0).random((batch, 3, seg.input_size, seg.input_size), dtype=np.float32)
-    for _ in range(3):
-        seg.run(x)
-    t = time.perf_counter()
-    for _ in range(n):
-        seg.run(x)
-    return float(n * batch / (time.perf_counter() - t))
 
 
 def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import platform
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -188,3 +189,16 @@ class Segmenter:
             x = preprocess(image, self.input_size)
             return self._session.run(["labels"], {self._input_name: x})[0][0]
         return np.argmax(self.frame_logits(image), axis=2).astype(np.uint8)
+
+
+def measure_fps(seg: Segmenter, n: int = 50, batch: int = 1, warmup: int = 3, x: np.ndarray | None = None) -> float:
+    """Frames per second of the net alone at its input size, after ``warmup`` runs; ``x`` (N, 3, S, S) the
+    input (default: ``batch`` random frames)."""
+    if x is None:
+        x = np.random.default_rng(0).random((batch, 3, seg.input_size, seg.input_size), dtype=np.float32)
+    for _ in range(warmup):
+        seg.run(x)
+    t = time.perf_counter()
+    for _ in range(n):
+        seg.run(x)
+    return float(n * len(x) / (time.perf_counter() - t))
