@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -25,7 +24,7 @@ import numpy as np
 
 from eyels.io import write_text
 from eyels.metrics import OUTCOMES, PAPER_OUTCOMES, PAPER_TABLE_III, summarize
-from eyels.report import read_results_csv
+from eyels.report import fmt as _f, read_results_csv
 
 #: Standoff (mm) assumed for retinal targets when the controller config has no ``standoff_mm``.
 DEFAULT_STANDOFF_MM = 0.10
@@ -110,14 +109,6 @@ def run_figures(rows: list[dict], summary: dict) -> dict:
         "min_shaft_clearance": _min_col(rows, "min_shaft_clearance"),
         "median_steps": al["median_steps"],
     }
-
-
-def _f(v, nd: int = 4) -> str:
-    if v is None:
-        return "—"
-    if isinstance(v, float) and not math.isfinite(v):
-        return str(v)
-    return f"{v:.{nd}f}"
 
 
 HEADER = ("run", "folder", "n", *OUTCOMES, "success %", "floating: mean dz", "floating: mean \\|dz\\|",

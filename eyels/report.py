@@ -41,8 +41,10 @@ def read_results_csv(path: str | Path) -> list[dict]:
     return out
 
 
-def _f(v, nd: int = 4) -> str:
+def fmt(v, nd: int = 4) -> str:
+    """A table cell: ``v`` with ``nd`` decimals, "—" for a missing figure."""
     return "—" if v is None else f"{v:.{nd}f}"
+
 
 
 def table_md(summary: dict) -> str:
@@ -63,12 +65,12 @@ def table_md(summary: dict) -> str:
         "|---|---|---|---|---|",
         f"| paper (1926 targets) | {P['floating']['target']:.4f} | {P['floating']['retina']:.4f} | "
         f"{P['retinal']['target']:.4f} | {P['retinal']['retina']:.4f} |",
-        f"| ours, mean | {_f(fl['mean_dz'])} | {_f(fl['mean_clearance'])} | {_f(rt['mean_dz'])} | "
-        f"{_f(rt['mean_clearance'])} |",
-        f"| ours, mean \\|dz\\| | {_f(fl['mean_abs_dz'])} | | {_f(rt['mean_abs_dz'])} | |",
-        f"| ours, median \\|dz\\| | {_f(fl['median_abs_dz'])} | | {_f(rt['median_abs_dz'])} | |",
-        f"| ours, p95 \\|dz\\| | {_f(fl['p95_abs_dz'])} | | {_f(rt['p95_abs_dz'])} | |",
-        f"| ours, min clearance (any step) | | {_f(fl['min_clearance'])} | | {_f(rt['min_clearance'])} |",
+        f"| ours, mean | {fmt(fl['mean_dz'])} | {fmt(fl['mean_clearance'])} | {fmt(rt['mean_dz'])} | "
+        f"{fmt(rt['mean_clearance'])} |",
+        f"| ours, mean \\|dz\\| | {fmt(fl['mean_abs_dz'])} | | {fmt(rt['mean_abs_dz'])} | |",
+        f"| ours, median \\|dz\\| | {fmt(fl['median_abs_dz'])} | | {fmt(rt['median_abs_dz'])} | |",
+        f"| ours, p95 \\|dz\\| | {fmt(fl['p95_abs_dz'])} | | {fmt(rt['p95_abs_dz'])} | |",
+        f"| ours, min clearance (any step) | | {fmt(fl['min_clearance'])} | | {fmt(rt['min_clearance'])} |",
         "",
         "Outcomes (paper: 1926 targets, 1 failure and 3 stuck cases):",
         "",
@@ -77,13 +79,13 @@ def table_md(summary: dict) -> str:
     ]
     for name, d in (("floating", fl), ("retinal", rt), ("all", al)):
         lines.append(f"| {name} | {d['n']} | " + " | ".join(str(d[o]) for o in OUTCOMES)
-                     + f" | {_f(d['mean_dxy'], 3)} | {_f(d['median_steps'], 0)} |")
+                     + f" | {fmt(d['mean_dxy'], 3)} | {fmt(d['median_steps'], 0)} |")
     ao = al["over_all_episodes"]
     lines += [
         "",
-        f"Over all {al['n']} episodes at their last step (failures included): mean dz {_f(ao['mean_dz'])}, "
-        f"mean |dz| {_f(ao['mean_abs_dz'])}, p95 |dz| {_f(ao['p95_abs_dz'])}, mean clearance "
-        f"{_f(ao['mean_clearance'])} mm.",
+        f"Over all {al['n']} episodes at their last step (failures included): mean dz {fmt(ao['mean_dz'])}, "
+        f"mean |dz| {fmt(ao['mean_abs_dz'])}, p95 |dz| {fmt(ao['p95_abs_dz'])}, mean clearance "
+        f"{fmt(ao['mean_clearance'])} mm.",
         "",
         f"Wall time {summary['wall_s']:.1f} s on {summary['n_jobs']} job(s), "
         f"{summary['steps_per_s']:.0f} steps/s." if summary.get("steps_per_s") else "",

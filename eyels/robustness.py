@@ -37,6 +37,7 @@ import numpy as np
 
 from eyels import geometry as g
 from eyels.io import write_json, write_text
+from eyels.report import fmt as _f
 from eyels.scene import BENCHMARK_SEED, LightProbe, SceneConfig, episode_rng, sample_scene, sphere_point
 
 #: light placements (mm) of the ``light`` axis; the first is the default scene's
@@ -192,10 +193,6 @@ def row_from_results(p: Point, controller: str, d: Path) -> dict:
             "median_steps": float(np.median([int(r["steps"]) for r in ok])) if ok else None,
             "min_clearance": min(float(r["min_clearance"]) for r in rows), "overrides": list(p.overrides),
             "scenes": p.scenes, "dir": str(d)}
-
-
-def _f(v, nd=4):
-    return "—" if v is None else f"{v:.{nd}f}"
 
 
 def table_md(rows: list[dict]) -> str:

@@ -14,10 +14,7 @@ from hydra.experimental.callback import Callback
 
 from eyels.io import write_text
 from eyels.metrics import OUTCOMES
-
-
-def _f(v, nd=4):
-    return "—" if v is None else f"{v:.{nd}f}"
+from eyels.report import fmt as _f
 
 
 def collect(sweep_dir: str | Path) -> list[dict]:
