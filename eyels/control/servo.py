@@ -400,7 +400,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         ref = mem.wait_ref if mem.wait_ref is not None else mem.prev[3]
         if not _shows(joints, ref, mem.prev_dv) and mem.waits < cfg.max_latency_frames:
             # (joints that moved otherwise — an older command still in the queue — become the new reference)
-            mem = _still_frame(cfg, mem, v, tip_raw, sh_raw, obs.size)
+            mem = _still_frame(cfg, mem, v, tip_raw, sh_raw)
             return Command(phase="wait"), replace(mem, waits=mem.waits + 1, lost_frames=0, wait_ref=joints)
     if moved and mem.latency is None:
         mem = replace(mem, latency=mem.waits)  # the first move showed after this many frames
@@ -784,9 +784,13 @@ def _shows(joints, ref, asked) -> bool:
     return float(np.linalg.norm(dq - a)) <= 0.5 * float(np.linalg.norm(a)) + 1e-12
 
 
+def _appended(samples: tuple, v, p, cap: int) -> tuple:
+    """``samples`` plus the row (joints v (mm), image point p (px)), keeping the last ``cap`` rows."""
+    return (samples + ((*map(float, v), float(p[0]), float(p[1])),))[-cap:]
+
+
 def _add_tip_sample(cfg: ServoConfig, mem: ServoMemory, v: np.ndarray, tip: np.ndarray) -> ServoMemory:
-    return replace(mem, tip_samples=(mem.tip_samples + ((*map(float, v), float(tip[0]), float(tip[1])),))[
-        -cfg.max_tip_samples:])
+    return replace(mem, tip_samples=_appended(mem.tip_samples, v, tip, cfg.max_tip_samples))
 
 
 def _tip_fit(cfg: ServoConfig, mem: ServoMemory) -> projective.ProjectiveFit | None:
@@ -798,7 +802,7 @@ def _tip_fit(cfg: ServoConfig, mem: ServoMemory) -> projective.ProjectiveFit | N
     return projective.fit_projective(S[:, :3], S[:, 3:5])
 
 
-def _still_frame(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw, size: int) -> ServoMemory:
+def _still_frame(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw) -> ServoMemory:
     """A frame of the same pose as the last one (the robot's latency): one more sample of each keypoint."""
     return _add_shadow_sample(cfg, _add_tip_sample(cfg, mem, v, tip_raw), v, sh_raw)
 
@@ -806,8 +810,7 @@ def _still_frame(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw, size: i
 def _add_shadow_sample(cfg: ServoConfig, mem: ServoMemory, v, sh_raw) -> ServoMemory:
     if sh_raw is None:
         return mem
-    return replace(mem, sh_samples=(mem.sh_samples + ((*map(float, v), float(sh_raw[0]), float(sh_raw[1])),))[
-        -cfg.max_shadow_samples:])
+    return replace(mem, sh_samples=_appended(mem.sh_samples, v, sh_raw, cfg.max_shadow_samples))
 
 
 def _shadow_fit(cfg: ServoConfig, mem: ServoMemory, v, B, sigma: float, size: int):
