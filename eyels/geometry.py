@@ -256,6 +256,16 @@ def intersect_lines_2d(a1: np.ndarray, d1: np.ndarray, a2: np.ndarray, d2: np.nd
     return np.asarray(a1, dtype=float) + t * d1
 
 
+def ray_exit_distance(p: np.ndarray, u: np.ndarray, center: float, radius: float) -> float:
+    """Distance (px) from image point p along unit u to the circle about (center, center); 0 outside it."""
+    w = p - center
+    b = float(w @ u)
+    c = float(w @ w) - radius * radius
+    if c >= 0.0:
+        return 0.0
+    return -b + math.sqrt(b * b - c)
+
+
 def ray_hits_capsule(origin: np.ndarray, target: np.ndarray, a: np.ndarray, b: np.ndarray,
                      capsule_radius: float) -> np.ndarray:
     """True where the open segment origin→target (targets (..., 3)) passes within ``capsule_radius``

@@ -14,7 +14,7 @@ shadow hides under the cannula, or (light behind the trocar) p_esp is ill-define
 
 :func:`reposition` moves the light step by step (``step_deg`` about its trocar, one frame a step;
 a trial that does not improve is undone) by hill climbing on min(separability at the tip, at the
-target) until both clear their thresholds, subject to: the light tip ``margin_mm`` inside the eye
+target, and the approach room: :func:`approach_room`) until all clear their thresholds, subject to: the light tip ``margin_mm`` inside the eye
 and ``cannula_clearance_mm`` from the cannula's shaft, the target's shadow inside the field of view,
 the target's shadow, the shadows of the points ``approach_mm`` above the retina at the target and
 below the cannula tip (visible too: a controller descending until the shadow shows must see it) and
@@ -61,6 +61,7 @@ class LightControlConfig:
     cannula_clearance_mm: float = 1.0  # ... and this far from the cannula's shaft
     fov_margin_px: float = 20.0  # the target shadow this far inside the field-of-view circle (px at 1024)
     fov_radius_frac: float = 0.95  # field-of-view circle radius / half frame
+    approach_room_px: float = 100.0  # ... and from the target towards the light tip's image, this much view (px at 1024)
     lit_margin_deg: float = 5.0  # the target's and the tip's shadows this far inside the light cone
     approach_mm: float = 1.0  # shadows of the points this far above the target / below the tip: visible and lit
     retract_mm: float = 2.0  # before a repositioning mid-approach, back the cannula out this far (ΔR out)
@@ -82,6 +83,7 @@ class LightControlConfig:
         chk(0.0 <= self.cannula_clearance_mm <= 6.0, "cannula_clearance_mm", "[0, 6] mm")
         chk(0.0 <= self.fov_margin_px <= 200.0, "fov_margin_px", "[0, 200] px at 1024")
         chk(0.1 <= self.fov_radius_frac <= 1.5, "fov_radius_frac", "[0.1, 1.5]")
+        chk(0.0 <= self.approach_room_px <= 500.0, "approach_room_px", "[0, 500] px at 1024")
         chk(0.0 <= self.lit_margin_deg <= 45.0, "lit_margin_deg", "[0, 45] deg")
         chk(0.0 <= self.approach_mm <= 10.0, "approach_mm", "[0, 10] mm")
         chk(0.0 <= self.retract_mm <= 5.0, "retract_mm", "[0, 5] mm")
@@ -201,6 +203,27 @@ def _feasible(scene: Scene, light: LightProbe, cfg: LightControlConfig) -> tuple
     return True, marks
 
 
+def approach_room(target_px, light_tip_px, size: int, cfg: LightControlConfig) -> float:
+    """Image room (px) at the target towards the light tip's image: the shorter of the distance to the
+    light tip and to the field-of-view circle (less ``fov_margin_px``). The light rays above the target
+    image onto that segment; a controller acquiring one must find its tip there, inside the view."""
+    t, lp = np.asarray(target_px, float), np.asarray(light_tip_px, float)
+    d = float(np.hypot(*(lp - t)))
+    if d < 1e-9:
+        return 0.0
+    fov = cfg.fov_radius_frac * size / 2.0 - cfg.fov_margin_px * g.px_scale(size)
+    return min(d, g.ray_exit_distance(t, (lp - t) / d, (size - 1) / 2.0, fov))
+
+
+def _score(tip, target, light_tip, trocar, size: int, cfg: LightControlConfig) -> float:
+    """:func:`separability` against the thresholds, and the approach room against ``approach_room_px``:
+    ≥ 1 when the light placement is good enough to go on."""
+    sc = separability(tip, target, light_tip, trocar, cfg.separable_tip_sin, cfg.separable_sin)
+    if cfg.approach_room_px > 0.0:
+        sc = min(sc, approach_room(target, light_tip, size, cfg) / (cfg.approach_room_px * g.px_scale(size)))
+    return sc
+
+
 def _signed_sine(p, lp, trocar) -> float:
     """Signed sine of the angle at p between (trocar − p) and (lp − p): which side of the line p–trocar lp is on."""
     vx, vy = trocar[0] - p[0], trocar[1] - p[1]
@@ -220,17 +243,29 @@ def reposition(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) ->
     ``separable_tip_sin`` at the tip (success), at a
     placement the constraints forbid, or once the score has fallen for 3 frames (past its best);
     the probe walks back before the next try (those frames count too). Returns None when no walk
-    succeeds within ``max_steps`` frames.
+    succeeds within ``max_steps`` frames. The walks score the ``approach_room_px`` too; when none then
+    succeeds, they are walked again on separability alone (the frames of both count).
     """
+    move, steps = _walk(scene, tip_px, cfg, trocar_px)
+    if move is None and cfg.approach_room_px > 0.0:
+        move, _ = _walk(scene, tip_px, replace(cfg, approach_room_px=0.0), trocar_px)
+        if move is not None:
+            move = replace(move, steps=steps + move.steps)
+    return move
+
+
+def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px) -> tuple[LightMove | None, int]:
+    """:func:`reposition`'s walks under one scoring; the move (or None) and the light frames spent."""
     aim = aim_point(scene.light, scene.eye_radius)
     base = hand_marks(scene)
     trocar = np.asarray(trocar_px if trocar_px is not None else base.trocar, float)
     target = np.asarray(base.target, float)
     tip = np.asarray(tip_px, float)
     lp0 = np.asarray(base.light_tip, float)
-    before = separability(tip, target, lp0, trocar, cfg.separable_tip_sin, cfg.separable_sin)
+    size = scene.camera.size
+    before = _score(tip, target, lp0, trocar, size, cfg)
     if before >= 1.0 and _feasible(scene, scene.light, cfg)[0]:
-        return LightMove(scene, 0, float(before), float(before))
+        return LightMove(scene, 0, float(before), float(before)), 0
     line = target - trocar
     nrm = np.array([-line[1], line[0]]) / max(float(np.hypot(*line)), 1e-9)  # unit normal of the cannula's line
     lean = _signed_sine(tip, lp0, trocar) + _signed_sine(target, lp0, trocar)
@@ -253,21 +288,21 @@ def reposition(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) ->
                 ok, marks = _feasible(scene, at(sgn * k), cfg)
                 if not ok:
                     break
-                sc = separability(tip, target, marks.light_tip, trocar, cfg.separable_tip_sin, cfg.separable_sin)
+                sc = _score(tip, target, marks.light_tip, trocar, size, cfg)
                 if sc >= 1.0:
                     try:
                         new = replace(scene, light=at(sgn * k)).validated()
                     except SceneError:
                         break
-                    return LightMove(new, steps, float(before), float(sc))
+                    return LightMove(new, steps, float(before), float(sc)), steps
                 falling = falling + 1 if sc < best else 0
                 best = max(best, sc)
                 if falling >= 3:
                     break
             steps += k  # walk back to the start
             if steps >= cfg.max_steps:
-                return None
-    return None
+                return None, steps
+    return None, steps
 
 
 # --------------------------------------------------------------------------- degenerate test scenes

@@ -7,7 +7,7 @@ from eyels import geometry as g
 from eyels.closed_loop import EpisodeConfig, build_perception, compose_config, make_payload, run_episode, run_rng
 from eyels.control import make_controller
 from eyels.light import (LightControlConfig, LightControlConfigError, aim_point, degenerate_scene, degenerate_set,
-                         light_control_config_from, light_joints, light_sine, reposition, separability)
+                         light_control_config_from, light_joints, light_sine, reposition, separability, approach_room)
 from eyels.perception.marks import hand_marks
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
@@ -51,6 +51,29 @@ def test_a_normal_scene_needs_no_move():
     tip = g.project(scene.camera, scene.tip)
     move = reposition(scene, tip, AUTO)
     assert move is not None and move.steps == 0 and move.scene is scene
+
+
+def test_approach_room():
+    cfg = LightControlConfig(fov_margin_px=0.0, fov_radius_frac=1.0)  # the view: radius 256 about 255.5 at 512 px
+    c = 255.5
+    assert approach_room((c, c), (c + 40.0, c), 512, cfg) == pytest.approx(40.0)  # the light tip comes first
+    assert approach_room((c, c - 236.0), (c, c - 300.0), 512, cfg) == pytest.approx(20.0)  # the rim comes first
+    assert approach_room((c, c), (c, c), 512, cfg) == 0.0
+
+
+def test_reposition_leaves_room_towards_the_light():
+    # benchmark target 370: retinal, 12 px inside the view's rim, the light tip's image just beyond it. Moved
+    # for separability alone the light lands 11 px from the target, where the tip cannot acquire its ray
+    scene = sample_scene(episode_rng(1926, 370), SceneConfig())
+    tip = g.project(scene.camera, scene.tip)
+    need = AUTO.approach_room_px * g.px_scale(scene.camera.size)
+
+    def room(move):
+        m = hand_marks(move.scene)
+        return approach_room(m.target, m.light_tip, scene.camera.size, AUTO)
+
+    assert room(reposition(scene, tip, LightControlConfig(mode="auto", approach_room_px=0.0))) < need
+    assert room(reposition(scene, tip, AUTO)) >= need
 
 
 def _episode(overrides, scene, k):

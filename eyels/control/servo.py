@@ -62,6 +62,7 @@ import numpy as np
 from eyels.control import depth, jacobian, projective, rcm
 from eyels.control.base import check, config_from_mapping, scale_px
 from eyels.control.command import Command
+from eyels.geometry import ray_exit_distance
 from eyels.perception.observation import Observation
 
 
@@ -264,16 +265,6 @@ def _thresholds(cfg: ServoConfig, size: int) -> _Px:
 def _unit(v: np.ndarray) -> np.ndarray | None:
     n = float(np.hypot(v[0], v[1]))
     return None if n < 1e-9 else v / n
-
-
-def ray_exit_distance(p: np.ndarray, u: np.ndarray, center: float, radius: float) -> float:
-    """Distance (px) from image point p along unit u to the circle about (center, center); 0 outside it."""
-    w = p - center
-    b = float(w @ u)
-    c = float(w @ w) - radius * radius
-    if c >= 0.0:
-        return 0.0
-    return -b + math.sqrt(b * b - c)
 
 
 def hidden_below_px(tip: np.ndarray, u: np.ndarray, trocar: np.ndarray, occ: float) -> float:
