@@ -2,6 +2,7 @@
 # Target, target shadow, light tip and trocar stay hand-marked (paper's model test).
 _target_: eyels.perception.learned.LearnedPerception
 checkpoint: checkpoints/segmenter.pt   # relative paths: working directory first, then the repository root
+masks: net                # net (the segmenter) | truth (the renderer's exact masks: the extraction alone)
 backend: torch            # torch | onnx (ONNX Runtime; exported from the checkpoint on first use)
 threads: 1                # CPU threads of the net (1: torch with 2 threads stalls badly on a busy 2-core machine)
 onnx_path: null           # cache the exported ONNX model here (null: in memory)
@@ -13,3 +14,7 @@ features:                 # overrides of eyels.perception.features.FeatureConfig
   # default 100°): less accurate (GT masks: shadow-tip p95 2.5 px instead of 1.3) but the shadow is lost
   # less often; on 6 episodes this turned 2 contacts + 3 lost into 0 contacts + 5 lost + 1 success
   min_partial_arc_deg: 45.0
+  # a shadow entering the view at the rim (a stub: cap, no band) counts as seen, its tip from the cap's
+  # circle (GT masks: 2-3 px behind the true tip). "Not visible" there made the paper's blind insertion
+  # go on to contact
+  rim_stubs: true

@@ -73,6 +73,8 @@ class RobustConfig:
     hold_patience: int = 8  # frames a needed keypoint may stay missing (held) before outcome lost
     fov_radius_frac: float = 0.95  # the image's field-of-view circle, radius / half frame
     rim_margin_px: float = 16.0  # a shadow last seen this close to the rim (+ 2× its last motion) may have left (px at 1024)
+    shadow_guard_px: float = 40.0  # shadow pixels this close to the tip, its tip unmeasured: no descent (px at 1024; 0: off)
+    shadow_guard_mm: float = 0.1  # ... back out this far instead (ΔR out, mm)
 
     def validate(self) -> "RobustConfig":
         if not (isinstance(self.hold_patience, int) and 1 <= self.hold_patience <= 10_000):
@@ -81,6 +83,10 @@ class RobustConfig:
             raise ControlConfigError(f"controller.robust.fov_radius_frac = {self.fov_radius_frac!r}: allowed [0.1, 1.5]")
         if not 0.0 <= self.rim_margin_px <= 500.0:
             raise ControlConfigError(f"controller.robust.rim_margin_px = {self.rim_margin_px!r}: allowed [0, 500] px")
+        if not 0.0 <= self.shadow_guard_px <= 500.0:
+            raise ControlConfigError(f"controller.robust.shadow_guard_px = {self.shadow_guard_px!r}: allowed [0, 500] px")
+        if not 0.0 < self.shadow_guard_mm <= 2.0:
+            raise ControlConfigError(f"controller.robust.shadow_guard_mm = {self.shadow_guard_mm!r}: allowed (0, 2] mm")
         if self.temporal is not None:
             self.temporal.validate()
         self.degenerate.validate()
@@ -88,8 +94,8 @@ class RobustConfig:
         return self
 
 
-_ROBUST_KEYS = ("enabled", "hold_patience", "fov_radius_frac", "rim_margin_px", "temporal", "degenerate",
-                "light_control")
+_ROBUST_KEYS = ("enabled", "hold_patience", "fov_radius_frac", "rim_margin_px", "shadow_guard_px", "shadow_guard_mm",
+                "temporal", "degenerate", "light_control")
 
 
 def robust_config_from(mapping: Mapping | None) -> tuple[bool | str, RobustConfig]:
@@ -125,7 +131,9 @@ def robust_config_from(mapping: Mapping | None) -> tuple[bool | str, RobustConfi
                        light=light_control_config_from(d.get("light_control")),
                        hold_patience=int(d.get("hold_patience", 8)),
                        fov_radius_frac=float(d.get("fov_radius_frac", 0.95)),
-                       rim_margin_px=float(d.get("rim_margin_px", 16.0)))
+                       rim_margin_px=float(d.get("rim_margin_px", 16.0)),
+                       shadow_guard_px=float(d.get("shadow_guard_px", 40.0)),
+                       shadow_guard_mm=float(d.get("shadow_guard_mm", 0.1)))
     cfg.validate()
     if cfg.light.mode == "auto" and enabled is False:
         raise ControlConfigError("light_control=auto needs the robust wrapper: controller.robust.enabled must be "
@@ -360,7 +368,23 @@ class RobustController:
         mem = replace(mem, inner=inner, hold_frames=0)
         if cmd.abort and DEGENERATE in cmd.abort:  # the inner controller's own verdict (servo): same handling
             return self._degenerate(mem, cmd.abort, moved=True)
-        return self._emit(mem, cmd)
+        return self._emit(mem, self._shadow_guard(obs, cmd))
+
+    def _shadow_guard(self, obs: Observation, cmd: Command) -> Command:
+        """No descent while shadow pixels touch the tip and the shadow's tip is not measured.
+
+        A shadow whose tip the masks cannot place (cut by the rim, merged with the cannula) but whose
+        pixels lie within ``shadow_guard_px`` of the cannula tip means the tip is close to the retina:
+        the paper's safety check (tip and shadow overlap) applied to the pixels. ΔR in or ΔV down is
+        replaced by ΔR out; other commands pass. Needs ``obs.info["shadow_gap_px"]`` (learned perception).
+        """
+        gap = obs.info.get("shadow_gap_px")
+        if (gap is None or obs.shadow_visible or self.cfg.shadow_guard_px <= 0.0
+                or gap > scale_px(self.cfg.shadow_guard_px, obs.size)):
+            return cmd
+        if cmd.arrive or cmd.abort or (cmd.d_r_mm <= 0.0 and cmd.d_polar_deg <= 0.0):
+            return cmd
+        return Command(d_r_mm=-self.cfg.shadow_guard_mm, d_azimuth_deg=cmd.d_azimuth_deg, phase="shadow_guard")
 
     def _retract_ok(self, obs: Observation, mem: RobustMemory) -> bool:
         """May the cannula back out one more step? Not once its tip nears the field-of-view rim (the

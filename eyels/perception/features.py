@@ -19,6 +19,12 @@ with the tip at (u0, 0) (``a`` = hw and ``k`` = 0 for the cannula). The estimato
    edges against an occluder, e.g. the cannula lying on its shadow, are not used) on the front cap,
    and a linear least-squares fit of (u0, k, a) — (u0 only for the cannula).
 
+A line object cut by the field-of-view rim right behind its cap (a *stub*: the shadow entering the view)
+has no band to fit a line to. When the steps above fail on a component that touches the rim, its tip is
+the centre of the circle that best fits its boundary against visible background (a fixed-seed RANSAC over
+point triples), accepted only if that circle's arc spans ``stub_min_arc_deg``; its direction is the arc's
+mid-direction (the cap is symmetric about the line).
+
 A class that is missing, too small, cut by the frame or the field-of-view rim at its tip end, or whose
 cap fit is implausible gives ``None`` ("not visible"), never a guess.
 """
@@ -51,6 +57,11 @@ class FeatureConfig:
     min_partial_arc_deg: float = 100.0  # a cap seen on one side only needs this much arc
     shadow_ellipse: bool = True  # refine the shadow tip by an ellipse fit (else: the cap's circle fit)
     min_cap_points: int = 12
+    rim_stubs: bool = False  # a line object cut by the rim just behind its cap: its tip from the cap alone
+    stub_radius_px: tuple[float, float] = (12.0, 120.0)  # ... a cap radius in this range (px at 1024)
+    stub_inlier_px: float = 2.0  # ... boundary points this close to the cap circle are its arc (px at 1024)
+    stub_min_arc_deg: float = 150.0  # ... which must span this much angle
+    stub_max_len: float = 3.0  # ... and the whole component lies within this many cap radii of the tip
 
     def validate(self) -> "FeatureConfig":
         for name in ("min_line_area", "min_blob_area", "band_to_hw", "cannula_band_to_hw", "cap_half_angle_deg", "rim_margin",
@@ -199,10 +210,18 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     ``scale``: frame size / 1024 (the thresholds in ``cfg`` are given at 1024 px). ``score``: optional
     ``score(y0, y1, x0, x1) -> (h, w)`` soft margin of the class (> 0 inside) for sub-pixel edges.
     """
-    H, W = mask.shape
     comp = largest_component(mask, cfg.min_line_area * scale * scale)
     if comp is None:
         return None
+    out = _line_from_band(comp, trocar, occluder, elliptic_cap, fov, cfg, scale, score)
+    if out is None and cfg.rim_stubs and fov is not None:
+        out = _line_from_stub(comp, occluder, fov, cfg, scale)
+    return out
+
+
+def _line_from_band(comp, trocar, occluder, elliptic_cap, fov, cfg, scale, score) -> LineFeature | None:
+    """:func:`extract_line` for a component with a band behind its cap (steps 2–4 of the module docstring)."""
+    H, W = comp.shape
     rows, cols = np.nonzero(comp)
     xy = np.stack([cols, rows], 1).astype(float)
     c, u = _pca(xy)
@@ -290,6 +309,76 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     if res > cfg.max_cap_residual * max(scale * 2, 0.5):
         return None
     return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(comp.sum()), residual=res)
+
+
+def _line_from_stub(comp: np.ndarray, occluder: np.ndarray | None, fov: tuple[float, float, float],
+                    cfg: FeatureConfig, scale: float) -> LineFeature | None:
+    """A component cut by the field-of-view rim right behind its cap: the tip from the cap's arc alone."""
+    H, W = comp.shape
+    rows, cols = np.nonzero(comp)
+    y0, y1 = max(int(rows.min()) - 2, 0), min(int(rows.max()) + 3, H)
+    x0, x1 = max(int(cols.min()) - 2, 0), min(int(cols.max()) + 3, W)
+    gy, gx = np.mgrid[y0:y1, x0:x1]
+    rad = np.hypot(gx - fov[0], gy - fov[1])
+    inside = comp[y0:y1, x0:x1]
+    at_rim = inside & ((rad > fov[2] - 3.0) | (gx <= 1) | (gy <= 1) | (gx >= W - 2) | (gy >= H - 2))
+    if not at_rim.any():
+        return None  # not a stub: the band fit's verdict stands
+    outside = ~inside & (rad < fov[2] - 1.0) & (gx > 0) & (gy > 0) & (gx < W - 1) & (gy < H - 1)
+    if occluder is not None:
+        outside &= ~occluder[y0:y1, x0:x1]
+    bp = boundary_points(inside, outside) + np.array([x0, y0])
+    n = len(bp)
+    if n < cfg.min_cap_points:
+        return None
+    # circles through fixed-seed triples of boundary points (same mask → same tip); the one with most inliers
+    rng = np.random.default_rng(0)
+    tri = bp[rng.integers(0, n, (400, 3))]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
+    ok = np.abs(d) > 1e-6
+    a, b, c, d = a[ok], b[ok], c[ok], d[ok]
+    sa, sb, sc = (a ** 2).sum(1), (b ** 2).sum(1), (c ** 2).sum(1)
+    cx = (sa * (b[:, 1] - c[:, 1]) + sb * (c[:, 1] - a[:, 1]) + sc * (a[:, 1] - b[:, 1])) / d
+    cy = (sa * (c[:, 0] - b[:, 0]) + sb * (a[:, 0] - c[:, 0]) + sc * (b[:, 0] - a[:, 0])) / d
+    r = np.hypot(a[:, 0] - cx, a[:, 1] - cy)
+    lo, hi = (v * scale for v in cfg.stub_radius_px)
+    keep = (r >= lo) & (r <= hi)
+    if not keep.any():
+        return None
+    cx, cy, r = cx[keep], cy[keep], r[keep]
+    dist = np.abs(np.hypot(bp[None, :, 0] - cx[:, None], bp[None, :, 1] - cy[:, None]) - r[:, None])
+    tol = cfg.stub_inlier_px * scale
+    best = int(np.argmax((dist < tol).sum(1)))
+    inl = bp[dist[best] < tol]
+    if len(inl) < cfg.min_cap_points:
+        return None
+    centre, radius, res = fit_circle(inl)
+    if not lo <= radius <= hi:
+        return None
+    v = inl - centre
+    ang = np.arctan2(v[:, 1], v[:, 0])
+    mid = np.array([np.cos(ang).mean(), np.sin(ang).mean()])
+    if np.hypot(*mid) < 1e-6:
+        return None
+    u = mid / np.hypot(*mid)
+    # the arc's angular span about its mid-direction
+    rel = np.degrees(np.arctan2(np.sin(ang - math.atan2(u[1], u[0])), np.cos(ang - math.atan2(u[1], u[0]))))
+    if rel.max() - rel.min() < cfg.stub_min_arc_deg:
+        return None
+    if float(np.hypot(cols - centre[0], rows - centre[1]).max()) > cfg.stub_max_len * radius:
+        return None  # a longer object is no stub: the band fit's verdict stands
+    rim_c = np.array([gx[at_rim].mean(), gy[at_rim].mean()])
+    if float((centre - rim_c) @ u) <= 0.0:
+        return None  # the arc must face away from where the object enters the view
+    margin = cfg.rim_margin * scale
+    if math.hypot(centre[0] - fov[0], centre[1] - fov[1]) > fov[2] - margin:
+        return None
+    if not (margin <= centre[0] <= W - 1 - margin and margin <= centre[1] <= H - 1 - margin):
+        return None
+    if res > cfg.max_cap_residual * max(scale * 2, 0.5):
+        return None
+    return LineFeature(tip=centre, direction=u, half_width=float(radius), area=int(comp.sum()), residual=res)
 
 
 def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, float, float] | None = None,

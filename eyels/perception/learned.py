@@ -14,13 +14,14 @@ from pathlib import Path
 import numpy as np
 
 from eyels import geometry as g
-from eyels.perception.features import FeatureConfig, extract_features, observation_from_features
+from eyels.perception.features import CANNULA_SHADOW, FeatureConfig, extract_features, observation_from_features
 from eyels.perception.marks import hand_marks
 from eyels.perception.observation import Observation
 from eyels.perception.segmenter import Segmenter, SegmenterError
 from eyels.scene import Scene
 
 TROCAR_MODES = ("given", "estimated")
+MASK_SOURCES = ("net", "truth")
 _ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -45,16 +46,20 @@ class LearnedPerception:
     memory); ``trocar``: 'given' (hand-marked) | 'estimated' (the closed loop probes and calls
     :meth:`set_trocar`); ``mark_error_px``: Gaussian hand-marking error; ``features``: overrides of
     :class:`~eyels.perception.features.FeatureConfig`; ``render_cfg``: the renderer's settings (the
-    closed loop passes ``cfg.render``).
+    closed loop passes ``cfg.render``). ``masks``: 'net' (the segmenter's) | 'truth' (the renderer's exact
+    label mask: the mask → tip extraction alone, as if the segmenter were perfect; no checkpoint is loaded).
     """
 
     def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 1,
                  onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
-                 probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None, **_ignored):
+                 probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None,
+                 masks: str = "net", **_ignored):
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
                                          "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
-                                         "features")
+                                         "features, masks")
+        if masks not in MASK_SOURCES:
+            raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
         if trocar not in TROCAR_MODES:
             raise LearnedPerceptionError(f"perception.trocar = {trocar!r}: allowed {list(TROCAR_MODES)}")
         if not 0.0 <= float(mark_error_px) <= 50.0:
@@ -68,8 +73,9 @@ class LearnedPerception:
         from eyels.render import Renderer, render_config_from
 
         self.renderer = Renderer(render_config_from(render_cfg))
-        self.segmenter = Segmenter(resolve_checkpoint(checkpoint), backend=backend, threads=int(threads),
-                                   onnx_path=onnx_path)
+        self.masks = masks
+        self.segmenter = None if masks == "truth" else Segmenter(resolve_checkpoint(checkpoint), backend=backend,
+                                                                 threads=int(threads), onnx_path=onnx_path)
         self.trocar = trocar
         self.mark_error_px = float(mark_error_px)
         self.probe_span_deg = float(probe_span_deg)
@@ -98,7 +104,7 @@ class LearnedPerception:
         t0 = time.perf_counter()
         frame = self.renderer.render(scene, rng)
         t1 = time.perf_counter()
-        labels = self.segmenter.predict(frame.image)
+        labels = frame.mask if self.segmenter is None else self.segmenter.predict(frame.image)
         t2 = time.perf_counter()
         marks = self._marks
         if self.trocar_override is not None:
@@ -106,16 +112,29 @@ class LearnedPerception:
 
             marks = replace(marks, trocar=self.trocar_override)
         feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=self.fcfg, blobs=False)
+        gap = shadow_gap_px(labels, feats)
         t3 = time.perf_counter()
         tm = self.timings
         tm["render"] += t1 - t0
         tm["segment"] += t2 - t1
         tm["features"] += t3 - t2
         tm["frames"] += 1
-        return observation_from_features(feats, marks, scene.camera.size)
+        return observation_from_features(feats, marks, scene.camera.size, shadow_gap_px=gap)
 
 
-__all__ = ["LearnedPerception", "LearnedPerceptionError", "SegmenterError", "resolve_checkpoint"]
+def shadow_gap_px(labels: np.ndarray, feats, min_px: int = 20) -> float | None:
+    """Image distance (px) from the cannula tip to the nearest cannula-shadow pixel, when the masks show
+    the tip and at least ``min_px`` shadow pixels but no shadow tip (the robust wrapper's shadow guard);
+    else None."""
+    if feats.tip is None or feats.shadow is not None:
+        return None
+    rows, cols = np.nonzero(labels == CANNULA_SHADOW)
+    if len(rows) < min_px:
+        return None
+    return float(np.sqrt(((cols - feats.tip.tip[0]) ** 2 + (rows - feats.tip.tip[1]) ** 2).min()))
+
+
+__all__ = ["LearnedPerception", "LearnedPerceptionError", "SegmenterError", "resolve_checkpoint", "shadow_gap_px"]
 
 
 def _bench(argv: list[str] | None = None) -> None:
