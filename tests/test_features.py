@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from eyels.perception.features import (FeatureConfig, boundary_points, extract_features, extract_line,
-                                       fit_circle, observation_from_features)
+from eyels.perception.features import (FeatureConfig, _line_from_stub, boundary_points, extract_features,
+                                       extract_line, fit_circle, observation_from_features)
 from eyels.perception.marks import HandMarks
 
 
@@ -80,6 +80,33 @@ def test_tip_cut_by_frame_or_fov_is_not_visible():
     fov = (255.5, 255.5, 50.0)  # the cap's front lies outside this field of view
     m &= np.hypot(*(np.mgrid[0:512, 0:512][::-1] - 255.5)) < 50
     assert extract_line(m, np.array([-100.0, 256.0]), fov=fov) is None
+
+
+@pytest.mark.parametrize("ang", [20.0, 160.0, 250.0])
+def test_a_stub_cut_by_the_rim_behind_its_cap(ang):
+    # a shadow entering the view: only its cap and a short piece of band lie inside the field of view
+    fov = (255.5, 255.5, 240.0)
+    d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
+    rim_pt = np.array([fov[0], fov[1]]) - fov[2] * d  # where the object enters, from the side opposite to d
+    hw = 14.0
+    tip = rim_pt + (hw + 4.0) * d  # the cap's centre hw + 4 px inside the rim
+    yy, xx = np.mgrid[0:512, 0:512]
+    m = capsule(512, tip, ang, hw, 300) & (np.hypot(xx - fov[0], yy - fov[1]) < fov[2])
+    trocar = _trocar(tip, ang)
+    assert extract_line(m, trocar, fov=fov) is None  # the library default: no band, no tip
+    f = extract_line(m, trocar, fov=fov, cfg=FeatureConfig(rim_stubs=True))
+    assert f is not None and np.linalg.norm(f.tip - tip) < 1.5
+    assert f.direction @ d > math.cos(math.radians(15.0))
+    assert abs(f.half_width - hw) < 1.5
+    # a long band cut by the rim is no stub: its verdict (here: seen, by the band fit) is unchanged
+    long = capsule(512, np.array([256.0, 256.0]), ang, hw, 300) & (np.hypot(xx - fov[0], yy - fov[1]) < fov[2])
+    a = extract_line(long, _trocar(np.array([256.0, 256.0]), ang), fov=fov)
+    b = extract_line(long, _trocar(np.array([256.0, 256.0]), ang), fov=fov, cfg=FeatureConfig(rim_stubs=True))
+    assert a is not None and b is not None and np.allclose(a.tip, b.tip)
+    # the stub fit answers only for components at the rim
+    blob = np.hypot(xx - 256.0, yy - 256.0) < hw
+    assert _line_from_stub(blob, None, fov, FeatureConfig(rim_stubs=True), 0.5) is None
+    assert _line_from_stub(m, None, fov, FeatureConfig(rim_stubs=True), 0.5) is not None
 
 
 def test_occluded_edges_are_not_used():

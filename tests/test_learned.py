@@ -53,6 +53,33 @@ def test_instantiate_reset_observe(tiny_ckpt):
     assert np.allclose(p.observe(scene, rng).trocar, [1, 2])
 
 
+def test_truth_masks_and_the_shadow_gap():
+    from eyels.perception.features import extract_features
+    from eyels.perception.learned import shadow_gap_px
+    from eyels.perception.marks import hand_marks
+    from eyels.render import Renderer
+
+    p = _perception(masks="truth", checkpoint="does/not/matter.pt")  # no checkpoint is loaded
+    assert p.segmenter is None
+    rng = episode_rng(3, 0)
+    scene = sample_scene(rng, SceneConfig())
+    p.reset(scene, rng)
+    obs = p.observe(scene, np.random.default_rng(0))
+    frame = Renderer().render(scene, np.random.default_rng(0))
+    f = extract_features(frame.mask, hand_marks(scene).trocar, fov=p._fov, cfg=p.fcfg, blobs=False)
+    np.testing.assert_allclose(obs.tip, f.tip.tip)
+    # the gap: only with a tip and shadow pixels but no shadow tip
+    labels = np.zeros((64, 64), np.uint8)
+    labels[10:20, 40:50] = 2
+    tip = type("T", (), {"tip": np.array([30.0, 15.0])})()
+    feats = type("F", (), {"tip": tip, "shadow": None})()
+    assert shadow_gap_px(labels, feats) == pytest.approx(10.0)
+    assert shadow_gap_px(labels, type("F", (), {"tip": tip, "shadow": tip})()) is None
+    assert shadow_gap_px(np.zeros_like(labels), feats) is None
+    with pytest.raises(LearnedPerceptionError, match="perception.masks"):
+        LearnedPerception(masks="magic")
+
+
 def test_errors(tiny_ckpt, tmp_path):
     with pytest.raises(SegmenterError, match="not found"):
         LearnedPerception(checkpoint=str(tmp_path / "missing.pt"))

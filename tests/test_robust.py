@@ -96,6 +96,28 @@ def test_missing_cannula_holds_then_lost_and_gate_rejection_holds():
     assert cmd.abort and "cannula not visible for 2 frames" in cmd.abort
 
 
+def test_shadow_guard_backs_out_when_shadow_pixels_touch_an_unmeasured_tip():
+    ctl = wrapped(need=False, shadow_guard_px=40.0, shadow_guard_mm=0.1)
+    m = ctl.init_memory(obs())
+
+    def with_gap(gap, shadow=None):
+        return replace(obs(shadow=shadow), info={"shadow_gap_px": gap})
+
+    cmd, m = ctl.decide(with_gap(8.0), m)  # 8 px at 512 px < 20: the inner's ΔV down becomes ΔR out
+    assert cmd.phase == "shadow_guard" and cmd.d_r_mm == pytest.approx(-0.1) and cmd.d_polar_deg == 0.0
+    cmd, m = ctl.decide(with_gap(30.0), m)  # farther than the guard: the inner's command passes
+    assert cmd.phase == "move" and cmd.d_polar_deg == 0.5
+    cmd, m = ctl.decide(with_gap(8.0, shadow=(200.0, 300.0)), m)  # a measured shadow tip: the inner decides
+    assert cmd.phase == "move"
+    cmd, m = ctl.decide(obs(shadow=None), m)  # no pixel information (oracle): unchanged
+    assert cmd.phase == "move"
+    off = wrapped(need=False, shadow_guard_px=0.0)
+    cmd, _ = off.decide(with_gap(1.0), off.init_memory(obs()))
+    assert cmd.phase == "move"
+    with pytest.raises(ControlConfigError, match="shadow_guard_mm"):
+        RobustConfig(shadow_guard_mm=0.0).validate()
+
+
 def test_shadow_last_seen_at_the_rim_is_left_to_the_inner_controller():
     ctl = wrapped(hold_patience=2)
     m = ctl.init_memory(obs())

@@ -3,12 +3,7 @@
 A *line object* (the cannula, its shadow) is a band of half-width ``hw`` ending in a rounded cap.
 The cannula's cap is a half disc of radius ``hw`` centred on the tip point; the shadow's cap is the
 shadow of that hemisphere, an (elongated, possibly sheared) half ellipse centred on the shadow tip.
-In the frame of the object's centre line (u along the line towards the tip, v across it) both caps
-have the front boundary
-
-    u(v) = u0 + k·v + a·sqrt(1 − (v / hw)²),   |v| < hw,
-
-with the tip at (u0, 0) (``a`` = hw and ``k`` = 0 for the cannula). The estimator:
+The estimator:
 
 1. largest connected component of the class (small spurious blobs are ignored);
 2. centre line by PCA of the component's pixels, refitted on the part near the tip end; the tip end
@@ -17,13 +12,17 @@ with the tip at (u0, 0) (``a`` = hw and ``k`` = 0 for the cannula). The estimato
 3. ``hw`` from the band's area per unit length just behind the cap;
 4. sub-pixel boundary points (the 0.5 crossing between a pixel of the class and a background pixel;
    edges against an occluder, e.g. the cannula lying on its shadow, are not used) on the front cap,
-   and a linear least-squares fit of (u0, k, a) — (u0 only for the cannula).
+   and a least-squares circle through them (Kåsa, refined by Gauss-Newton; a cap seen on one side only:
+   a circle of the band's half-width through the visible arc). For the shadow a direct least-squares
+   ellipse through the front half of the cap then places its centre, when it is plausible.
 
 A line object cut by the field-of-view rim right behind its cap (a *stub*: the shadow entering the view)
 has no band to fit a line to. When the steps above fail on a component that touches the rim, its tip is
 the centre of the circle that best fits its boundary against visible background (a fixed-seed RANSAC over
 point triples), accepted only if that circle's arc spans ``stub_min_arc_deg``; its direction is the arc's
-mid-direction (the cap is symmetric about the line).
+mid-direction (the cap is symmetric about the line). ``rim_stubs``: off in the library default (the
+segmenter's keypoint figures), on in ``perception=learned`` (a shadow there is seen, and the paper's blind
+insertion must stop); on ground-truth masks such a tip lies 1–4 px behind the true one.
 
 A class that is missing, too small, cut by the frame or the field-of-view rim at its tip end, or whose
 cap fit is implausible gives ``None`` ("not visible"), never a guess.
