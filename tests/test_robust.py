@@ -114,6 +114,10 @@ def test_shadow_guard_backs_out_when_shadow_pixels_touch_an_unmeasured_tip():
     off = wrapped(need=False, shadow_guard_px=0.0)
     cmd, _ = off.decide(with_gap(1.0), off.init_memory(obs()))
     assert cmd.phase == "move"
+    own = wrapped(need=False)
+    own.inner.own_retina_guard = True  # servo, metric: their own guard; the wrapper leaves them alone
+    cmd, _ = own.decide(with_gap(1.0), own.init_memory(obs()))
+    assert cmd.phase == "move"
     with pytest.raises(ControlConfigError, match="shadow_guard_mm"):
         RobustConfig(shadow_guard_mm=0.0).validate()
 

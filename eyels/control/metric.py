@@ -176,6 +176,7 @@ class MetricController:
     """The metric controller built from config (``controller/metric.yaml``)."""
 
     name = "metric"
+    own_retina_guard = True  # the robust wrapper's shadow guard leaves it alone (it tracks its commands)
 
     def __init__(self, cfg: MetricConfig | None = None):
         self.cfg = (cfg or MetricConfig()).validate()

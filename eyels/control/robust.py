@@ -377,9 +377,12 @@ class RobustController:
         pixels lie within ``shadow_guard_px`` of the cannula tip means the tip is close to the retina:
         the paper's safety check (tip and shadow overlap) applied to the pixels. ΔR in or ΔV down is
         replaced by ΔR out; other commands pass. Needs ``obs.info["shadow_gap_px"]`` (learned perception).
+        Not for inner controllers with ``own_retina_guard`` (servo, metric: they guard the retina from their
+        own height estimates, and a command changed behind their back reads as a robot not following).
         """
         gap = obs.info.get("shadow_gap_px")
         if (gap is None or obs.shadow_visible or self.cfg.shadow_guard_px <= 0.0
+                or getattr(self.inner, "own_retina_guard", False)
                 or gap > scale_px(self.cfg.shadow_guard_px, obs.size)):
             return cmd
         if cmd.arrive or cmd.abort or (cmd.d_r_mm <= 0.0 and cmd.d_polar_deg <= 0.0):

@@ -842,6 +842,7 @@ class ServoController:
     """The servo controller built from config (``controller/servo.yaml``)."""
 
     name = "servo"
+    own_retina_guard = True  # the robust wrapper's shadow guard leaves it alone (it tracks its commands)
 
     def __init__(self, cfg: ServoConfig | None = None):
         self.cfg = (cfg or ServoConfig()).validate()
