@@ -13,6 +13,8 @@ seed: 0                           # weights init and batch order
 threads: 2                        # torch.set_num_threads (the machine has 2 cores)
 backend: torch                    # eval: torch | onnx
 update_card: false                # eval: rewrite the checkpoint's model card with the figures measured here
+features: {}                      # eval: overrides of the mask → tip extraction (eyels.perception.features.FeatureConfig),
+                                  # e.g. +features.rim_stubs=true +features.min_partial_arc_deg=45 (as perception=learned)
 
 data:                             # train: the training frames; eval: the frames evaluated
   source: render                  # render | synthetic (toy frames for tests)

@@ -71,6 +71,16 @@ def test_eval_mode_writes_metrics_json(tmp_path):
     for key in ("tip_px", "shadow_tip_px"):
         assert {"median", "p95"} <= set(m[key])
     assert m["frames_per_s"] > 0 and m["data"]["seed"] == 5 and m["num_frames"] == 4
+    assert m["features"] == {}
+
+
+def test_eval_feature_overrides():
+    from eyels.perception.seg_train import eval_feature_config
+
+    assert eval_feature_config(None).rim_stubs is False
+    assert eval_feature_config({"rim_stubs": True, "min_partial_arc_deg": 45.0}).rim_stubs is True
+    with pytest.raises(ValueError, match="allowed keys"):
+        eval_feature_config({"rim_stub": True})
 
 
 def test_bad_values_fail_early(tmp_path):

@@ -340,14 +340,25 @@ per frame, mean over the 4 foreground classes).
 """
 
 
+def eval_feature_config(overrides) -> FeatureConfig:
+    """The mask → tip extraction for ``mode=eval``: the library default with ``features.*`` overrides
+    (e.g. ``features.rim_stubs=true``, as ``perception=learned`` uses); unknown keys fail by name."""
+    d = dict(overrides or {})
+    try:
+        return FeatureConfig(**d).validate()
+    except TypeError as e:
+        raise ValueError(f"features: {e}; allowed keys: {sorted(FeatureConfig.__dataclass_fields__)}") from None
+
+
 def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
     """``mode=eval``: the checkpoint on ``data.num_frames`` frames of ``data.seed`` → ``out_dir/metrics.json``."""
     out_dir = Path(out_dir)
     torch.set_num_threads(int(cfg.threads))
     seg = Segmenter(cfg.checkpoint, backend=str(cfg.backend), threads=int(cfg.threads))
     fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
+    fcfg = eval_feature_config(cfg.get("features"))
     t = time.perf_counter()
-    m = evaluate_frames(seg.frame_logits, fs, full=True, progress=True)
+    m = evaluate_frames(seg.frame_logits, fs, fcfg, full=True, progress=True)
     m["eval_seconds"] = round(time.perf_counter() - t, 1)
     m["frames_per_s"] = measure_fps(seg)
     m["frames_per_s_batch8"] = measure_fps(seg, n=10, batch=8)
@@ -365,7 +376,8 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
     m["perception_frames_per_s"] = float(n / (time.perf_counter() - t))
     m.update({"checkpoint": str(cfg.checkpoint), "backend": str(cfg.backend), "threads": int(cfg.threads),
               "data": {"source": cfg.data.source, "seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)},
-              "input_size": seg.input_size, "versions": library_versions()})
+              "input_size": seg.input_size, "versions": library_versions(),
+              "features": {k: v for k, v in (cfg.get("features") or {}).items()}})
     write_json(out_dir / "metrics.json", m)
     print(json.dumps({k: m[k] for k in ("iou", "map50", "map50_95", "tip_px", "shadow_tip_px", "frames_per_s",
                                         "frames_per_s_by_backend")}, indent=1))
