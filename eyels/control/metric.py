@@ -27,7 +27,7 @@ from eyels import geometry as g
 from eyels.control import rcm
 from eyels.control.base import ControlConfigError, check, config_from_mapping, scale_px
 from eyels.control.command import Command
-from eyels.perception.observation import Observation
+from eyels.perception.observation import Observation, without_stub_shadow
 
 TIP_SOURCES = ("triangulate", "kinematics")
 
@@ -139,6 +139,7 @@ def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tupl
 
 def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[Command, MetricMemory]:
     """One frame of the metric controller (the pure function behind :class:`MetricController`)."""
+    obs = without_stub_shadow(obs)  # a rim stub's shadow tip is no depth measurement
     if obs.joints is None:
         return Command(abort="metric needs the robot's joint readings (obs.joints is None)", phase="lost"), mem
     if mem.camera is None:

@@ -35,7 +35,7 @@ import numpy as np
 from eyels.control.base import ControlConfigError, scale_px
 from eyels.control.command import HOLD, Command
 from eyels.light import LightControlConfig, light_control_config_from, light_sine
-from eyels.perception.observation import Observation
+from eyels.perception.observation import Observation, without_stub_shadow
 from eyels.perception.temporal import (FilterState, TemporalConfig, filter_observation, record_command,
                                        temporal_config_from)
 
@@ -326,6 +326,8 @@ class RobustController:
     def decide(self, obs: Observation, mem: RobustMemory) -> tuple[Command, RobustMemory]:
         cfg = self.cfg
         events: dict = {}
+        if getattr(self.inner, "own_retina_guard", False):
+            obs = without_stub_shadow(obs)  # servo, metric: not visible, as they see it themselves
         if cfg.temporal is not None:
             obs, filt, events = filter_observation(cfg.temporal, mem.filt, obs)
             mem = replace(mem, filt=filt, rejections=mem.rejections + len(events))

@@ -63,7 +63,7 @@ from eyels.control import depth, jacobian, projective, rcm
 from eyels.control.base import check, config_from_mapping, scale_px
 from eyels.control.command import Command
 from eyels.geometry import ray_exit_distance
-from eyels.perception.observation import Observation
+from eyels.perception.observation import Observation, without_stub_shadow
 
 
 @dataclass(frozen=True)
@@ -365,6 +365,7 @@ def _limit_descent(dv: np.ndarray, max_down: float) -> np.ndarray:
 
 def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Command, ServoMemory]:
     """One frame of the servo controller (the pure function behind :class:`ServoController`)."""
+    obs = without_stub_shadow(obs)  # a rim stub's shadow tip is no depth measurement
     th = _thresholds(cfg, obs.size)
     mem = replace(mem, frame=mem.frame + 1)
     if obs.joints is None:

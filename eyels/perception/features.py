@@ -75,13 +75,15 @@ class FeatureConfig:
 
 @dataclass(frozen=True)
 class LineFeature:
-    """A line object's tip (col, row) px, unit direction towards the tip, half-width px, cap fit."""
+    """A line object's tip (col, row) px, unit direction towards the tip, half-width px, cap fit;
+    ``stub``: placed from a rim stub's cap alone (1–4 px behind the true tip)."""
 
     tip: np.ndarray
     direction: np.ndarray
     half_width: float
     area: int
     residual: float
+    stub: bool = False
 
 
 @dataclass(frozen=True)
@@ -377,7 +379,8 @@ def _line_from_stub(comp: np.ndarray, occluder: np.ndarray | None, fov: tuple[fl
         return None
     if res > cfg.max_cap_residual * max(scale * 2, 0.5):
         return None
-    return LineFeature(tip=centre, direction=u, half_width=float(radius), area=int(comp.sum()), residual=res)
+    return LineFeature(tip=centre, direction=u, half_width=float(radius), area=int(comp.sum()), residual=res,
+                       stub=True)
 
 
 def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, float, float] | None = None,
@@ -420,4 +423,5 @@ def observation_from_features(f: Features, marks: HandMarks, size: int, **info) 
         shadow_tip=None if f.shadow is None else f.shadow.tip,
         shadow_dir=None if f.shadow is None else f.shadow.direction,
         target=marks.target, target_shadow=marks.target_shadow, light_tip=marks.light_tip, trocar=marks.trocar,
-        info={"seg_target": f.target, "seg_target_shadow": f.target_shadow, **info})
+        info={"seg_target": f.target, "seg_target_shadow": f.target_shadow,
+              "shadow_stub": f.shadow is not None and f.shadow.stub, **info})

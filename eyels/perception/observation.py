@@ -8,7 +8,7 @@ convention (DESIGN §2); they may lie outside the frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -43,3 +43,15 @@ class Observation:
     @property
     def shadow_visible(self) -> bool:
         return self.shadow_tip is not None and self.shadow_dir is not None
+
+
+def without_stub_shadow(obs: Observation) -> Observation:
+    """``obs`` with a rim-stub shadow (``info["shadow_stub"]``, placed from its cap alone) as not visible.
+
+    For controllers that take the shadow tip as a depth measurement (servo, metric): a stub's tip lies
+    1–4 px behind the true one, enough to put an extrapolated retina too low. Presence alone is what the
+    paper's enabling shadow and the robust wrapper's guard need.
+    """
+    if not obs.info.get("shadow_stub"):
+        return obs
+    return replace(obs, shadow_tip=None, shadow_dir=None)
