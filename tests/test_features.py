@@ -148,6 +148,22 @@ def test_observation_uses_hand_marks_and_measured_tips():
     obs = observation_from_features(f, marks, 512)
     assert obs.cannula_visible and not obs.shadow_visible
     assert np.linalg.norm(obs.tip - tip) < 0.5 and np.allclose(obs.target, [1, 2])
+    assert obs.info["shadow_stub"] is False
+
+
+def test_a_stub_shadow_is_present_for_the_paper_and_absent_for_depth_controllers():
+    from eyels.perception.features import Features, LineFeature
+    from eyels.perception.observation import without_stub_shadow
+
+    marks = HandMarks(np.array([1.0, 2.0]), np.array([3.0, 4.0]), np.array([5.0, 6.0]), np.array([-200.0, 256.0]))
+    line = LineFeature(np.array([100.0, 200.0]), np.array([1.0, 0.0]), 12.0, 500, 0.3)
+    stub = LineFeature(np.array([60.0, 300.0]), np.array([0.0, -1.0]), 20.0, 400, 0.4, stub=True)
+    obs = observation_from_features(Features(line, stub, None, None), marks, 512)
+    assert obs.shadow_visible and obs.info["shadow_stub"] is True
+    bare = without_stub_shadow(obs)
+    assert not bare.shadow_visible and bare.cannula_visible
+    full = observation_from_features(Features(line, line, None, None), marks, 512)
+    assert without_stub_shadow(full) is full
 
 
 @pytest.fixture(scope="module")
