@@ -120,6 +120,17 @@ def test_shadow_guard_backs_out_when_shadow_pixels_touch_an_unmeasured_tip():
     assert cmd.phase == "move"
     with pytest.raises(ControlConfigError, match="shadow_guard_mm"):
         RobustConfig(shadow_guard_mm=0.0).validate()
+    # latched: once fired, descents stay refused (no pixels needed) until a shadow tip is measured again
+    lat = wrapped(need=False, shadow_guard_latch=True)
+    m = lat.init_memory(obs())
+    cmd, m = lat.decide(with_gap(8.0), m)
+    assert cmd.phase == "shadow_guard" and m.guard_latched
+    cmd, m = lat.decide(obs(shadow=None), m)  # no shadow pixels now: still refused
+    assert cmd.phase == "shadow_guard"
+    cmd, m = lat.decide(obs(), m)  # a shadow tip: released
+    assert cmd.phase == "move" and not m.guard_latched
+    cmd, m = ctl.decide(obs(shadow=None), ctl.init_memory(obs()))  # unlatched (default): passes
+    assert cmd.phase == "move"
 
 
 def test_shadow_last_seen_at_the_rim_is_left_to_the_inner_controller():

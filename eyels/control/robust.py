@@ -75,6 +75,7 @@ class RobustConfig:
     rim_margin_px: float = 16.0  # a shadow last seen this close to the rim (+ 2× its last motion) may have left (px at 1024)
     shadow_guard_px: float = 40.0  # shadow pixels this close to the tip, its tip unmeasured: no descent (px at 1024; 0: off)
     shadow_guard_mm: float = 0.1  # ... back out this far instead (ΔR out, mm)
+    shadow_guard_latch: bool = False  # ... and keep refusing descents until a shadow tip is measured again
 
     def validate(self) -> "RobustConfig":
         if not (isinstance(self.hold_patience, int) and 1 <= self.hold_patience <= 10_000):
@@ -95,7 +96,7 @@ class RobustConfig:
 
 
 _ROBUST_KEYS = ("enabled", "hold_patience", "fov_radius_frac", "rim_margin_px", "shadow_guard_px", "shadow_guard_mm",
-                "temporal", "degenerate", "light_control")
+                "shadow_guard_latch", "temporal", "degenerate", "light_control")
 
 
 def robust_config_from(mapping: Mapping | None) -> tuple[bool | str, RobustConfig]:
@@ -133,7 +134,8 @@ def robust_config_from(mapping: Mapping | None) -> tuple[bool | str, RobustConfi
                        fov_radius_frac=float(d.get("fov_radius_frac", 0.95)),
                        rim_margin_px=float(d.get("rim_margin_px", 16.0)),
                        shadow_guard_px=float(d.get("shadow_guard_px", 40.0)),
-                       shadow_guard_mm=float(d.get("shadow_guard_mm", 0.1)))
+                       shadow_guard_mm=float(d.get("shadow_guard_mm", 0.1)),
+                       shadow_guard_latch=bool(d.get("shadow_guard_latch", False)))
     cfg.validate()
     if cfg.light.mode == "auto" and enabled is False:
         raise ControlConfigError("light_control=auto needs the robust wrapper: controller.robust.enabled must be "
@@ -296,6 +298,7 @@ class RobustMemory:
     pending_abort: str | None = None
     light_moves: int = 0
     light_steps: int = 0
+    guard_latched: bool = False  # shadow_guard_latch: the guard fired and no shadow tip was measured since
 
     def __getattr__(self, name):
         # the closed loop reads esp, h_flips, safety_steps, ... from the memory: the inner controller's
@@ -370,9 +373,14 @@ class RobustController:
         mem = replace(mem, inner=inner, hold_frames=0)
         if cmd.abort and DEGENERATE in cmd.abort:  # the inner controller's own verdict (servo): same handling
             return self._degenerate(mem, cmd.abort, moved=True)
-        return self._emit(mem, self._shadow_guard(obs, cmd))
+        if obs.shadow_visible:
+            mem = replace(mem, guard_latched=False)
+        guarded = self._shadow_guard(obs, cmd, mem.guard_latched)
+        if guarded is not cmd and self.cfg.shadow_guard_latch:
+            mem = replace(mem, guard_latched=True)
+        return self._emit(mem, guarded)
 
-    def _shadow_guard(self, obs: Observation, cmd: Command) -> Command:
+    def _shadow_guard(self, obs: Observation, cmd: Command, latched: bool = False) -> Command:
         """No descent while shadow pixels touch the tip and the shadow's tip is not measured.
 
         A shadow whose tip the masks cannot place (cut by the rim, merged with the cannula) but whose
@@ -383,9 +391,9 @@ class RobustController:
         own height estimates, and a command changed behind their back reads as a robot not following).
         """
         gap = obs.info.get("shadow_gap_px")
-        if (gap is None or obs.shadow_visible or self.cfg.shadow_guard_px <= 0.0
-                or getattr(self.inner, "own_retina_guard", False)
-                or gap > scale_px(self.cfg.shadow_guard_px, obs.size)):
+        near = gap is not None and gap <= scale_px(self.cfg.shadow_guard_px, obs.size)
+        if (obs.shadow_visible or self.cfg.shadow_guard_px <= 0.0 or getattr(self.inner, "own_retina_guard", False)
+                or not (near or latched)):
             return cmd
         if cmd.arrive or cmd.abort or (cmd.d_r_mm <= 0.0 and cmd.d_polar_deg <= 0.0):
             return cmd
