@@ -236,7 +236,6 @@ def _line_from_band(comp, trocar, occluder, elliptic_cap, fov, cfg, scale, score
     L = float(front - s[near].min())
     r = max(near.sum() / max(L, 1.0) / 2.0, 1.0)
     centre = c + (front - r) * u
-    margin = cfg.rim_margin * scale
     # boundary of the object against visible background (not against an occluder), near the tip
     reach = int(4 * r + 4)
     x0, x1 = int(max(centre[0] - reach, 0)), int(min(centre[0] + reach + 1, W))
@@ -303,13 +302,22 @@ def _line_from_band(comp, trocar, occluder, elliptic_cap, fov, cfg, scale, score
         return None
     # the tip point itself must be in view; a cap cut by the frame or the rim is fine as long as enough
     # of its arc was seen (checked above: edges beyond the rim or the frame are never used)
-    if not (margin <= centre[0] <= W - 1 - margin and margin <= centre[1] <= H - 1 - margin):
-        return None
-    if fov is not None and math.hypot(centre[0] - fov[0], centre[1] - fov[1]) > fov[2] - margin:
-        return None
-    if res > cfg.max_cap_residual * max(scale * 2, 0.5):
+    if not _tip_acceptable(centre, res, comp.shape, fov, cfg, scale):
         return None
     return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(comp.sum()), residual=res)
+
+
+def _tip_acceptable(centre: np.ndarray, res: float, shape: tuple[int, int], fov, cfg: FeatureConfig,
+                    scale: float) -> bool:
+    """The tip point ``rim_margin`` inside the frame and the field of view, its cap fit's rms residual
+    (px) within ``max_cap_residual``."""
+    H, W = shape
+    margin = cfg.rim_margin * scale
+    if not (margin <= centre[0] <= W - 1 - margin and margin <= centre[1] <= H - 1 - margin):
+        return False
+    if fov is not None and math.hypot(centre[0] - fov[0], centre[1] - fov[1]) > fov[2] - margin:
+        return False
+    return res <= cfg.max_cap_residual * max(scale * 2, 0.5)
 
 
 def _line_from_stub(comp: np.ndarray, occluder: np.ndarray | None, fov: tuple[float, float, float],
@@ -364,7 +372,8 @@ def _line_from_stub(comp: np.ndarray, occluder: np.ndarray | None, fov: tuple[fl
         return None
     u = mid / np.hypot(*mid)
     # the arc's angular span about its mid-direction
-    rel = np.degrees(np.arctan2(np.sin(ang - math.atan2(u[1], u[0])), np.cos(ang - math.atan2(u[1], u[0]))))
+    da = ang - math.atan2(u[1], u[0])
+    rel = np.degrees(np.arctan2(np.sin(da), np.cos(da)))
     if rel.max() - rel.min() < cfg.stub_min_arc_deg:
         return None
     if float(np.hypot(cols - centre[0], rows - centre[1]).max()) > cfg.stub_max_len * radius:
@@ -372,12 +381,7 @@ def _line_from_stub(comp: np.ndarray, occluder: np.ndarray | None, fov: tuple[fl
     rim_c = np.array([gx[at_rim].mean(), gy[at_rim].mean()])
     if float((centre - rim_c) @ u) <= 0.0:
         return None  # the arc must face away from where the object enters the view
-    margin = cfg.rim_margin * scale
-    if math.hypot(centre[0] - fov[0], centre[1] - fov[1]) > fov[2] - margin:
-        return None
-    if not (margin <= centre[0] <= W - 1 - margin and margin <= centre[1] <= H - 1 - margin):
-        return None
-    if res > cfg.max_cap_residual * max(scale * 2, 0.5):
+    if not _tip_acceptable(centre, res, comp.shape, fov, cfg, scale):
         return None
     return LineFeature(tip=centre, direction=u, half_width=float(radius), area=int(comp.sum()), residual=res,
                        stub=True)
