@@ -164,6 +164,11 @@ class LightMove:
     after: float
 
 
+def _fov_px(cfg: LightControlConfig, size: int) -> float:
+    """Radius (px) of the field-of-view circle, less ``fov_margin_px``, in a ``size``-px frame."""
+    return cfg.fov_radius_frac * size / 2.0 - cfg.fov_margin_px * g.px_scale(size)
+
+
 def _feasible(scene: Scene, light: LightProbe, cfg: LightControlConfig) -> tuple[bool, np.ndarray | None]:
     """Is the light placement allowed; and the target shadow's image point if so."""
     R = scene.eye_radius
@@ -176,7 +181,7 @@ def _feasible(scene: Scene, light: LightProbe, cfg: LightControlConfig) -> tuple
     s = replace(scene, light=light)
     marks = hand_marks(s)
     cam = scene.camera
-    fov = cfg.fov_radius_frac * cam.size / 2.0 - cfg.fov_margin_px * g.px_scale(cam.size)
+    fov = _fov_px(cfg, cam.size)
     ts = np.asarray(marks.target_shadow, float)
     if math.hypot(ts[0] - cam.center, ts[1] - cam.center) > fov:
         return False, None
@@ -211,8 +216,7 @@ def approach_room(target_px, light_tip_px, size: int, cfg: LightControlConfig) -
     d = float(np.hypot(*(lp - t)))
     if d < 1e-9:
         return 0.0
-    fov = cfg.fov_radius_frac * size / 2.0 - cfg.fov_margin_px * g.px_scale(size)
-    return min(d, g.ray_exit_distance(t, (lp - t) / d, (size - 1) / 2.0, fov))
+    return min(d, g.ray_exit_distance(t, (lp - t) / d, (size - 1) / 2.0, _fov_px(cfg, size)))
 
 
 def _score(tip, target, light_tip, trocar, size: int, cfg: LightControlConfig) -> float:
