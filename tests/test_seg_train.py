@@ -79,7 +79,7 @@ def test_eval_feature_overrides():
 
     assert eval_feature_config(None).rim_stubs is False
     assert eval_feature_config({"rim_stubs": True, "min_partial_arc_deg": 45.0}).rim_stubs is True
-    with pytest.raises(ValueError, match="allowed keys"):
+    with pytest.raises(ValueError, match=r"unknown features config key\(s\) \['rim_stub'\]; allowed: "):
         eval_feature_config({"rim_stub": True})
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from eyels import geometry as g
+from eyels.config_keys import known_fields
 from eyels.perception.features import CANNULA_SHADOW, FeatureConfig, extract_features, observation_from_features
 from eyels.perception.marks import hand_marks
 from eyels.perception.observation import Observation
@@ -66,10 +67,8 @@ class LearnedPerception:
             raise LearnedPerceptionError(f"perception.mark_error_px = {mark_error_px}: allowed [0, 50] px")
         if not 0.0 < float(probe_span_deg) <= 10.0:
             raise LearnedPerceptionError(f"perception.probe_span_deg = {probe_span_deg}: allowed (0, 10] deg")
-        try:
-            self.fcfg = FeatureConfig(**dict(features or {})).validate()
-        except TypeError as e:
-            raise LearnedPerceptionError(f"perception.features: {e}") from e
+        d, _ = known_fields(FeatureConfig, features, "perception.features", LearnedPerceptionError)
+        self.fcfg = FeatureConfig(**d).validate()
         from eyels.render import Renderer, render_config_from
 
         self.renderer = Renderer(render_config_from(render_cfg))

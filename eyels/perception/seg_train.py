@@ -24,6 +24,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from eyels.io import write_json, write_text, write_with
+from eyels.config_keys import known_fields
 from eyels.perception.features import FeatureConfig, extract_features
 from eyels.perception.model import CLASS_NAMES, NUM_CLASSES, build_model, count_parameters
 from eyels.perception.seg_data import CACHE_VERSION, KEYPOINT_ORDER, FrameSet, build_augment, frame_set
@@ -343,11 +344,8 @@ per frame, mean over the 4 foreground classes).
 def eval_feature_config(overrides) -> FeatureConfig:
     """The mask → tip extraction for ``mode=eval``: the library default with ``features.*`` overrides
     (e.g. ``features.rim_stubs=true``, as ``perception=learned`` uses); unknown keys fail by name."""
-    d = dict(overrides or {})
-    try:
-        return FeatureConfig(**d).validate()
-    except TypeError as e:
-        raise ValueError(f"features: {e}; allowed keys: {sorted(FeatureConfig.__dataclass_fields__)}") from None
+    d, _ = known_fields(FeatureConfig, overrides, "features", ValueError)
+    return FeatureConfig(**d).validate()
 
 
 def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
