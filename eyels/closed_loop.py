@@ -71,6 +71,7 @@ class EvalConfig:
     gif_fps: float = 8.0
     gif_size: int = 320
     progress: bool = True
+    resume: bool = True
 
     def validate(self) -> "EvalConfig":
         def chk(cond, name, value, allowed):
@@ -354,24 +355,39 @@ def rerun_episode(payload: dict, k: int, record: bool = True) -> EpisodeResult:
 
 
 def run_episodes(payload: dict, indices: list[int], n_jobs: int = 1, chunk_size: int = 16,
-                 progress: bool = True) -> tuple[list[dict], list[dict]]:
-    """Run the given episodes over ``n_jobs`` processes; rows and scene records sorted by episode."""
+                 progress: bool = True, store=None) -> tuple[list[dict], list[dict]]:
+    """Run the given episodes over ``n_jobs`` processes; rows and scene records sorted by episode.
+
+    ``store`` (an :class:`eyels.resume.EpisodeStore`): episodes found there are not run again, and
+    every finished chunk is written there at once, so a killed run resumes where it stopped.
+    """
     from tqdm import tqdm
 
-    chunks = [indices[i:i + chunk_size] for i in range(0, len(indices), chunk_size)]
     pairs: list[tuple[dict, dict]] = []
+    if store is not None:
+        done = store.load()
+        pairs = [done[k] for k in indices if k in done]
+        if pairs:
+            print(f"[closed_loop] resuming: {len(pairs)} of {len(indices)} episodes found in {store.root}")
+        indices = [k for k in indices if k not in done]
+    chunks = [indices[i:i + chunk_size] for i in range(0, len(indices), chunk_size)]
+
+    def finished(res: list[tuple[dict, dict]]) -> None:
+        if store is not None:
+            store.save(res)
+        pairs.extend(res)
+        bar.update(len(res))
+
     bar = tqdm(total=len(indices), desc="episodes", unit="ep", disable=not progress, mininterval=1.0)
     if n_jobs == 1 or len(chunks) == 1:
         for c in chunks:
-            pairs.extend(_run_chunk(payload, c))
-            bar.update(len(c))
-    else:
+            finished(_run_chunk(payload, c))
+    elif chunks:
         from joblib import Parallel, delayed
 
         par = Parallel(n_jobs=n_jobs, backend="loky", return_as="generator_unordered")
         for res in par(delayed(_run_chunk)(payload, c) for c in chunks):
-            pairs.extend(res)
-            bar.update(len(res))
+            finished(res)
     bar.close()
     pairs.sort(key=lambda p: p[0]["episode"])
     return [p[0] for p in pairs], [p[1] for p in pairs]
@@ -438,13 +454,22 @@ def run(cfg, out_dir: str | Path | None = None) -> dict:
 
     payload, ev = make_payload(cfg)
     indices = episode_indices(ev, payload)
+    store = None
+    if out_dir is not None and ev.resume:
+        from eyels.resume import EpisodeStore
+
+        store = EpisodeStore(out_dir, payload)
+    resumed = set(store.load()) & set(indices) if store is not None else set()
     t0 = time.perf_counter()
-    rows, scenes = run_episodes(payload, indices, ev.n_jobs, ev.chunk_size, ev.progress)
+    rows, scenes = run_episodes(payload, indices, ev.n_jobs, ev.chunk_size, ev.progress, store)
     wall = time.perf_counter() - t0
     total_steps = sum(int(r["steps"]) + int(r["probe_steps"]) for r in rows)
+    # the speed is that of the episodes run now, not of those read back from the resume store
+    new_steps = sum(int(r["steps"]) + int(r["probe_steps"]) for r in rows if r["episode"] not in resumed)
     summary = summarize(rows)
     summary.update({
-        "wall_s": wall, "steps_per_s": total_steps / wall if wall > 0 else None, "total_steps": total_steps,
+        "wall_s": wall, "steps_per_s": new_steps / wall if wall > 0 and new_steps else None,
+        "total_steps": total_steps, "resumed_episodes": len(resumed),
         "n_jobs": ev.n_jobs, "seed": ev.seed, "benchmark": ev.benchmark, "max_steps": ev.max_steps,
         "controller": payload["controller"], "perception": payload["perception"], "robot": payload["robot"],
         "scene": payload["scene"],

@@ -88,7 +88,9 @@ def table_md(summary: dict) -> str:
         f"{fmt(ao['mean_clearance'])} mm.",
         "",
         f"Wall time {summary['wall_s']:.1f} s on {summary['n_jobs']} job(s), "
-        f"{summary['steps_per_s']:.0f} steps/s." if summary.get("steps_per_s") else "",
+        f"{summary['steps_per_s']:.0f} steps/s" + (f" ({summary['resumed_episodes']} episodes read back from an "
+                                                    f"earlier run, not timed)." if summary.get("resumed_episodes")
+                                                    else ".") if summary.get("steps_per_s") else "",
         "",
         f"(paper reference counts: {PAPER_OUTCOMES})",
         "",

@@ -91,6 +91,31 @@ def test_rerun_one_episode_alone_and_from_jsonl(smoke, tmp_path):
     assert _csv(tmp_path / "b" / "results.csv") == [full[3]]
 
 
+def test_killed_or_extended_run_resumes_only_the_missing_episodes(smoke, tmp_path, monkeypatch):
+    import eyels.closed_loop as cl
+
+    out, _ = smoke
+    base = ["eval.progress=false", "eval.plots=false", "eval.gif=false", "eval.chunk_size=1"]
+    run(compose_config(base + ["eval.num_targets=2"]), tmp_path)  # as if killed after two episodes
+    ran: list[int] = []
+    real = cl._run_chunk
+    monkeypatch.setattr(cl, "_run_chunk", lambda p, idx: (ran.extend(idx), real(p, idx))[1])
+    s = run(compose_config(base + ["eval.num_targets=4"]), tmp_path)
+    assert ran == [2, 3] and s["resumed_episodes"] == 2
+    assert (tmp_path / "results.csv").read_bytes() == (out / "results.csv").read_bytes()
+    # a damaged chunk file: only its episode runs again, with the same result
+    chunk = next((tmp_path / "resume").glob("*/chunk-0000001-*.json"))
+    chunk.write_text('[[{"episode"')
+    ran.clear()
+    run(compose_config(base + ["eval.num_targets=4"]), tmp_path)
+    assert ran == [1] and (tmp_path / "results.csv").read_bytes() == (out / "results.csv").read_bytes()
+    # another controller setting is another run: nothing is reused; nor with eval.resume=false
+    for extra in (["controller.delta_v_deg=0.4"], ["eval.resume=false"]):
+        ran.clear()
+        run(compose_config(base + ["eval.num_targets=2"] + extra), tmp_path)
+        assert ran == [0, 1], extra
+
+
 class _AlwaysDown:
     name = "down"
 

@@ -14,3 +14,4 @@ gif_max_frames: 60
 gif_fps: 8.0
 gif_size: 320          # GIF frames are downscaled to this side (px)
 progress: true
+resume: true          # keep finished episodes in out_dir/resume/<run key>/; a rerun (killed, or more targets) runs only the rest
