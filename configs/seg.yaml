@@ -19,7 +19,7 @@ features: {}                      # eval: overrides of the mask → tip extracti
 data:                             # train: the training frames; eval: the frames evaluated
   source: render                  # render | synthetic (toy frames for tests)
   seed: 1
-  num_frames: 1200
+  num_frames: 2400
   cache_dir: data/seg             # rendered frames are cached here (.npz); null = no cache
   frames_per_texture: 20          # frames sharing one procedural fundus texture
   ray_fraction: 0.0               # poses near the light ray through the target (the servo's final approach);

@@ -88,6 +88,25 @@ def test_bad_values_fail_early(tmp_path):
         train_segmenter(_cfg(tmp_path, "train.steps=0"), tmp_path / "r")
     with pytest.raises(ValueError, match="data.source"):
         train_segmenter(_cfg(tmp_path, "data.source=camera"), tmp_path / "r")
+    for bad in ("[1,1,1,2]", "[1,1,1,2,0]"):
+        with pytest.raises(ValueError, match=r"train.class_weights = .*5 positive numbers, one per class"):
+            train_segmenter(_cfg(tmp_path, f"train.class_weights={bad}"), tmp_path / "r")
+
+
+def test_class_weights_weigh_the_cross_entropy():
+    import torch
+    from torch.nn import functional as F
+
+    from eyels.perception.seg_train import _class_weights
+
+    assert _class_weights(None) is None
+    w = _class_weights([1, 1, 1, 3, 3])
+    logits = torch.zeros(1, 5, 2, 2)
+    y = F.one_hot(torch.tensor([[[3, 0], [0, 0]]]), 5).permute(0, 3, 1, 2).float()
+    # soft (probability) targets: each pixel's CE is scaled by its class's weight, the mean is over pixels
+    log5 = torch.log(torch.tensor(5.0)).item()
+    assert F.cross_entropy(logits, y).item() == pytest.approx(log5)
+    assert F.cross_entropy(logits, y, weight=w).item() == pytest.approx((3 + 1 + 1 + 1) / 4 * log5)
 
 
 def test_cli_smoke(tmp_path):

@@ -1,11 +1,13 @@
 # The default training schedule (the shipped checkpoint).
 name: default
-steps: 2700
+steps: 3300
 batch_size: 8
 lr: 0.004
 warmup: 0.1
 weight_decay: 0.0001
 dice_weight: 1.0
+class_weights: [1.0, 1.0, 1.0, 2.5, 2.5]   # cross-entropy weight per class (background, cannula, cannula_shadow,
+                                           # target, target_shadow); the small target classes count 2.5×
 log_every: 10
 val_every: 450
 save_every: 50

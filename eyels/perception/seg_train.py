@@ -54,6 +54,17 @@ def _frames(cfg: DictConfig, seed: int, n: int, progress: bool = True) -> FrameS
                      ray_fraction=float(cfg.data.get("ray_fraction", 0.0)))
 
 
+def _class_weights(w) -> torch.Tensor | None:
+    """``train.class_weights``: null, or one positive cross-entropy weight per class (CLASS_NAMES order)."""
+    if w is None:
+        return None
+    w = [float(v) for v in w]
+    if len(w) != NUM_CLASSES or not all(v > 0 for v in w):
+        raise ValueError(f"train.class_weights = {w}; allowed: null or {NUM_CLASSES} positive numbers, "
+                         f"one per class {list(CLASS_NAMES)}")
+    return torch.tensor(w, dtype=torch.float32)
+
+
 def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
     """1 − soft Dice averaged over the foreground classes (pooled over the batch).
 
@@ -180,6 +191,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     steps = int(tc.steps)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=float(tc.lr), total_steps=steps,
                                                 pct_start=float(tc.get("warmup", 0.1)))
+    class_w = _class_weights(tc.get("class_weights"))
     aug = build_augment(OmegaConf.to_container(tc.augment, resolve=True) if tc.get("augment") else None, size)
     cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     # what a resumed run must share with the interrupted one (not the stop condition itself)
@@ -233,7 +245,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
         x, y = make_batch(train_fs, idx, size, aug, rng)
         x = x.contiguous(memory_format=torch.channels_last)
         logits = model(x)
-        ce = F.cross_entropy(logits, y)
+        ce = F.cross_entropy(logits, y, weight=class_w)
         dl = dice_loss(logits, y)
         loss = ce + float(tc.dice_weight) * dl
         opt.zero_grad(set_to_none=True)
