@@ -196,6 +196,20 @@ def test_shadow_lost_close_to_the_tip_retreats_upwards():
     assert dv[2] > 0.0
 
 
+@pytest.mark.parametrize("seen", [True, False])
+def test_shadow_pixels_next_to_the_tip_without_a_shadow_tip_retreat(seen):
+    # learned perception: the shadow's pixels merge with the cannula's (no shadow tip) 10 px from the tip —
+    # it is low, whatever the last seen gap (80 px) or the rim certificate say; 60 px away it is not
+    mem = dataclasses.replace(_probed_memory(), shadow_seen=seen, last_gap=80.0 if seen else None, phase="slide",
+                              shadow_gone=CFG.dropout_frames)
+    near, far = _obs(tip=(255.0, 200.0)), _obs(tip=(255.0, 200.0))
+    near.info["shadow_gap_px"], far.info["shadow_gap_px"] = 10.0, 60.0
+    cmd, _ = decide(CFG, near, mem)
+    assert cmd.phase == "retreat"
+    cmd, _ = decide(CFG, far, mem)
+    assert cmd.phase != "retreat"
+
+
 def test_repeated_retreats_without_samples_abort_as_degenerate_light():
     mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=10.0, phase="slide",
                               retreats=CFG.max_retreats, retreat_samples=0, shadow_gone=CFG.dropout_frames)

@@ -69,3 +69,4 @@ dead_reckoning: true       # a lost shadow: descend only within the last visible
 second_opinion: true       # retinal floor also above the light ray × camera ray end, when that is higher
 parallel_sin: 0.1          # light ray this close to the view direction (sine): degenerate light (abort reason)
 near_light_px: 100.0       # enabling shadow: no blind descent while the tip's image is this close to the light's (px at 1024)
+shadow_gap_px: 40.0        # no shadow tip, but shadow pixels this close to the tip (learned perception): low, back up (px at 1024)

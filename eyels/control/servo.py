@@ -127,6 +127,7 @@ class ServoConfig:
     tight_samples: bool = False  # light-ray samples (and progress along the ray) only within sample_px, always
     correction_unc: float = 0.3  # careful: relative error of the samples' off-ray corrections (in the end's uncertainty)
     near_light_px: float = 100.0  # enabling shadow: no blind descent with the tip's image this close to the light's
+    shadow_gap_px: float = 40.0  # no shadow tip but shadow pixels this close to the tip (obs.info, learned perception): low
     dead_reckoning: bool = True  # a lost shadow: descend only within the last visible certificate (joints)
     second_opinion: bool = True  # retinal floor also above the light ray × camera ray end (tip model), when higher
     parallel_sin: float = 0.1  # a light ray this close to the view direction (sine) is a degenerate light
@@ -183,6 +184,7 @@ class ServoConfig:
         check(0.0 < self.sample_px <= 200.0, "controller.sample_px", self.sample_px, "(0, 200] px at 1024")
         check(0.0 < self.noisy_max_unc_mm <= 10.0, "controller.noisy_max_unc_mm", self.noisy_max_unc_mm, "(0, 10] mm")
         check(0.0 <= self.near_light_px <= 1000.0, "controller.near_light_px", self.near_light_px, "[0, 1000] px at 1024")
+        check(0.0 <= self.shadow_gap_px <= 1000.0, "controller.shadow_gap_px", self.shadow_gap_px, "[0, 1000] px at 1024")
         check(0.0 <= self.parallel_sin < 1.0, "controller.parallel_sin", self.parallel_sin, "[0, 1)")
         check(0.0 < self.rough_frac <= 1.0, "controller.rough_frac", self.rough_frac, "(0, 1]")
         check(0.0 < self.rough_sample_px <= 200.0, "controller.rough_sample_px", self.rough_sample_px,
@@ -668,8 +670,11 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         # the view): the rim certificate no longer holds; what does is the last visible certificate, less what
         # the joints have descended since
         h_cert = min(h_cert, max(mem.h_vis[0] - (mem.h_vis[1] - float(v[2])), 0.0))
-    if mem.last_gap is not None and mem.last_gap < 3.0 * hidden_max:
-        # last seen close to the tip: hidden under the cannula, so low — back up along the camera ray until it shows
+    gap_px = obs.info.get("shadow_gap_px")  # shadow pixels without a measurable tip (the masks' share of the shadow)
+    merged = gap_px is not None and float(gap_px) < scale_px(cfg.shadow_gap_px, obs.size)
+    if merged or (mem.last_gap is not None and mem.last_gap < 3.0 * hidden_max):
+        # last seen close to the tip, or its pixels next to the tip now: hidden under (merged with) the cannula,
+        # so low — back up along the camera ray until it shows
         if mem.phase != "retreat":
             n_ret = mem.retreats + 1 if len(mem.samples) == mem.retreat_samples else 1
             mem = replace(mem, retreats=n_ret, retreat_samples=len(mem.samples))
