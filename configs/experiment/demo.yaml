@@ -8,4 +8,6 @@ eval:
   num_targets: 8
   seed: 7
   n_jobs: 2
+  max_steps: 600    # a demo, not the benchmark: a stalled episode is called stuck after 600 moves, not 1500
+  resume: false     # make demo always runs its episodes
 out_dir: outputs/demo
