@@ -9,7 +9,7 @@ fov_radius_frac: 0.95       # the field-of-view circle, radius / half frame
 rim_margin_px: 16.0         # a shadow last seen this close to the rim (+ 2× its last motion) may have left the field (px at 1024)
 shadow_guard_px: 40.0       # shadow pixels this close to the tip while its tip is unmeasured: no descent, back out (px at 1024; 0: off)
 shadow_guard_mm: 0.1        # ... by this much (ΔR out, mm)
-shadow_guard_latch: false   # ... and refuse descents until a shadow tip is measured again (tried on 7 episodes, see RESULTS)
+shadow_guard_latch: true    # ... and refuse descents until a shadow tip is measured again (paper × learned 200: 18 contacts -> 0, RESULTS)
 temporal:                   # eyels.perception.temporal.TemporalConfig
   enabled: true
   slack_px: 12.0            # jitter allowed on top of what the last commands explain (px at 1024)
