@@ -355,21 +355,21 @@ def rerun_episode(payload: dict, k: int, record: bool = True) -> EpisodeResult:
 
 
 def run_episodes(payload: dict, indices: list[int], n_jobs: int = 1, chunk_size: int = 16,
-                 progress: bool = True, store=None) -> tuple[list[dict], list[dict]]:
+                 progress: bool = True, store=None, done: Mapping | None = None) -> tuple[list[dict], list[dict]]:
     """Run the given episodes over ``n_jobs`` processes; rows and scene records sorted by episode.
 
-    ``store`` (an :class:`eyels.resume.EpisodeStore`): episodes found there are not run again, and
-    every finished chunk is written there at once, so a killed run resumes where it stopped.
+    ``done``: episode → (row, scene record) already finished (``EpisodeStore.load()``): taken as they are, not
+    run again. ``store`` (an :class:`eyels.resume.EpisodeStore`): every finished chunk is written there at
+    once, so a killed run resumes where it stopped.
     """
     from tqdm import tqdm
 
-    pairs: list[tuple[dict, dict]] = []
-    if store is not None:
-        done = store.load()
-        pairs = [done[k] for k in indices if k in done]
-        if pairs:
-            print(f"[closed_loop] resuming: {len(pairs)} of {len(indices)} episodes found in {store.root}")
-        indices = [k for k in indices if k not in done]
+    done = done or {}
+    pairs: list[tuple[dict, dict]] = [done[k] for k in indices if k in done]
+    if pairs:
+        where = f" in {store.root}" if store is not None else ""
+        print(f"[closed_loop] resuming: {len(pairs)} of {len(indices)} episodes found{where}")
+    indices = [k for k in indices if k not in done]
     chunks = [indices[i:i + chunk_size] for i in range(0, len(indices), chunk_size)]
 
     def finished(res: list[tuple[dict, dict]]) -> None:
@@ -459,9 +459,10 @@ def run(cfg, out_dir: str | Path | None = None) -> dict:
         from eyels.resume import EpisodeStore
 
         store = EpisodeStore(out_dir, payload)
-    resumed = set(store.load()) & set(indices) if store is not None else set()
+    done = store.load() if store is not None else {}
+    resumed = set(done) & set(indices)
     t0 = time.perf_counter()
-    rows, scenes = run_episodes(payload, indices, ev.n_jobs, ev.chunk_size, ev.progress, store)
+    rows, scenes = run_episodes(payload, indices, ev.n_jobs, ev.chunk_size, ev.progress, store, done)
     wall = time.perf_counter() - t0
     total_steps = sum(int(r["steps"]) + int(r["probe_steps"]) for r in rows)
     # the speed is that of the episodes run now, not of those read back from the resume store

@@ -47,6 +47,16 @@ def fmt(v, nd: int = 4) -> str:
 
 
 
+def _speed_line(summary: dict) -> str:
+    """Wall time and steps/s of the episodes run now ("" when none ran)."""
+    if not summary.get("steps_per_s"):
+        return ""
+    resumed = summary.get("resumed_episodes")
+    note = f" ({resumed} episodes read back from an earlier run, not timed)." if resumed else "."
+    return (f"Wall time {summary['wall_s']:.1f} s on {summary['n_jobs']} job(s), "
+            f"{summary['steps_per_s']:.0f} steps/s{note}")
+
+
 def table_md(summary: dict) -> str:
     """Table III's layout with the paper's numbers beside ours, plus |dz| spread and outcome counts."""
     fl, rt, al = summary["floating"], summary["retinal"], summary["all"]
@@ -87,10 +97,7 @@ def table_md(summary: dict) -> str:
         f"mean |dz| {fmt(ao['mean_abs_dz'])}, p95 |dz| {fmt(ao['p95_abs_dz'])}, mean clearance "
         f"{fmt(ao['mean_clearance'])} mm.",
         "",
-        f"Wall time {summary['wall_s']:.1f} s on {summary['n_jobs']} job(s), "
-        f"{summary['steps_per_s']:.0f} steps/s" + (f" ({summary['resumed_episodes']} episodes read back from an "
-                                                    f"earlier run, not timed)." if summary.get("resumed_episodes")
-                                                    else ".") if summary.get("steps_per_s") else "",
+        _speed_line(summary),
         "",
         f"(paper reference counts: {PAPER_OUTCOMES})",
         "",

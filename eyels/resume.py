@@ -33,11 +33,8 @@ def _checkpoint_digest(perception: dict) -> str | None:
         return None
     from eyels.perception.learned import resolve_checkpoint
 
-    try:
-        path = resolve_checkpoint(ckpt)
-    except (FileNotFoundError, ValueError):
-        return None
-    return hashlib.sha1(Path(path).read_bytes()).hexdigest() if Path(path).is_file() else None
+    path = resolve_checkpoint(ckpt)
+    return hashlib.sha1(path.read_bytes()).hexdigest() if path.is_file() else None
 
 
 def run_key(payload: dict) -> str:
