@@ -180,6 +180,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
             raise ValueError(f"train.{key} = {tc[key]}; allowed: an integer ≥ {lo}")
     if not float(tc.lr) > 0:
         raise ValueError(f"train.lr = {tc.lr}; allowed: > 0")
+    class_w = _class_weights(tc.get("class_weights"))  # checked before any frame is rendered
     t_data = time.perf_counter()
     train_fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
     val_fs = _frames(cfg, cfg.val.seed, cfg.val.num_frames)
@@ -191,7 +192,6 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     steps = int(tc.steps)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=float(tc.lr), total_steps=steps,
                                                 pct_start=float(tc.get("warmup", 0.1)))
-    class_w = _class_weights(tc.get("class_weights"))
     aug = build_augment(OmegaConf.to_container(tc.augment, resolve=True) if tc.get("augment") else None, size)
     cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     # what a resumed run must share with the interrupted one (not the stop condition itself)
