@@ -46,14 +46,18 @@ def _key(d: dict) -> str:
 
 def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = None,
               render_cfg: dict | None = None, cache_dir: str | Path | None = None, size: int = 512,
-              progress: bool = True, frames_per_texture: int = 20, ray_fraction: float = 0.0) -> FrameSet:
+              progress: bool = True, frames_per_texture: int = 20, ray_fraction: float = 0.0,
+              loop_fraction: float = 0.0) -> FrameSet:
     """``num_frames`` frames from ``source`` ('render' | 'synthetic') with ``seed``; cached if ``cache_dir``.
 
     Rendered frames share a fundus texture in runs of ``frames_per_texture`` (a new texture costs
     ~0.3 s, a frame with a cached one ~12 ms); every run of a different seed has its own textures.
+    The last ``loop_fraction`` of the rendered frames are scenes recorded from oracle closed-loop
+    approaches (``eyels.perception.loop_frames``), each with its own texture.
     """
-    if not 0.0 <= float(ray_fraction) <= 1.0:
-        raise ValueError(f"data.ray_fraction = {ray_fraction!r}; allowed: [0, 1]")
+    for name, v in (("ray_fraction", ray_fraction), ("loop_fraction", loop_fraction)):
+        if not 0.0 <= float(v) <= 1.0:
+            raise ValueError(f"data.{name} = {v!r}; allowed: [0, 1]")
     if not (isinstance(frames_per_texture, int) and frames_per_texture >= 1):
         raise ValueError(f"data.frames_per_texture = {frames_per_texture!r}; allowed: an integer ≥ 1")
     if source not in ("render", "synthetic"):
@@ -63,6 +67,8 @@ def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = 
     spec = {"v": CACHE_VERSION, "source": source, "seed": int(seed), "n": int(num_frames),
             "scene": dict(scene_cfg or {}), "render": dict(render_cfg or {}), "size": int(size),
             "fpt": int(frames_per_texture), "ray": float(ray_fraction)}
+    if loop_fraction > 0.0:  # (0: the key of the frame sets made before this option)
+        spec["loop"] = float(loop_fraction)
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"{source}-s{seed}-n{num_frames}-{_key(spec)}.npz"
@@ -90,10 +96,19 @@ def _render_frames(spec: dict, progress: bool) -> FrameSet:
     imgs = masks = None
     kps = np.zeros((n, len(KEYPOINT_ORDER), 3), np.float32)
     fov = np.zeros((n, 3), np.float32)
+    n_loop = int(round(n * spec.get("loop", 0.0)))
+    loop = []
+    if n_loop:
+        from eyels.perception.loop_frames import loop_scenes
+
+        loop = loop_scenes(spec["seed"], n_loop, spec["scene"] or {"image_size": spec["size"]}, progress=progress)
     for k in tqdm(range(n), desc=f"render seed {spec['seed']}", disable=not progress, leave=False):
         rng = episode_rng(spec["seed"], k)
-        tex = int(np.random.default_rng([spec["seed"], k // spec["fpt"], 5]).integers(0, 2**31 - 1))
-        scene = sample_pose_variety(rng, sample_scene(rng, scfg, texture_seed=tex), spec["ray"])
+        if k >= n - n_loop:
+            scene = loop[k - (n - n_loop)]
+        else:
+            tex = int(np.random.default_rng([spec["seed"], k // spec["fpt"], 5]).integers(0, 2**31 - 1))
+            scene = sample_pose_variety(rng, sample_scene(rng, scfg, texture_seed=tex), spec["ray"])
         fr = renderer.render(scene, rng)
         if imgs is None:
             H, W = fr.mask.shape

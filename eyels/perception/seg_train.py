@@ -51,7 +51,8 @@ def _frames(cfg: DictConfig, seed: int, n: int, progress: bool = True) -> FrameS
                      size=int(scene.get("image_size", 512)) if cfg.data.source == "render"
                      else int(cfg.data.get("synthetic_size", 128)), progress=progress,
                      frames_per_texture=int(cfg.data.get("frames_per_texture", 20)),
-                     ray_fraction=float(cfg.data.get("ray_fraction", 0.0)))
+                     ray_fraction=float(cfg.data.get("ray_fraction", 0.0)),
+                     loop_fraction=float(cfg.data.get("loop_fraction", 0.0)))
 
 
 def _class_weights(w) -> torch.Tensor | None:
@@ -404,8 +405,9 @@ def _card_with_eval(ckpt: Path, m: dict, cfg: DictConfig) -> None:
     meta = dict(blob.get("train_meta") or {})
     meta["val"] = {"seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)}
     fps = m.get("frames_per_s_by_backend", {})
+    loop = f"data.loop_fraction={cfg.data.get('loop_fraction', 0.0):g} "  # which frames: random poses (0), closed-loop ones
     note = (f"\n\nMeasured with `python train/seg.py mode=eval checkpoint={ckpt} data.seed={cfg.data.seed} "
-            f"data.num_frames={cfg.data.num_frames} out_dir=... update_card=true` ({m['threads']} threads). "
+            f"data.num_frames={cfg.data.num_frames} {loop}out_dir=... update_card=true` ({m['threads']} threads). "
             f"Net alone at {m['input_size']}×{m['input_size']}, batch 1: "
             + ", ".join(f"{k} {v:.0f} frames/s" for k, v in fps.items())
             + f"; whole perception step (resize + net + upsample + argmax + tips, torch): "

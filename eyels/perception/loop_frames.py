@@ -1,0 +1,106 @@
+"""Segmenter training scenes taken from closed-loop approaches: the poses the controllers visit.
+
+Random poses (``seg_data.sample_pose_variety``) rarely put the tip where the closed loop spends its
+hardest frames: at the view's rim with a thin shadow crescent under the cannula while the paper's
+controller enables the shadow, on the light ray with the shadow tip meeting the target shadow, or
+0.10 mm above the retina in the servo's endgame, and never with the light probe moved. So a share of
+the training frames (``data.loop_fraction``) are scenes recorded while oracle-perception episodes
+run — the paper's controller, and the servo with the light moved — on scenes of their own seed
+stream (never the benchmark's). Each episode gives a few frames: some from anywhere along its
+approach, some from its last steps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: the closed-loop configs whose approaches are recorded (compose overrides), taken in turn per episode
+LOOP_RUNS: tuple[tuple[str, ...], ...] = (
+    ("perception=oracle", "controller=paper"),
+    ("perception=oracle", "controller=servo", "light_control=auto"),
+)
+
+
+class _Recorder:
+    """Wraps a perception and keeps every scene it is asked to observe (the robot's pose, the light)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.scenes: list = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def reset(self, scene, rng) -> None:
+        self.inner.reset(scene, rng)
+
+    def observe(self, scene, rng=None):
+        self.scenes.append(scene)
+        return self.inner.observe(scene, rng)
+
+
+def _payloads(scene_cfg: dict | None, max_steps: int) -> list[dict]:
+    from eyels.closed_loop import compose_config, make_payload
+
+    out = []
+    for ov in LOOP_RUNS:
+        payload, _ = make_payload(compose_config(list(ov)))
+        if scene_cfg:
+            payload["scene"] = {**payload["scene"], **scene_cfg}
+        payload["max_steps"] = int(max_steps)
+        out.append(payload)
+    return out
+
+
+def pick_steps(n_steps: int, per_episode: int, tail: int, rng: np.random.Generator) -> list[int]:
+    """``per_episode`` distinct step indices of an ``n_steps`` approach: half from anywhere, half from
+    its last ``tail`` steps (fewer when the approach is shorter)."""
+    if n_steps <= 0 or per_episode <= 0:
+        return []
+    k = min(per_episode, n_steps)
+    n_tail = k // 2
+    tail_lo = max(0, n_steps - tail)
+    picked = set(rng.choice(np.arange(tail_lo, n_steps), size=min(n_tail, n_steps - tail_lo), replace=False).tolist())
+    rest = [i for i in range(n_steps) if i not in picked]
+    picked |= set(rng.choice(rest, size=min(k - len(picked), len(rest)), replace=False).tolist())
+    return sorted(picked)
+
+
+def loop_scenes(seed: int, n_frames: int, scene_cfg: dict | None = None, per_episode: int = 6, tail: int = 10,
+                max_steps: int = 600, progress: bool = True) -> list:
+    """``n_frames`` scenes recorded from oracle closed-loop episodes (``LOOP_RUNS`` in turn).
+
+    Episode e's scene and run noise come from ``SeedSequence([seed, e, 11])``, a stream no benchmark
+    or dataset uses, so the same seed gives the same scenes. ``max_steps`` caps an episode (stuck
+    ones otherwise repeat the same cycle for 1500 frames).
+    """
+    from tqdm import tqdm
+
+    from eyels.closed_loop import EpisodeConfig, build_perception, run_episode
+    from eyels.control import make_controller
+    from eyels.robot import robot_config_from
+    from eyels.scene import sample_scene, scene_config_from
+
+    if n_frames <= 0:
+        return []
+    payloads = _payloads(scene_cfg, max_steps)
+    parts = [(make_controller(p["controller"]), build_perception(p["perception"], p["render"]),
+              EpisodeConfig(p["max_steps"], robot_config_from(p["robot"])), scene_config_from(p["scene"]))
+             for p in payloads]
+    out: list = []
+    e = 0
+    bar = tqdm(total=n_frames, desc="loop scenes", disable=not progress, leave=False)
+    while len(out) < n_frames:
+        controller, perception, ep_cfg, scfg = parts[e % len(parts)]
+        ss = np.random.SeedSequence([int(seed), e, 11])
+        scene_rng, run_rng, pick_rng = (np.random.default_rng(s) for s in ss.spawn(3))
+        rec = _Recorder(perception)
+        run_episode(sample_scene(scene_rng, scfg), controller, rec, ep_cfg, run_rng, episode=e)
+        for i in pick_steps(len(rec.scenes), per_episode, tail, pick_rng)[: n_frames - len(out)]:
+            out.append(rec.scenes[i])
+            bar.update(1)
+        e += 1
+        if e > 50 * n_frames:  # every episode ended before its first frame: nothing to record
+            raise RuntimeError("loop_scenes: the closed-loop episodes record no frames")
+    bar.close()
+    return out
