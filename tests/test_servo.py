@@ -332,3 +332,28 @@ def test_unreachable_target_is_lost_not_stuck():
     res = run_episode(scene, make_controller({"name": "servo"}), OraclePerception(),
                       EpisodeConfig(max_steps=300, robot=RobotConfig(r_max_mm=22.0)), np.random.default_rng(0))
     assert res.outcome == "lost" and "joint limit" in res.reason
+
+
+def test_retinal_floor_lies_above_both_light_ray_fits_with_measured_noise():
+    """A curved light ray sampled far from its end: the careful (linear) fit ends lower than the plain
+    (quadratic) one. With measured keypoint noise the floor's uncertainty lifts it above both; without
+    noise (oracle keypoints) or with floor_two_fits off it is the fit's own."""
+    from eyels.control.servo import ServoConfig, _ray_fit, _thresholds, _two_fits_unc
+
+    end = np.array([1.0, -2.0, -17.5])
+    w1, w2 = np.array([0.0, 0.0, -0.01]), np.array([0.0, 0.0, 1e-4])  # steeper far from the end
+    d = -np.array([80.0, 70.0, 60.0, 50.0, 40.0, 30.0])
+    P = end + d[:, None] * w1 + (d * d)[:, None] * w2
+    samples = tuple((*p, float(q), 0.0, 0.0, 0.0, 0.01, 0.001, 0.05) for p, q in zip(P, d))
+    cfg = ServoConfig()
+    th = _thresholds(cfg, 512)
+    careful, unc_c = _ray_fit(cfg, th, samples, noisy=True)
+    plain, unc_p = _ray_fit(cfg, th, samples, noisy=False)
+    assert careful.end[2] + unc_c < plain.end[2] + unc_p  # the linear fit extrapolates too low here
+    u = _two_fits_unc(cfg, th, samples, True, careful, unc_c, sigma=0.5)
+    assert careful.end[2] + u == pytest.approx(plain.end[2] + unc_p)
+    assert _two_fits_unc(cfg, th, samples, True, careful, unc_c, sigma=0.05) == unc_c  # below two_fits_sigma_px
+    off = ServoConfig(floor_two_fits=False)
+    assert _two_fits_unc(off, th, samples, True, careful, unc_c, sigma=0.5) == unc_c
+    # the plain fit already the higher: unchanged
+    assert _two_fits_unc(cfg, th, samples, False, plain, unc_p, sigma=0.5) == unc_p

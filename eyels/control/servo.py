@@ -130,6 +130,8 @@ class ServoConfig:
     shadow_gap_px: float = 40.0  # no shadow tip but shadow pixels this close to the tip (obs.info, learned perception): low
     dead_reckoning: bool = True  # a lost shadow: descend only within the last visible certificate (joints)
     second_opinion: bool = True  # retinal floor also above the light ray × camera ray end (tip model), when higher
+    floor_two_fits: bool = True  # measured keypoint noise: the retinal floor above both the careful and the plain fit
+    two_fits_sigma_px: float = 0.3  # ... above this σ (px at 1024; oracle keypoints ≈ 0: unchanged)
     parallel_sin: float = 0.1  # a light ray this close to the view direction (sine) is a degenerate light
     rough_frac: float = 0.03  # measured actuation noise (relative std of executed steps) above this: careful samples
     rough_sample_px: float = 8.0  # ... within this of the target shadow (px at 1024)
@@ -190,6 +192,8 @@ class ServoConfig:
         check(0.0 < self.rough_sample_px <= 200.0, "controller.rough_sample_px", self.rough_sample_px,
               "(0, 200] px at 1024")
         check(0.0 < self.sample_floor_mm <= 1.0, "controller.sample_floor_mm", self.sample_floor_mm, "(0, 1] mm")
+        check(0.0 <= self.two_fits_sigma_px <= 20.0, "controller.two_fits_sigma_px", self.two_fits_sigma_px,
+              "[0, 20] px at 1024")
         check(0 <= self.max_latency_frames <= 100, "controller.max_latency_frames", self.max_latency_frames,
               "[0, 100] frames")
         return self
@@ -351,6 +355,20 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
         # ends higher than the d-extrapolation, the extrapolation may be too low (a long, steep ray)
         unc = max(unc, float(res[0][2] - fit.end[2]))
     return fit, unc
+
+
+def _two_fits_unc(cfg: ServoConfig, th: _Px, samples: tuple, careful: bool, fit, unc: float, sigma: float,
+                  tip_fit=None, target=None) -> float:
+    """The height uncertainty (mm) the retinal floor adds to ``fit``'s end: ``unc``, or — with measured
+    keypoint noise ``sigma`` (px) above ``two_fits_sigma_px`` — enough to lie above the other light-ray fit
+    too (its end + its uncertainty). The careful (linear) and the plain fit can disagree by more than either's
+    uncertainty (a biased shadow tip, a curved ray); the floor then lies above both."""
+    if fit is None or not cfg.floor_two_fits or sigma <= scale_px(cfg.two_fits_sigma_px, th.size):
+        return unc
+    alt, alt_unc = _ray_fit(cfg, th, samples, not careful, tip_fit, target)
+    if alt is None or not math.isfinite(alt_unc):
+        return unc
+    return max(unc, float(alt.end[2]) + alt_unc - float(fit.end[2]))
 
 
 def _bounded(dv: np.ndarray, max_step: float) -> np.ndarray:
@@ -543,9 +561,12 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     goal = None
     floor = -math.inf
     unc_bad = careful and unc > cfg.noisy_max_unc_mm  # noisy: too few samples yet for the fit to guard or aim
+    unc_floor = unc
+    if retinal:
+        unc_floor = _two_fits_unc(cfg, th, mem.samples, careful, fit, unc, sigma, fit_tip if model_ok else None, target)
     if fit is not None and fit.n >= 3 and not unc_bad:
         # retinal: never below the ray's end + min clearance + its uncertainty; floating: not far below the goal
-        floor = float(fit.end[2]) + (cfg.min_clearance_mm + unc if retinal else -cfg.standoff_mm)
+        floor = float(fit.end[2]) + (cfg.min_clearance_mm + unc_floor if retinal else -cfg.standoff_mm)
     if fit is not None and not unc_bad:
         goal = fit.end + (np.array([0.0, 0.0, cfg.standoff_mm]) if retinal else 0.0)
         if retinal and goal[2] < floor + cfg.tol_mm:
