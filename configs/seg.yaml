@@ -24,6 +24,10 @@ data:                             # train: the training frames; eval: the frames
   frames_per_texture: 20          # frames sharing one procedural fundus texture
   ray_fraction: 0.0               # poses near the light ray through the target (the servo's final approach);
                                   # 0.35 was tried: better shadow-tip p95 there, worse medians and retinal loop
+  loop_fraction: 0.4              # the last this fraction of the frames: scenes recorded from oracle closed-loop
+                                  # approaches (paper; servo with the light moved), eyels.perception.loop_frames.
+                                  # v4 (shipped): paper x learned 200: 14 -> 24 successes, 0 contacts (RESULTS).
+                                  # mode=eval: 0 = the random-pose frames of the earlier tables, 1 = loop frames only
   synthetic_size: 128
 val:                              # held-out frames (another seed), evaluated during and after training
   seed: 90001
