@@ -45,7 +45,9 @@ Imperfect perception and robots (measured, not configured):
   before each light-ray sample, and the ray's end is where the 3-D light ray (the samples) crosses the
   camera ray through the target (exact perspective, no extrapolation in d), with a propagated
   uncertainty that raises the retinal floor. An end that stays too uncertain is never descended to
-  (abort; a light ray nearly along the view direction is reported as a degenerate light).
+  (abort; a light ray nearly along the view direction is reported as a degenerate light). With σ above
+  ``two_fits_sigma_px`` (learned keypoints sit near the noise floor, where servo can flip between the two
+  fits) the retinal floor lies above both the careful and the plain fit (``floor_two_fits``).
 - *Actuation noise* (executed steps ≠ commanded): measured from the joint readings; above
   ``rough_frac`` the light-ray samples are taken closer to the target shadow (``careful``).
 - A shadow lost mid-approach is descended on only within its last visible certificate less the
