@@ -353,6 +353,11 @@ def test_retinal_floor_lies_above_both_light_ray_fits_with_measured_noise():
     u = _two_fits_unc(cfg, th, samples, True, careful, unc_c, sigma=0.5)
     assert careful.end[2] + u == pytest.approx(plain.end[2] + unc_p)
     assert _two_fits_unc(cfg, th, samples, True, careful, unc_c, sigma=0.05) == unc_c  # below two_fits_sigma_px
+    capped = ServoConfig(two_fits_max_sigma_px=2.0)  # 1 px at 512
+    assert _two_fits_unc(capped, th, samples, True, careful, unc_c, sigma=1.5) == unc_c
+    assert _two_fits_unc(capped, th, samples, True, careful, unc_c, sigma=0.5) == u
+    with pytest.raises(ControlConfigError, match="two_fits_max_sigma_px"):
+        ServoConfig(two_fits_max_sigma_px=0.1).validate()
     off = ServoConfig(floor_two_fits=False)
     assert _two_fits_unc(off, th, samples, True, careful, unc_c, sigma=0.5) == unc_c
     # the plain fit already the higher: unchanged

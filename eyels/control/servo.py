@@ -134,6 +134,7 @@ class ServoConfig:
     second_opinion: bool = True  # retinal floor also above the light ray × camera ray end (tip model), when higher
     floor_two_fits: bool = True  # measured keypoint noise: the retinal floor above both the careful and the plain fit
     two_fits_sigma_px: float = 0.3  # ... above this σ (px at 1024; oracle keypoints ≈ 0: unchanged)
+    two_fits_max_sigma_px: float = 20.0  # ... and up to this σ (px at 1024; 20: no cap)
     parallel_sin: float = 0.1  # a light ray this close to the view direction (sine) is a degenerate light
     rough_frac: float = 0.03  # measured actuation noise (relative std of executed steps) above this: careful samples
     rough_sample_px: float = 8.0  # ... within this of the target shadow (px at 1024)
@@ -196,6 +197,8 @@ class ServoConfig:
         check(0.0 < self.sample_floor_mm <= 1.0, "controller.sample_floor_mm", self.sample_floor_mm, "(0, 1] mm")
         check(0.0 <= self.two_fits_sigma_px <= 20.0, "controller.two_fits_sigma_px", self.two_fits_sigma_px,
               "[0, 20] px at 1024")
+        check(self.two_fits_sigma_px <= self.two_fits_max_sigma_px <= 20.0, "controller.two_fits_max_sigma_px",
+              self.two_fits_max_sigma_px, "[two_fits_sigma_px, 20] px at 1024")
         check(0 <= self.max_latency_frames <= 100, "controller.max_latency_frames", self.max_latency_frames,
               "[0, 100] frames")
         return self
@@ -362,10 +365,12 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
 def _two_fits_unc(cfg: ServoConfig, th: _Px, samples: tuple, careful: bool, fit, unc: float, sigma: float,
                   tip_fit=None, target=None) -> float:
     """The height uncertainty (mm) the retinal floor adds to ``fit``'s end: ``unc``, or — with measured
-    keypoint noise ``sigma`` (px) above ``two_fits_sigma_px`` — enough to lie above the other light-ray fit
-    too (its end + its uncertainty). The careful (linear) and the plain fit can disagree by more than either's
-    uncertainty (a biased shadow tip, a curved ray); the floor then lies above both."""
-    if fit is None or not cfg.floor_two_fits or sigma <= scale_px(cfg.two_fits_sigma_px, th.size):
+    keypoint noise ``sigma`` (px) above ``two_fits_sigma_px`` and not above ``two_fits_max_sigma_px`` — enough
+    to lie above the other light-ray fit too (its end + its uncertainty). The careful (linear) and the plain
+    fit can disagree by more than either's uncertainty (a biased shadow tip, a curved ray); the floor then
+    lies above both."""
+    if (fit is None or not cfg.floor_two_fits or sigma <= scale_px(cfg.two_fits_sigma_px, th.size)
+            or sigma > scale_px(cfg.two_fits_max_sigma_px, th.size)):
         return unc
     alt, alt_unc = _ray_fit(cfg, th, samples, not careful, tip_fit, target)
     if alt is None or not math.isfinite(alt_unc):
