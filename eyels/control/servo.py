@@ -134,7 +134,7 @@ class ServoConfig:
     second_opinion: bool = True  # retinal floor also above the light ray × camera ray end (tip model), when higher
     floor_two_fits: bool = True  # measured keypoint noise: the retinal floor above both the careful and the plain fit
     two_fits_sigma_px: float = 0.3  # ... above this σ (px at 1024; oracle keypoints ≈ 0: unchanged)
-    two_fits_max_sigma_px: float = 20.0  # ... and up to this σ (px at 1024; 20, the largest allowed: no cap in practice)
+    two_fits_max_sigma_px: float = 20.0  # ... and up to this σ (px at 1024; 20, the largest allowed: no cap)
     parallel_sin: float = 0.1  # a light ray this close to the view direction (sine) is a degenerate light
     rough_frac: float = 0.03  # measured actuation noise (relative std of executed steps) above this: careful samples
     rough_sample_px: float = 8.0  # ... within this of the target shadow (px at 1024)
