@@ -568,12 +568,14 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     goal = None
     floor = -math.inf
     unc_bad = careful and unc > cfg.noisy_max_unc_mm  # noisy: too few samples yet for the fit to guard or aim
-    unc_floor = unc
-    if retinal:
-        unc_floor = _two_fits_unc(cfg, th, mem.samples, careful, fit, unc, sigma, fit_tip if model_ok else None, target)
     if fit is not None and fit.n >= 3 and not unc_bad:
         # retinal: never below the ray's end + min clearance + its uncertainty; floating: not far below the goal
-        floor = float(fit.end[2]) + (cfg.min_clearance_mm + unc_floor if retinal else -cfg.standoff_mm)
+        if retinal:
+            unc_floor = _two_fits_unc(cfg, th, mem.samples, careful, fit, unc, sigma,
+                                      fit_tip if model_ok else None, target)
+            floor = float(fit.end[2]) + cfg.min_clearance_mm + unc_floor
+        else:
+            floor = float(fit.end[2]) - cfg.standoff_mm
     if fit is not None and not unc_bad:
         goal = fit.end + (np.array([0.0, 0.0, cfg.standoff_mm]) if retinal else 0.0)
         if retinal and goal[2] < floor + cfg.tol_mm:

@@ -90,7 +90,8 @@ def _render_frames(spec: dict, progress: bool) -> FrameSet:
     from eyels.render import Renderer, render_config_from
     from eyels.scene import episode_rng, sample_scene, scene_config_from
 
-    scfg = scene_config_from(spec["scene"]) if spec["scene"] else scene_config_from({"image_size": spec["size"]})
+    scene_dict = spec["scene"] or {"image_size": spec["size"]}
+    scfg = scene_config_from(scene_dict)
     renderer = Renderer(render_config_from(spec["render"] or None))
     n = spec["n"]
     imgs = masks = None
@@ -101,7 +102,7 @@ def _render_frames(spec: dict, progress: bool) -> FrameSet:
     if n_loop:
         from eyels.perception.loop_frames import loop_scenes
 
-        loop = loop_scenes(spec["seed"], n_loop, spec["scene"] or {"image_size": spec["size"]}, progress=progress)
+        loop = loop_scenes(spec["seed"], n_loop, scene_dict, progress=progress)
     for k in tqdm(range(n), desc=f"render seed {spec['seed']}", disable=not progress, leave=False):
         rng = episode_rng(spec["seed"], k)
         if k >= n - n_loop:
