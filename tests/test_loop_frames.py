@@ -45,3 +45,42 @@ def test_frame_set_loop_fraction(tmp_path):
     assert np.array_equal(plain.images[:2], mixed.images[:2])
     assert not np.array_equal(plain.images[2:], mixed.images[2:])
     assert mixed.masks.shape == plain.masks.shape and (mixed.masks[2:] == 1).any()
+
+
+def _tiny_ckpt(path, seed: int):
+    import torch
+
+    from eyels.perception.model import build_model
+    from eyels.perception.segmenter import save_checkpoint
+
+    torch.manual_seed(seed)
+    cfg = {"name": "unet", "channels": [8, 16], "unshuffle": 4, "enc_convs": 1, "dec_convs": 1}
+    save_checkpoint(path, build_model(**cfg), cfg, 128)
+    return path
+
+
+def test_loop_runs_replace_the_recorded_runs_and_learned_runs_key_on_their_checkpoint(tmp_path):
+    from eyels.perception.loop_frames import runs_key
+
+    paper = [["perception=oracle", "controller=paper"]]
+    a = loop_scenes(3, 12, {"image_size": 256}, progress=False, runs=paper)
+    default = loop_scenes(3, 12, {"image_size": 256}, progress=False)
+    tips = lambda ss: np.array([s.tip for s in ss])  # noqa: E731
+    # episode 0 is the paper's in both; episode 1 is the servo's only in the default runs
+    assert np.array_equal(tips(a[:6]), tips(default[:6])) and not np.array_equal(tips(a[6:]), tips(default[6:]))
+    with pytest.raises(ValueError, match="loop_runs"):
+        loop_scenes(3, 6, {"image_size": 256}, progress=False, runs=["perception=oracle"])
+    with pytest.raises(ValueError, match="empty"):
+        runs_key([])
+    k1, k2 = _tiny_ckpt(tmp_path / "a.pt", 0), _tiny_ckpt(tmp_path / "b.pt", 1)
+    learned = lambda p: [["perception=learned", "controller=servo", f"perception.checkpoint={p}"]]  # noqa: E731
+    assert runs_key(paper) == [[paper[0], None]]
+    assert runs_key(learned(k1))[0][1] != runs_key(learned(k2))[0][1]
+    assert runs_key(learned(k1)) == runs_key(learned(k1))
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        runs_key(learned(tmp_path / "missing.pt"))
+    # recorded with the learned loop: the net's own (here untrained) errors steer the approach
+    servo = [["perception=oracle", "controller=servo"]]
+    ls = loop_scenes(3, 6, {"image_size": 256}, progress=False, runs=learned(k1), max_steps=60)
+    os_ = loop_scenes(3, 6, {"image_size": 256}, progress=False, runs=servo, max_steps=60)
+    assert len(ls) == 6 and not np.array_equal(tips(ls), tips(os_))

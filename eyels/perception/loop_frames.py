@@ -8,9 +8,17 @@ the training frames (``data.loop_fraction``) are scenes recorded while oracle-pe
 run — the paper's controller, and the servo with the light moved — on scenes of their own seed
 stream (never the benchmark's). Each episode gives a few frames: some from anywhere along its
 approach, some from its last steps.
+
+``data.loop_runs`` replaces the recorded runs. A run with ``perception=learned`` records the poses
+the *learned* loop visits — where a segmenter's own errors take it (the shadow tip hidden at the
+target's shadow, a cycle of holds) — with the renderer's exact labels: one DAgger round. Its frames
+then depend on that checkpoint, whose digest is part of the frame cache's key.
 """
 
 from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -19,6 +27,41 @@ LOOP_RUNS: tuple[tuple[str, ...], ...] = (
     ("perception=oracle", "controller=paper"),
     ("perception=oracle", "controller=servo", "light_control=auto"),
 )
+
+
+def _runs(runs: Sequence[Sequence[str]] | None) -> tuple[tuple[str, ...], ...]:
+    """``runs`` (None: ``LOOP_RUNS``) as a tuple of override tuples, checked."""
+    if runs is None:
+        return LOOP_RUNS
+    out = []
+    for r in runs:
+        if isinstance(r, str) or not all(isinstance(o, str) for o in r):
+            raise ValueError(f"data.loop_runs entry {r!r}: each run is a list of closed-loop overrides, "
+                             "e.g. [perception=oracle, controller=paper]")
+        out.append(tuple(r))
+    if not out:
+        raise ValueError("data.loop_runs is empty; give at least one run (or null for the default runs)")
+    return tuple(out)
+
+
+def runs_key(runs: Sequence[Sequence[str]] | None) -> list:
+    """What identifies the recorded runs' frames: their overrides, and the sha1 of the segmenter
+    checkpoint of every run with learned perception (its frames follow that net's errors)."""
+    from eyels.closed_loop import compose_config
+    from eyels.perception.learned import resolve_checkpoint
+
+    key = []
+    for ov in _runs(runs):
+        per = compose_config(list(ov)).perception
+        digest = None
+        if "LearnedPerception" in str(per.get("_target_", "")) and per.get("masks", "net") == "net":
+            path = resolve_checkpoint(per.checkpoint)
+            if not path.is_file():
+                raise FileNotFoundError(f"data.loop_runs {list(ov)}: segmenter checkpoint {str(path)!r} not found; "
+                                        "train one first or drop the learned run")
+            digest = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+        key.append([list(ov), digest])
+    return key
 
 
 class _Recorder:
@@ -39,11 +82,11 @@ class _Recorder:
         return self.inner.observe(scene, rng)
 
 
-def _payloads(scene_cfg: dict | None, max_steps: int) -> list[dict]:
+def _payloads(scene_cfg: dict | None, max_steps: int, runs=None) -> list[dict]:
     from eyels.closed_loop import compose_config, make_payload
 
     out = []
-    for ov in LOOP_RUNS:
+    for ov in _runs(runs):
         payload, _ = make_payload(compose_config(list(ov)))
         if scene_cfg:
             payload["scene"] = {**payload["scene"], **scene_cfg}
@@ -67,8 +110,8 @@ def pick_steps(n_steps: int, per_episode: int, tail: int, rng: np.random.Generat
 
 
 def loop_scenes(seed: int, n_frames: int, scene_cfg: dict | None = None, per_episode: int = 6, tail: int = 10,
-                max_steps: int = 600, progress: bool = True) -> list:
-    """``n_frames`` scenes recorded from oracle closed-loop episodes (``LOOP_RUNS`` in turn).
+                max_steps: int = 600, progress: bool = True, runs: Sequence[Sequence[str]] | None = None) -> list:
+    """``n_frames`` scenes recorded from closed-loop episodes of ``runs`` (None: ``LOOP_RUNS``) in turn.
 
     Episode e's scene and run noise come from ``SeedSequence([seed, e, 11])``, a stream no benchmark
     or dataset uses, so the same seed gives the same scenes. ``max_steps`` caps an episode (stuck
@@ -83,7 +126,7 @@ def loop_scenes(seed: int, n_frames: int, scene_cfg: dict | None = None, per_epi
 
     if n_frames <= 0:
         return []
-    payloads = _payloads(scene_cfg, max_steps)
+    payloads = _payloads(scene_cfg, max_steps, runs)
     parts = [(make_controller(p["controller"]), build_perception(p["perception"], p["render"]),
               EpisodeConfig(p["max_steps"], robot_config_from(p["robot"])), scene_config_from(p["scene"]))
              for p in payloads]

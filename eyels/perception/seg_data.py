@@ -47,13 +47,14 @@ def _key(d: dict) -> str:
 def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = None,
               render_cfg: dict | None = None, cache_dir: str | Path | None = None, size: int = 512,
               progress: bool = True, frames_per_texture: int = 20, ray_fraction: float = 0.0,
-              loop_fraction: float = 0.0) -> FrameSet:
+              loop_fraction: float = 0.0, loop_runs=None) -> FrameSet:
     """``num_frames`` frames from ``source`` ('render' | 'synthetic') with ``seed``; cached if ``cache_dir``.
 
     Rendered frames share a fundus texture in runs of ``frames_per_texture`` (a new texture costs
     ~0.3 s, a frame with a cached one ~12 ms); every run of a different seed has its own textures.
     The last ``loop_fraction`` of the rendered frames are scenes recorded from oracle closed-loop
-    approaches (``eyels.perception.loop_frames``), each with its own texture.
+    approaches (``eyels.perception.loop_frames``; ``loop_runs`` None: its default runs), each with its
+    own texture.
     """
     for name, v in (("ray_fraction", ray_fraction), ("loop_fraction", loop_fraction)):
         if not 0.0 <= float(v) <= 1.0:
@@ -69,6 +70,10 @@ def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = 
             "fpt": int(frames_per_texture), "ray": float(ray_fraction)}
     if loop_fraction > 0.0:  # (0: the key of the frame sets made before this option)
         spec["loop"] = float(loop_fraction)
+        if loop_runs is not None:  # (None: the key of the frame sets made before this option)
+            from eyels.perception.loop_frames import runs_key
+
+            spec["loop_runs"] = runs_key(loop_runs)
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"{source}-s{seed}-n{num_frames}-{_key(spec)}.npz"
@@ -102,7 +107,8 @@ def _render_frames(spec: dict, progress: bool) -> FrameSet:
     if n_loop:
         from eyels.perception.loop_frames import loop_scenes
 
-        loop = loop_scenes(spec["seed"], n_loop, scene_dict, progress=progress)
+        runs = None if "loop_runs" not in spec else [ov for ov, _ in spec["loop_runs"]]
+        loop = loop_scenes(spec["seed"], n_loop, scene_dict, progress=progress, runs=runs)
     for k in tqdm(range(n), desc=f"render seed {spec['seed']}", disable=not progress, leave=False):
         rng = episode_rng(spec["seed"], k)
         if k >= n - n_loop:

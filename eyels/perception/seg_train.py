@@ -52,7 +52,13 @@ def _frames(cfg: DictConfig, seed: int, n: int, progress: bool = True) -> FrameS
                      else int(cfg.data.get("synthetic_size", 128)), progress=progress,
                      frames_per_texture=int(cfg.data.get("frames_per_texture", 20)),
                      ray_fraction=float(cfg.data.get("ray_fraction", 0.0)),
-                     loop_fraction=float(cfg.data.get("loop_fraction", 0.0)))
+                     loop_fraction=float(cfg.data.get("loop_fraction", 0.0)),
+                     loop_runs=_loop_runs(cfg.data.get("loop_runs")))
+
+
+def _loop_runs(v):
+    """``data.loop_runs``: null, or a list of override lists (plain Python lists)."""
+    return None if v is None else OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
 
 
 def _class_weights(w) -> torch.Tensor | None:
