@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from eyels.perception.features import (FeatureConfig, _line_from_stub, boundary_points, extract_features,
-                                       extract_line, fit_circle, observation_from_features)
+from eyels.perception.features import (CANNULA_SHADOW, TARGET_SHADOW, FeatureConfig, _line_from_stub,
+                                       boundary_points, claim_for_cannula_shadow, extract_features, extract_line,
+                                       fit_circle, observation_from_features, target_shadow_region)
 from eyels.perception.marks import HandMarks
 
 
@@ -118,6 +119,44 @@ def test_occluded_edges_are_not_used():
     vis = sh & ~occ
     f = extract_line(vis, _trocar(tip, 0.0), occluder=occ)
     assert f is not None and np.linalg.norm(f.tip - tip) < 1.0
+
+
+def _disc(size, c, r):
+    yy, xx = np.mgrid[0:size, 0:size].astype(float)
+    return np.hypot(xx - c[0], yy - c[1]) <= r
+
+
+def test_target_shadow_region_is_the_component_at_the_mark():
+    lab = np.zeros((256, 256), np.uint8)
+    lab[_disc(256, (100, 100), 8)] = TARGET_SHADOW
+    lab[_disc(256, (200, 60), 5)] = TARGET_SHADOW
+    reg = target_shadow_region(lab, (104, 112), 10.0)  # the mark just outside the blob, as the shadow of its centre
+    assert reg is not None and reg[100, 100] and not reg[60, 200]
+    assert target_shadow_region(lab, (150, 150), 10.0) is None
+    assert target_shadow_region(np.zeros_like(lab), (100, 100), 10.0) is None
+
+
+def test_the_cannula_shadows_cap_called_target_shadow_is_claimed_back():
+    # the segmenter calls the cap of the cannula shadow target shadow where it runs into the target's shadow
+    tip = np.array([300.0, 250.0])
+    sh = capsule(512, tip, 0.0, 14, 220)
+    static = _disc(512, (318.0, 268.0), 9)  # the target's shadow, taken before the cannula shadow came
+    far = _disc(512, (100.0, 420.0), 7)  # another dark blob called target shadow, not touching the cannula shadow
+    net = np.zeros((512, 512), np.uint8)
+    net[sh] = CANNULA_SHADOW
+    net[sh & (np.mgrid[0:512, 0:512][1] > 296)] = TARGET_SHADOW  # the cap's front
+    net[static] = TARGET_SHADOW
+    net[far] = TARGET_SHADOW
+    trocar = _trocar(tip, 0.0)
+    assert extract_features(net, trocar, blobs=False).shadow is None or \
+        np.linalg.norm(extract_features(net, trocar, blobs=False).shadow.tip - tip) > 2.0
+    fixed = claim_for_cannula_shadow(net, static)
+    assert (fixed[static] == TARGET_SHADOW).all() and (fixed[far] == TARGET_SHADOW).all()
+    assert (fixed[sh & ~static] == CANNULA_SHADOW).all()
+    # the edges against the target's shadow are no shadow edges: the tip from the rest of the cap
+    f = extract_features(fixed, trocar, blobs=False, shadow_occluder=static).shadow
+    assert f is not None and np.linalg.norm(f.tip - tip) < 1.0
+    assert claim_for_cannula_shadow(net, static | sh | far) is net  # nothing outside the region: unchanged
 
 
 def test_fit_circle_and_boundary_points():

@@ -80,6 +80,24 @@ def test_truth_masks_and_the_shadow_gap():
         LearnedPerception(masks="magic")
 
 
+def test_static_target_shadow_region_is_taken_once_per_marks():
+    p = _perception(masks="truth", checkpoint="-", static_target_shadow=True)
+    for k in range(20):  # a floating target whose shadow is in view
+        rng = episode_rng(5, k)
+        scene = sample_scene(rng, SceneConfig())
+        if scene.target.kind == "floating":
+            p.reset(scene, rng)
+            p.observe(scene, np.random.default_rng(0))
+            if p._ts_region is not None:
+                break
+    assert p._ts_taken and p._ts_region is not None and p._ts_region.sum() > 20
+    region = p._ts_region
+    p.observe(scene, np.random.default_rng(1))
+    assert p._ts_region is region  # kept, not re-taken every frame
+    p.reset(scene, rng)
+    assert p._ts_region is None and not p._ts_taken  # new marks: taken again from the next frame
+
+
 def test_errors(tiny_ckpt, tmp_path):
     with pytest.raises(SegmenterError, match="not found"):
         LearnedPerception(checkpoint=str(tmp_path / "missing.pt"))

@@ -389,12 +389,14 @@ def _line_from_stub(comp: np.ndarray, occluder: np.ndarray | None, fov: tuple[fl
 
 def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, float, float] | None = None,
                      cfg: FeatureConfig = FeatureConfig(), blobs: bool = True,
-                     logits: np.ndarray | None = None) -> Features:
+                     logits: np.ndarray | None = None, shadow_occluder: np.ndarray | None = None) -> Features:
     """All features of a (H, W) label mask (DESIGN §2 classes); ``trocar`` (col, row) px.
 
     ``blobs=False`` skips the target / target-shadow centroids (hand-marked in the closed loop).
     ``logits``: the (H, W, C) frame logits the labels came from; their class margins place the edges
     at sub-pixel positions (without them an edge sits midway between its two pixels).
+    ``shadow_occluder``: pixels besides the cannula whose edges with the cannula shadow are no shadow
+    edges (the target in front of it, the target's own shadow under it: dark on dark).
     """
     labels = np.asarray(labels)
     if labels.ndim != 2:
@@ -409,7 +411,8 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
         return lambda y0, y1, x0, x1: class_margin(logits[y0:y1, x0:x1], c)
 
     tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale, score=score(CANNULA))
-    sh = extract_line(labels == CANNULA_SHADOW, trocar, occluder=can, elliptic_cap=cfg.shadow_ellipse, fov=fov,
+    occ = can if shadow_occluder is None else can | shadow_occluder
+    sh = extract_line(labels == CANNULA_SHADOW, trocar, occluder=occ, elliptic_cap=cfg.shadow_ellipse, fov=fov,
                       cfg=cfg, scale=scale, score=score(CANNULA_SHADOW))
     if not blobs:
         return Features(tip, sh, None, None)
@@ -417,6 +420,42 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
     tgt = blob_centroid(labels == TARGET, amin)
     tsh = blob_centroid(labels == TARGET_SHADOW, amin)
     return Features(tip, sh, tgt, tsh)
+
+
+def target_shadow_region(labels: np.ndarray, point, max_dist_px: float) -> np.ndarray | None:
+    """The target-shadow component of ``labels`` that contains the marked target-shadow ``point``
+    (col, row) or lies within ``max_dist_px`` of it (the nearest), as a boolean mask; None if none."""
+    m = np.ascontiguousarray(labels == TARGET_SHADOW, dtype=np.uint8)
+    n, lab = cv2.connectedComponents(m, connectivity=8)
+    if n <= 1:
+        return None
+    rows, cols = np.nonzero(lab)
+    d = np.hypot(cols - float(point[0]), rows - float(point[1]))
+    k = int(np.argmin(d))
+    if d[k] > max_dist_px:
+        return None
+    return lab == lab[rows[k], cols[k]]
+
+
+def claim_for_cannula_shadow(labels: np.ndarray, static: np.ndarray) -> np.ndarray:
+    """``labels`` with the target-shadow pixels outside ``static`` (the target shadow's region, which does
+    not move while the light and the target stay) that touch the cannula shadow relabelled cannula shadow.
+
+    Both shadows are equally dark, so where the cannula's shadow runs into the target's a segmenter may
+    call the cannula shadow's cap target shadow; the static region says which part cannot be.
+    """
+    extra = (labels == TARGET_SHADOW) & ~static
+    if not extra.any() or not (labels == CANNULA_SHADOW).any():
+        return labels
+    both = np.ascontiguousarray(extra | (labels == CANNULA_SHADOW), dtype=np.uint8)
+    n, lab = cv2.connectedComponents(both, connectivity=8)
+    touching = np.unique(lab[labels == CANNULA_SHADOW])
+    claim = extra & np.isin(lab, touching[touching > 0])
+    if not claim.any():
+        return labels
+    out = labels.copy()
+    out[claim] = CANNULA_SHADOW
+    return out
 
 
 def observation_from_features(f: Features, marks: HandMarks, size: int, **info) -> Observation:

@@ -11,11 +11,13 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from eyels import geometry as g
 from eyels.config_keys import known_fields
-from eyels.perception.features import CANNULA_SHADOW, FeatureConfig, extract_features, observation_from_features
+from eyels.perception.features import (CANNULA_SHADOW, TARGET, FeatureConfig, claim_for_cannula_shadow,
+                                       extract_features, observation_from_features, target_shadow_region)
 from eyels.perception.marks import hand_marks
 from eyels.perception.observation import Observation
 from eyels.perception.segmenter import Segmenter, SegmenterError
@@ -49,16 +51,20 @@ class LearnedPerception:
     :class:`~eyels.perception.features.FeatureConfig`; ``render_cfg``: the renderer's settings (the
     closed loop passes ``cfg.render``). ``masks``: 'net' (the segmenter's) | 'truth' (the renderer's exact
     label mask: the mask → tip extraction alone, as if the segmenter were perfect; no checkpoint is loaded).
+    ``static_target_shadow``: the target shadow's region is taken from the first frame after the marks
+    (its component at the marked point); later target-shadow pixels outside it that touch the cannula
+    shadow are cannula shadow (:func:`~eyels.perception.features.claim_for_cannula_shadow`), and the
+    cannula shadow's edges against it or the target are not used for its tip.
     """
 
     def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 1,
                  onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
                  probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None,
-                 masks: str = "net", **_ignored):
+                 masks: str = "net", static_target_shadow: bool = False, **_ignored):
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
                                          "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
-                                         "features, masks")
+                                         "features, masks, static_target_shadow")
         if masks not in MASK_SOURCES:
             raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
         if trocar not in TROCAR_MODES:
@@ -79,6 +85,9 @@ class LearnedPerception:
         self.mark_error_px = float(mark_error_px)
         self.probe_span_deg = float(probe_span_deg)
         self.trocar_override: np.ndarray | None = None
+        self.static_target_shadow = bool(static_target_shadow)
+        self._ts_region: np.ndarray | None = None  # static_target_shadow: dilated region, once taken
+        self._ts_taken = False
         self._marks = None
         self._key = None
         self.timings = {"render": 0.0, "segment": 0.0, "features": 0.0, "frames": 0}
@@ -91,6 +100,7 @@ class LearnedPerception:
         self._fov = (float(cam.center), float(cam.center), float(g.fov_radius_px(cam, scene.visible_radius,
                                                                                   scene.eye_radius)))
         self._key = (scene.camera, scene.light, scene.rcm, scene.target)
+        self._ts_region, self._ts_taken = None, False
 
     def set_trocar(self, trocar_px) -> None:
         """Use ``trocar_px`` (e.g. a least-squares estimate) as the trocar from now on."""
@@ -110,7 +120,11 @@ class LearnedPerception:
             from dataclasses import replace
 
             marks = replace(marks, trocar=self.trocar_override)
-        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=self.fcfg, blobs=False)
+        occ = None
+        if self.static_target_shadow:
+            labels, occ = self._static_target_shadow(labels, marks, scene.camera.size)
+        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=self.fcfg, blobs=False,
+                                 shadow_occluder=occ)
         gap = shadow_gap_px(labels, feats)
         t3 = time.perf_counter()
         tm = self.timings
@@ -119,6 +133,21 @@ class LearnedPerception:
         tm["features"] += t3 - t2
         tm["frames"] += 1
         return observation_from_features(feats, marks, scene.camera.size, shadow_gap_px=gap)
+
+
+    def _static_target_shadow(self, labels: np.ndarray, marks, size: int):
+        """``static_target_shadow``: (labels with the cannula shadow's claimed pixels, its extra occluder)."""
+        if not self._ts_taken:  # the first frame after the marks: the target shadow's region
+            self._ts_taken = True
+            s = size / 1024.0
+            region = target_shadow_region(labels, marks.target_shadow, 40.0 * s)
+            if region is not None:
+                k = max(int(round(4.0 * s)), 1)
+                self._ts_region = cv2.dilate(region.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)) > 0
+        if self._ts_region is None:
+            return labels, labels == TARGET
+        labels = claim_for_cannula_shadow(labels, self._ts_region)
+        return labels, self._ts_region | (labels == TARGET)
 
 
 def shadow_gap_px(labels: np.ndarray, feats, min_px: int = 20) -> float | None:
