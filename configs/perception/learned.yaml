@@ -9,8 +9,10 @@ onnx_path: null           # cache the exported ONNX model here (null: in memory)
 trocar: given             # given (hand-marked) | estimated (least squares from probing lines)
 mark_error_px: 0.0        # Gaussian error of the hand marks (px of the actual frame)
 probe_span_deg: 1.0       # trocar probing: azimuth ± this span
-static_target_shadow: true   # the target shadow's region from the first frame: target-shadow pixels outside it
-                          # that touch the cannula shadow are cannula shadow (both are dark; the net mixes them)
+static_target_shadow: false  # the target shadow's region from the first frame: target-shadow pixels outside it
+                          # that touch the cannula shadow are cannula shadow (both are dark; the net mixes them).
+                          # true: servo x learned 500 422 -> 428, |dz| 0.065 -> 0.044 mm; but paper 200 24 -> 21 and
+                          # metric 500 187 -> 173 (docs/RESULTS.md), so off by default
 features:                 # overrides of eyels.perception.features.FeatureConfig (px at 1024)
   # accept a shadow cap seen on one side only (under the cannula, at the rim) from 45° of arc (library
   # default 100°): less accurate (GT masks: shadow-tip p95 2.5 px instead of 1.3) but the shadow is lost
