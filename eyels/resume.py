@@ -27,7 +27,9 @@ def _code_digest() -> str:
     return h.hexdigest()
 
 
-def _checkpoint_digest(perception: dict) -> str | None:
+def checkpoint_digest(perception: dict) -> str | None:
+    """sha1 (hex) of the segmenter checkpoint a perception config loads; None if it loads none or the
+    file is missing."""
     ckpt = perception.get("checkpoint")
     if not ckpt or perception.get("masks", "net") == "truth":
         return None
@@ -40,7 +42,7 @@ def _checkpoint_digest(perception: dict) -> str | None:
 def run_key(payload: dict) -> str:
     """16 hex digits naming what determines every episode's result (payload, code, checkpoint)."""
     spec = {"payload": payload, "code": _code_digest(),
-            "checkpoint": _checkpoint_digest(dict(payload.get("perception") or {}))}
+            "checkpoint": checkpoint_digest(dict(payload.get("perception") or {}))}
     return hashlib.sha1(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

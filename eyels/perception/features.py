@@ -445,11 +445,11 @@ def claim_for_cannula_shadow(labels: np.ndarray, static: np.ndarray) -> np.ndarr
     call the cannula shadow's cap target shadow; the static region says which part cannot be.
     """
     extra = (labels == TARGET_SHADOW) & ~static
-    if not extra.any() or not (labels == CANNULA_SHADOW).any():
+    cs = labels == CANNULA_SHADOW
+    if not extra.any() or not cs.any():
         return labels
-    both = np.ascontiguousarray(extra | (labels == CANNULA_SHADOW), dtype=np.uint8)
-    n, lab = cv2.connectedComponents(both, connectivity=8)
-    touching = np.unique(lab[labels == CANNULA_SHADOW])
+    _, lab = cv2.connectedComponents(np.ascontiguousarray(extra | cs, dtype=np.uint8), connectivity=8)
+    touching = np.unique(lab[cs])
     claim = extra & np.isin(lab, touching[touching > 0])
     if not claim.any():
         return labels

@@ -134,7 +134,6 @@ class LearnedPerception:
         tm["frames"] += 1
         return observation_from_features(feats, marks, scene.camera.size, shadow_gap_px=gap)
 
-
     def _static_target_shadow(self, labels: np.ndarray, marks, size: int):
         """``static_target_shadow``: (labels with the cannula shadow's claimed pixels, its extra occluder)."""
         if not self._ts_taken:  # the first frame after the marks: the target shadow's region

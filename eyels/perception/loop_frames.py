@@ -17,7 +17,6 @@ then depend on that checkpoint, whose digest is part of the frame cache's key.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Sequence
 
 import numpy as np
@@ -47,20 +46,21 @@ def _runs(runs: Sequence[Sequence[str]] | None) -> tuple[tuple[str, ...], ...]:
 def runs_key(runs: Sequence[Sequence[str]] | None) -> list:
     """What identifies the recorded runs' frames: their overrides, and the sha1 of the segmenter
     checkpoint of every run with learned perception (its frames follow that net's errors)."""
+    from omegaconf import OmegaConf
+
     from eyels.closed_loop import compose_config
     from eyels.perception.learned import resolve_checkpoint
+    from eyels.resume import checkpoint_digest
 
     key = []
     for ov in _runs(runs):
-        per = compose_config(list(ov)).perception
-        digest = None
-        if "LearnedPerception" in str(per.get("_target_", "")) and per.get("masks", "net") == "net":
-            path = resolve_checkpoint(per.checkpoint)
-            if not path.is_file():
-                raise FileNotFoundError(f"data.loop_runs {list(ov)}: segmenter checkpoint {str(path)!r} not found; "
-                                        "train one first or drop the learned run")
-            digest = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
-        key.append([list(ov), digest])
+        per = OmegaConf.to_container(compose_config(list(ov)).perception, resolve=True)
+        digest = checkpoint_digest(per)
+        if digest is None and per.get("checkpoint") and per.get("masks", "net") == "net":
+            raise FileNotFoundError(f"data.loop_runs {list(ov)}: segmenter checkpoint "
+                                    f"{str(resolve_checkpoint(per['checkpoint']))!r} not found; "
+                                    "train one first or drop the learned run")
+        key.append([list(ov), None if digest is None else digest[:16]])
     return key
 
 
@@ -71,11 +71,8 @@ class _Recorder:
         self.inner = inner
         self.scenes: list = []
 
-    def __getattr__(self, name):
+    def __getattr__(self, name):  # reset, renderer, ...: the inner perception's
         return getattr(self.inner, name)
-
-    def reset(self, scene, rng) -> None:
-        self.inner.reset(scene, rng)
 
     def observe(self, scene, rng=None):
         self.scenes.append(scene)
