@@ -182,6 +182,13 @@ def test_every_config_composes():
     b = compose_config(["experiment=paper_oracle"])
     assert b.eval.num_targets == 1926 and b.eval.seed == 1926 and b.eval.benchmark
     assert compose_config(["experiment=paper_oracle_no_occlusion"]).perception.occlusion is False
+    c = compose_config(["experiment=servo_learned_calibrated"])
+    assert c.controller.name == "servo" and c.perception._target_.endswith("LearnedPerception") and c.eval.benchmark
+    assert c.perception.shadow_tip_bias_px > 0 and c.perception.static_target_shadow
+    assert c.controller.two_fits_max_alt_unc_mm > 0
+    from eyels.closed_loop import make_payload
+
+    make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)
 
 
 def test_bad_eval_config_fails_early(tmp_path):

@@ -98,6 +98,36 @@ def test_static_target_shadow_region_is_taken_once_per_marks():
     assert p._ts_region is None and not p._ts_taken  # new marks: taken again from the next frame
 
 
+def test_shadow_tip_bias_moves_floating_targets_band_tips_back_along_the_shadow():
+    plain = _perception(masks="truth", checkpoint="-")
+    biased = _perception(masks="truth", checkpoint="-", shadow_tip_bias_px=3.0)
+    from eyels.perception.seg_data import sample_pose_variety
+
+    seen = set()
+    for k in range(80):  # a floating and a retinal target, each with a pose whose shadow tip is seen from its band
+        rng = episode_rng(9, k)
+        scene = sample_pose_variety(rng, sample_scene(rng, SceneConfig()))
+        if scene.target.kind in seen:
+            continue
+        plain.reset(scene, rng)
+        a = plain.observe(scene, np.random.default_rng(0))
+        if a.shadow_tip is None or a.info["shadow_stub"]:
+            continue
+        seen.add(scene.target.kind)
+        biased.reset(scene, rng)
+        b = biased.observe(scene, np.random.default_rng(0))
+        np.testing.assert_allclose(a.tip, b.tip)  # the cannula tip stays
+        if scene.target.kind == "floating":
+            # 3 px at 1024 is 1.5 px of the 512 px frame, against the shadow's direction
+            np.testing.assert_allclose(np.asarray(a.shadow_tip) - np.asarray(b.shadow_tip),
+                                       1.5 * np.asarray(a.shadow_dir), atol=1e-9)
+        else:  # retinal targets keep the raw tip (the safe side of the extrapolated retina)
+            np.testing.assert_allclose(a.shadow_tip, b.shadow_tip)
+    assert seen == {"floating", "retinal"}
+    with pytest.raises(LearnedPerceptionError, match="shadow_tip_bias_px"):
+        LearnedPerception(masks="truth", shadow_tip_bias_px=50.0)
+
+
 def test_errors(tiny_ckpt, tmp_path):
     with pytest.raises(SegmenterError, match="not found"):
         LearnedPerception(checkpoint=str(tmp_path / "missing.pt"))

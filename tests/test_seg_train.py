@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
@@ -118,3 +119,39 @@ def test_cli_smoke(tmp_path):
                        timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert (tmp_path / "s.pt").is_file() and (tmp_path / "o" / "metrics.json").is_file()
+
+
+def test_eval_reports_the_signed_tip_bias_along_the_line():
+    """``along_median``: a segmenter whose shadow reaches 2 px too far (the mask united with itself moved
+    2 px along the shadow's direction) places the shadow tip 2 px beyond the truth; exact masks on it."""
+    import cv2
+
+    from eyels.perception.features import extract_line
+    from eyels.perception.seg_data import KEYPOINT_ORDER, frame_set
+    from eyels.perception.seg_train import evaluate_frames
+
+    fs = frame_set("render", 3, 12, progress=False, frames_per_texture=12)
+    trocar = KEYPOINT_ORDER.index("trocar")
+
+    def seg(shift):
+        order = iter(range(len(fs)))  # evaluate_frames segments the frames in order
+
+        def fn(image):
+            k = next(order)
+            assert np.array_equal(image, fs.images[k])
+            lab = fs.masks[k].copy()
+            sh = (lab == 2).astype(np.uint8)
+            line = extract_line(sh > 0, fs.keypoints[k, trocar, :2], fov=tuple(fs.fov[k]))
+            if shift and line is not None:
+                dx, dy = shift * line.direction
+                moved = cv2.warpAffine(sh, np.float32([[1, 0, dx], [0, 1, dy]]), sh.shape[::-1], flags=cv2.INTER_NEAREST)
+                lab[(moved > 0) & (lab == 0)] = 2
+            return np.eye(5, dtype=np.float32)[lab] * 10.0
+        return fn
+
+    exact = evaluate_frames(seg(0.0), fs, full=False)
+    long = evaluate_frames(seg(2.0), fs, full=False)
+    assert exact["shadow_tip_px"]["n"] >= 3
+    assert abs(exact["shadow_tip_px"]["along_median"]) < 0.5
+    assert 1.5 < long["shadow_tip_px"]["along_median"] - exact["shadow_tip_px"]["along_median"] < 2.5
+    assert long["tip_px"]["along_median"] == exact["tip_px"]["along_median"]  # the cannula's unchanged

@@ -244,6 +244,32 @@ def test_endgame_never_goes_below_the_floor():
     assert mem.goal[2] == pytest.approx(end[2] + CFG.standoff_mm, abs=1e-3)
 
 
+def test_a_light_ray_fit_too_uncertain_to_guard_licenses_no_descent():
+    """Mid-slide with measured noise and a light-ray fit too uncertain to set a retinal floor: the descent
+    is the visible gap's certificate, not unbounded (benchmark episode 255 touched the retina that way)."""
+    from eyels.control.servo import _ray_fit, _thresholds
+
+    cfg = ServoConfig(noise_px=2.0)  # expected keypoint noise: servo is noisy and careful
+    v = rcm.tip_offset(JOINTS)
+    end, w1 = v - np.array([0.0, 0.0, 4.0]), np.array([0.0, 0.0, -0.15])  # a steep ray, sampled far from its end
+    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02) for d in (-40.0, -30.0, -20.0))
+    fit, unc = _ray_fit(cfg, _thresholds(cfg, 512), samples, noisy=True)
+    assert fit is not None and fit.n == 3 and unc > cfg.noisy_max_unc_mm
+    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
+    mem = dataclasses.replace(_probed_memory(), B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True,
+                              samples=samples, phase="slide")
+    target = np.array([260.0, 280.0])  # retinal: the target shadow on the target
+    u_t = (target - np.array([297.0, 25.0])) / np.linalg.norm(target - np.array([297.0, 25.0]))
+    shadow = target + 20.0 * u_t  # beyond the target shadow along the light line: the servo wants to descend
+    cmd, _ = decide(cfg, _obs(tip=(255.0, 288.0), shadow=tuple(shadow), target=tuple(target), ts=tuple(target)), mem)
+    assert cmd.phase == "slide"
+    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) - v
+    tip, light = np.array([255.0, 288.0]), np.array([297.0, 25.0])
+    gap = float((shadow - tip) @ ((tip - light) / np.linalg.norm(tip - light)))  # ≈ 11 px
+    h_cert = gap / (cfg.k_max_px_per_mm * 512 / 1024)
+    assert -cfg.descent_frac * h_cert - 1e-9 <= dv[2] < 0.0
+
+
 def test_floating_arrival_when_both_errors_vanish():
     mem = _probed_memory()
     B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
@@ -360,5 +386,12 @@ def test_retinal_floor_lies_above_both_light_ray_fits_with_measured_noise():
         ServoConfig(two_fits_max_sigma_px=0.1).validate()
     off = ServoConfig(floor_two_fits=False)
     assert _two_fits_unc(off, th, samples, True, careful, unc_c, sigma=0.5) == unc_c
+    # an other fit less certain than two_fits_max_alt_unc_mm is not used; within it, it is
+    assert _two_fits_unc(ServoConfig(two_fits_max_alt_unc_mm=0.5 * unc_p), th, samples, True, careful, unc_c,
+                         sigma=0.5) == unc_c
+    assert _two_fits_unc(ServoConfig(two_fits_max_alt_unc_mm=2.0 * unc_p), th, samples, True, careful, unc_c,
+                         sigma=0.5) == u
+    with pytest.raises(ControlConfigError, match="two_fits_max_alt_unc_mm"):
+        ServoConfig(two_fits_max_alt_unc_mm=-1.0).validate()
     # the plain fit already the higher: unchanged
     assert _two_fits_unc(cfg, th, samples, False, plain, unc_p, sigma=0.5) == unc_p

@@ -13,6 +13,11 @@ static_target_shadow: false  # the target shadow's region from the first frame: 
                           # that touch the cannula shadow are cannula shadow (both are dark; the net mixes them).
                           # true: servo x learned 500 422 -> 428, |dz| 0.065 -> 0.044 mm; but paper 200 24 -> 21 and
                           # metric 500 187 -> 173 (docs/RESULTS.md), so off by default
+shadow_tip_bias_px: 0.0   # the net's shadow-tip bias along the shadow's direction (px at 1024), subtracted from
+                          # its band-placed tips for floating targets (retinal ones keep the raw, safe-side tip).
+                          # The shipped net's on its own servo approaches: 1.6 (train/seg.py mode=eval ...
+                          # data.loop_fraction=1 data.loop_runs=[learned servo]: shadow_tip_px.along_median 0.82 px
+                          # at 512); used by experiment=servo_learned_calibrated (docs/RESULTS.md)
 features:                 # overrides of eyels.perception.features.FeatureConfig (px at 1024)
   # accept a shadow cap seen on one side only (under the cannula, at the rim) from 45° of arc (library
   # default 100°): less accurate (GT masks: shadow-tip p95 2.5 px instead of 1.3) but the shadow is lost

@@ -135,6 +135,7 @@ class ServoConfig:
     floor_two_fits: bool = True  # measured keypoint noise: the retinal floor above both the careful and the plain fit
     two_fits_sigma_px: float = 0.3  # ... above this σ (px at 1024; oracle keypoints ≈ 0: unchanged)
     two_fits_max_sigma_px: float = 20.0  # ... and up to this σ (px at 1024; 20, the largest allowed: no cap)
+    two_fits_max_alt_unc_mm: float = 0.0  # ... and only if the other fit's uncertainty is within this (mm; 0: no bound)
     parallel_sin: float = 0.1  # a light ray this close to the view direction (sine) is a degenerate light
     rough_frac: float = 0.03  # measured actuation noise (relative std of executed steps) above this: careful samples
     rough_sample_px: float = 8.0  # ... within this of the target shadow (px at 1024)
@@ -199,6 +200,8 @@ class ServoConfig:
               "[0, 20] px at 1024")
         check(self.two_fits_sigma_px <= self.two_fits_max_sigma_px <= 20.0, "controller.two_fits_max_sigma_px",
               self.two_fits_max_sigma_px, "[two_fits_sigma_px, 20] px at 1024")
+        check(0.0 <= self.two_fits_max_alt_unc_mm <= 100.0, "controller.two_fits_max_alt_unc_mm",
+              self.two_fits_max_alt_unc_mm, "[0, 100] mm (0: no bound)")
         check(0 <= self.max_latency_frames <= 100, "controller.max_latency_frames", self.max_latency_frames,
               "[0, 100] frames")
         return self
@@ -368,12 +371,13 @@ def _two_fits_unc(cfg: ServoConfig, th: _Px, samples: tuple, careful: bool, fit,
     keypoint noise ``sigma`` (px) above ``two_fits_sigma_px`` and not above ``two_fits_max_sigma_px`` — enough
     to lie above the other light-ray fit too (its end + its uncertainty). The careful (linear) and the plain
     fit can disagree by more than either's uncertainty (a biased shadow tip, a curved ray); the floor then
-    lies above both."""
+    lies above both. An other fit more uncertain than ``two_fits_max_alt_unc_mm`` (when > 0) says nothing
+    and is not used (with three samples its uncertainty can reach metres)."""
     if (fit is None or not cfg.floor_two_fits or sigma <= scale_px(cfg.two_fits_sigma_px, th.size)
             or sigma > scale_px(cfg.two_fits_max_sigma_px, th.size)):
         return unc
     alt, alt_unc = _ray_fit(cfg, th, samples, not careful, tip_fit, target)
-    if alt is None or not math.isfinite(alt_unc):
+    if alt is None or not math.isfinite(alt_unc) or 0.0 < cfg.two_fits_max_alt_unc_mm < alt_unc:
         return unc
     return max(unc, float(alt.end[2]) + alt_unc - float(fit.end[2]))
 
@@ -669,7 +673,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
                             retinal)
         if floor > -math.inf:
             max_down = cfg.descent_frac * max(v[2] - floor, 0.0)
-        elif fit is not None and fit.n >= 3:
+        elif fit is not None and fit.n >= 3 and not unc_bad:  # (too uncertain to guard: the gap's certificate)
             max_down = math.inf
         else:
             max_down = cfg.descent_frac * h_cert

@@ -9,6 +9,7 @@ not show is ``None`` ("not visible"), never a guess.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -55,16 +56,23 @@ class LearnedPerception:
     (its component at the marked point); later target-shadow pixels outside it that touch the cannula
     shadow are cannula shadow (:func:`~eyels.perception.features.claim_for_cannula_shadow`), and the
     cannula shadow's edges against it or the target are not used for its tip.
+    ``shadow_tip_bias_px``: the segmenter's measured shadow-tip bias along the shadow's direction (px at
+    1024; > 0: the net's shadow is that much too long), subtracted from the shadow tips found from the band
+    (rim stubs are placed otherwise) while the target is a floating one (its marks apart). ``train/seg.py
+    mode=eval`` reports it as ``shadow_tip_px.along_median`` (px of the evaluated frames). Retinal targets keep
+    the raw tip: their retina is extrapolated from the shadow, and the raw tip's bias puts it too high, on
+    the safe side, where an over-correction puts it too low (a contact in servo's benchmark episode 58).
     """
 
     def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 1,
                  onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
                  probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None,
-                 masks: str = "net", static_target_shadow: bool = False, **_ignored):
+                 masks: str = "net", static_target_shadow: bool = False, shadow_tip_bias_px: float = 0.0,
+                 **_ignored):
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
                                          "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
-                                         "features, masks, static_target_shadow")
+                                         "features, masks, static_target_shadow, shadow_tip_bias_px")
         if masks not in MASK_SOURCES:
             raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
         if trocar not in TROCAR_MODES:
@@ -73,6 +81,9 @@ class LearnedPerception:
             raise LearnedPerceptionError(f"perception.mark_error_px = {mark_error_px}: allowed [0, 50] px")
         if not 0.0 < float(probe_span_deg) <= 10.0:
             raise LearnedPerceptionError(f"perception.probe_span_deg = {probe_span_deg}: allowed (0, 10] deg")
+        if not -20.0 <= float(shadow_tip_bias_px) <= 20.0:
+            raise LearnedPerceptionError(f"perception.shadow_tip_bias_px = {shadow_tip_bias_px}: allowed [-20, 20] px "
+                                         "at 1024 (the segmenter's along_median from train/seg.py mode=eval)")
         d, _ = known_fields(FeatureConfig, features, "perception.features", LearnedPerceptionError)
         self.fcfg = FeatureConfig(**d).validate()
         from eyels.render import Renderer, render_config_from
@@ -86,6 +97,7 @@ class LearnedPerception:
         self.probe_span_deg = float(probe_span_deg)
         self.trocar_override: np.ndarray | None = None
         self.static_target_shadow = bool(static_target_shadow)
+        self.shadow_tip_bias_px = float(shadow_tip_bias_px)
         self._ts_region: np.ndarray | None = None  # static_target_shadow: dilated region, once taken
         self._ts_taken = False
         self._marks = None
@@ -117,8 +129,6 @@ class LearnedPerception:
         t2 = time.perf_counter()
         marks = self._marks
         if self.trocar_override is not None:
-            from dataclasses import replace
-
             marks = replace(marks, trocar=self.trocar_override)
         occ = None
         if self.static_target_shadow:
@@ -126,6 +136,10 @@ class LearnedPerception:
         feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=self.fcfg, blobs=False,
                                  shadow_occluder=occ)
         gap = shadow_gap_px(labels, feats)
+        if (self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub
+                and marks_floating(marks, scene.camera.size)):
+            b = self.shadow_tip_bias_px * scene.camera.size / 1024.0
+            feats = replace(feats, shadow=replace(feats.shadow, tip=feats.shadow.tip - b * feats.shadow.direction))
         t3 = time.perf_counter()
         tm = self.timings
         tm["render"] += t1 - t0
@@ -147,6 +161,12 @@ class LearnedPerception:
             return labels, labels == TARGET
         labels = claim_for_cannula_shadow(labels, self._ts_region)
         return labels, self._ts_region | (labels == TARGET)
+
+
+def marks_floating(marks, size: int) -> bool:
+    """Are the hand-marked target and target shadow more than 1 px (at 1024) apart: a floating target?"""
+    d = float(np.hypot(*(np.asarray(marks.target, float) - np.asarray(marks.target_shadow, float))))
+    return d > size / 1024.0
 
 
 def shadow_gap_px(labels: np.ndarray, feats, min_px: int = 20) -> float | None:

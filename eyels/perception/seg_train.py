@@ -122,6 +122,7 @@ def evaluate_frames(seg_fn, fs: FrameSet, fcfg: FeatureConfig = FeatureConfig(),
     """
     sm = SegMetrics()
     errs = {"tip": [], "shadow": [], "gt_tip": [], "gt_shadow": []}
+    along = {"tip": [], "shadow": []}  # signed error along the found line's direction (px; > 0: beyond the truth)
     nvis = {"tip": 0, "shadow": 0}
     false_pos = {"tip": 0, "shadow": 0}
     for k in tqdm(range(len(fs)), desc="eval", disable=not progress, leave=False):
@@ -148,6 +149,8 @@ def evaluate_frames(seg_fn, fs: FrameSet, fcfg: FeatureConfig = FeatureConfig(),
                 nvis[name] += 1
                 if got is not None:
                     errs[name].append(float(np.linalg.norm(got.tip - gt_xy)))
+                    if not got.stub:
+                        along[name].append(float((got.tip - gt_xy) @ got.direction))
                 if fg is not None and getattr(fg, attr) is not None:
                     errs["gt_" + name].append(float(np.linalg.norm(getattr(fg, attr).tip - gt_xy)))
             elif got is not None:
@@ -158,6 +161,8 @@ def evaluate_frames(seg_fn, fs: FrameSet, fcfg: FeatureConfig = FeatureConfig(),
         out = {"iou": dict(zip(CLASS_NAMES, map(float, sm.iou.compute().tolist())))}
     out["tip_px"] = keypoint_summary(errs["tip"], nvis["tip"])
     out["shadow_tip_px"] = keypoint_summary(errs["shadow"], nvis["shadow"])
+    for name, key in (("tip", "tip_px"), ("shadow", "shadow_tip_px")):
+        out[key]["along_median"] = float(np.median(along[name])) if along[name] else None
     out["tip_px"]["false_positives"] = false_pos["tip"]
     out["shadow_tip_px"]["false_positives"] = false_pos["shadow"]
     if full:

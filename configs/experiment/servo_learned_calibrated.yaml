@@ -1,0 +1,19 @@
+# @package _global_
+# The best learned servo so far (issue 5): servo x learned perception on the benchmark targets with
+# - the segmenter's measured shadow-tip bias subtracted (perception.shadow_tip_bias_px: the shipped net's
+#   shadow_tip_px.along_median, 0.82 px at 512 on the frames of its own servo approaches to non-benchmark
+#   scenes, is 1.6 px at 1024; the measuring command is in docs/RESULTS.md), for floating targets only,
+# - the static target shadow (perception.static_target_shadow),
+# - a retinal floor that ignores a second light-ray fit less certain than 1 mm (controller.two_fits_max_alt_unc_mm).
+# Each is off in the defaults: measured on servo only (docs/RESULTS.md).
+#   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
+defaults:
+  - override /eval: benchmark
+  - override /perception: learned
+  - override /controller: servo
+  - override /light_control: auto
+perception:
+  static_target_shadow: true
+  shadow_tip_bias_px: 1.6
+controller:
+  two_fits_max_alt_unc_mm: 1.0
