@@ -1,5 +1,5 @@
 # @package _global_
-# The best learned servo so far (issue 5): servo x learned perception on the benchmark targets with
+# The most accurate learned servo so far (issue 5): servo x learned perception on the benchmark targets with
 # - the segmenter's measured shadow-tip bias subtracted (perception.shadow_tip_bias_px: the shipped net's
 #   shadow_tip_px.along_median, 0.82 px at 512 on the frames of its own servo approaches to non-benchmark
 #   scenes, is 1.6 px at 1024; the measuring command is in docs/RESULTS.md), for floating targets only,
