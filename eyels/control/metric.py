@@ -25,9 +25,9 @@ import numpy as np
 
 from eyels import geometry as g
 from eyels.control import rcm
-from eyels.control.base import ControlConfigError, check, config_from_mapping, scale_px
+from eyels.control.base import ControlConfigError, check, config_from_mapping
 from eyels.control.command import Command
-from eyels.perception.observation import Observation, without_stub_shadow
+from eyels.perception.observation import Observation, marks_retinal, without_stub_shadow
 
 TIP_SOURCES = ("triangulate", "kinematics")
 
@@ -111,8 +111,7 @@ def episode_constants(cfg: MetricConfig, obs: Observation) -> MetricMemory:
     """Camera, trocar and target (mm) from the hand marks and the calibration."""
     cam = g.Camera.fitting(int(obs.size), cfg.camera_z_mm, cfg.fov_fill, radius=cfg.eye_radius_mm)
     trocar = near_sphere_point(cam, obs.trocar, cfg.eye_radius_mm)
-    retinal = float(np.hypot(*(np.asarray(obs.target_shadow) - np.asarray(obs.target)))) <= scale_px(
-        cfg.retinal_px, obs.size)
+    retinal = marks_retinal(obs.target, obs.target_shadow, obs.size, cfg.retinal_px)
     if retinal:
         target = g.pixel_to_retina(cam, np.asarray(obs.target, dtype=float), cfg.eye_radius_mm)
     else:

@@ -65,7 +65,7 @@ from eyels.control import depth, jacobian, projective, rcm
 from eyels.control.base import check, config_from_mapping, scale_px
 from eyels.control.command import Command
 from eyels.geometry import ray_exit_distance
-from eyels.perception.observation import Observation, without_stub_shadow
+from eyels.perception.observation import Observation, marks_retinal, without_stub_shadow
 
 
 @dataclass(frozen=True)
@@ -263,7 +263,6 @@ class _Px:
     occ: float
     on_ray: float
     tol: float
-    retinal: float
     wfit: float
     fov: float
 
@@ -272,8 +271,8 @@ def _thresholds(cfg: ServoConfig, size: int) -> _Px:
     # with noise, the filtered error's steady-state std is σ·sqrt(α / (2 − α)): tolerate 3 of those
     noise = cfg.noise_px * math.sqrt(cfg.filter_gain / (2.0 - cfg.filter_gain))
     return _Px(int(size), scale_px(cfg.k_max_px_per_mm, size), scale_px(cfg.occlusion_px, size), scale_px(cfg.on_ray_px, size),
-               scale_px(max(cfg.tol_px, 3.0 * noise), size), scale_px(cfg.retinal_px, size),
-               scale_px(cfg.fit_weight_px, size), cfg.fov_radius_frac * size / 2.0)
+               scale_px(max(cfg.tol_px, 3.0 * noise), size), scale_px(cfg.fit_weight_px, size),
+               cfg.fov_radius_frac * size / 2.0)
 
 
 def _unit(v: np.ndarray) -> np.ndarray | None:
@@ -536,7 +535,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     u = _unit(tip - light)  # the light line through the tip, pointing away from the light
     if u is None:
         return Command(abort="the light tip coincides with the cannula tip in the image", phase="lost"), mem
-    retinal = float(np.hypot(*(ts - target))) <= th.retinal
+    retinal = marks_retinal(target, ts, obs.size, cfg.retinal_px)
     u_t = _unit(target - light)
     if u_t is None:
         return Command(abort="the light tip coincides with the target in the image", phase="lost"), mem

@@ -20,7 +20,7 @@ from eyels.config_keys import known_fields
 from eyels.perception.features import (CANNULA_SHADOW, TARGET, FeatureConfig, claim_for_cannula_shadow,
                                        extract_features, observation_from_features, target_shadow_region)
 from eyels.perception.marks import hand_marks
-from eyels.perception.observation import Observation
+from eyels.perception.observation import Observation, marks_retinal
 from eyels.perception.segmenter import Segmenter, SegmenterError
 from eyels.scene import Scene
 
@@ -137,7 +137,7 @@ class LearnedPerception:
                                  shadow_occluder=occ)
         gap = shadow_gap_px(labels, feats)
         if (self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub
-                and marks_floating(marks, scene.camera.size)):
+                and not marks_retinal(marks.target, marks.target_shadow, scene.camera.size)):
             b = self.shadow_tip_bias_px * scene.camera.size / 1024.0
             feats = replace(feats, shadow=replace(feats.shadow, tip=feats.shadow.tip - b * feats.shadow.direction))
         t3 = time.perf_counter()
@@ -161,12 +161,6 @@ class LearnedPerception:
             return labels, labels == TARGET
         labels = claim_for_cannula_shadow(labels, self._ts_region)
         return labels, self._ts_region | (labels == TARGET)
-
-
-def marks_floating(marks, size: int) -> bool:
-    """Are the hand-marked target and target shadow more than 1 px (at 1024) apart: a floating target?"""
-    d = float(np.hypot(*(np.asarray(marks.target, float) - np.asarray(marks.target_shadow, float))))
-    return d > size / 1024.0
 
 
 def shadow_gap_px(labels: np.ndarray, feats, min_px: int = 20) -> float | None:

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from eyels import geometry as g
+
 Px = np.ndarray  # shape (2,), (col, row) in pixels
 
 
@@ -43,6 +45,13 @@ class Observation:
     @property
     def shadow_visible(self) -> bool:
         return self.shadow_tip is not None and self.shadow_dir is not None
+
+
+def marks_retinal(target, target_shadow, size: int, retinal_px: float = 1.0) -> bool:
+    """Are the hand-marked target and target shadow within ``retinal_px`` (px at 1024) of each other in a
+    ``size``-px frame: a retinal target (it lies on its own shadow)?"""
+    d = float(np.hypot(*(np.asarray(target_shadow, float) - np.asarray(target, float))))
+    return d <= float(retinal_px) * g.px_scale(int(size))
 
 
 def without_stub_shadow(obs: Observation) -> Observation:
