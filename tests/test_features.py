@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
 from eyels.perception.features import (CANNULA_SHADOW, TARGET_SHADOW, FeatureConfig, _line_from_stub,
                                        boundary_points, claim_for_cannula_shadow, extract_features, extract_line,
-                                       fit_circle, observation_from_features, target_shadow_region)
+                                       fit_circle, largest_component, observation_from_features,
+                                       target_shadow_region)
 from eyels.perception.marks import HandMarks
 
 
@@ -106,8 +108,8 @@ def test_a_stub_cut_by_the_rim_behind_its_cap(ang):
     assert a is not None and b is not None and np.allclose(a.tip, b.tip)
     # the stub fit answers only for components at the rim
     blob = np.hypot(xx - 256.0, yy - 256.0) < hw
-    assert _line_from_stub(blob, None, fov, FeatureConfig(rim_stubs=True), 0.5) is None
-    assert _line_from_stub(m, None, fov, FeatureConfig(rim_stubs=True), 0.5) is not None
+    assert _line_from_stub(blob, *np.nonzero(blob), None, fov, FeatureConfig(rim_stubs=True), 0.5) is None
+    assert _line_from_stub(m, *np.nonzero(m), None, fov, FeatureConfig(rim_stubs=True), 0.5) is not None
 
 
 def test_occluded_edges_are_not_used():
@@ -157,6 +159,26 @@ def test_the_cannula_shadows_cap_called_target_shadow_is_claimed_back():
     f = extract_features(fixed, trocar, blobs=False, shadow_occluder=static).shadow
     assert f is not None and np.linalg.norm(f.tip - tip) < 1.0
     assert claim_for_cannula_shadow(net, static | sh | far) is net  # nothing outside the region: unchanged
+
+
+def _largest_component_full_frame(mask: np.ndarray) -> np.ndarray | None:
+    """The whole-frame reference that ``largest_component`` (labelled in the bounding box) must equal."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    return None if n <= 1 else lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_largest_component_equals_the_whole_frame_labelling(seed):
+    rng = np.random.default_rng(seed)
+    m = np.zeros((96, 128), bool)
+    for _ in range(6):  # blobs of equal and unequal sizes: ties go to the first in raster order
+        r, c, h, w = rng.integers(5, 80), rng.integers(5, 110), rng.integers(1, 9), rng.integers(1, 9)
+        m[r:r + h, c:c + w] = True
+    m[rng.random(m.shape) < 0.01] = True  # specks, some on the frame's border
+    got = largest_component(m)
+    np.testing.assert_array_equal(got, _largest_component_full_frame(m))
+    assert largest_component(np.zeros((8, 8), bool)) is None
+    assert largest_component(m, min_area=got.sum() + 1) is None
 
 
 def test_fit_circle_and_boundary_points():

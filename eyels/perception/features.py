@@ -99,22 +99,50 @@ class Features:
 
 def largest_component(mask: np.ndarray, min_area: float = 1.0) -> np.ndarray | None:
     """Boolean mask of the largest 8-connected component of ``mask``, or None if below ``min_area``."""
-    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    found = _largest_component_px(mask, min_area)
+    return None if found is None else found[0]
+
+
+def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(y0, y1, x0, x1), the half-open bounding box of a boolean mask's pixels; None if it has none."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+def _largest_component_px(mask: np.ndarray, min_area: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`largest_component` and its pixels' ``(rows, cols)``, exactly as ``np.nonzero`` gives them.
+
+    Labelled and scanned within the mask's bounding box only (the same components in the same raster
+    order): on a 512-px frame this is several times cheaper than whole-frame passes.
+    """
+    mask = np.asarray(mask)
+    box = _bbox(mask)
+    if box is None:
+        return None
+    y0, y1, x0, x1 = box
+    m = np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=np.uint8)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     if n <= 1:
         return None
     k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     if stats[k, cv2.CC_STAT_AREA] < min_area:
         return None
-    return lab == k
+    crop = lab == k
+    out = np.zeros(mask.shape, bool)
+    out[y0:y1, x0:x1] = crop
+    r, c = np.nonzero(crop)
+    return out, r + y0, c + x0
 
 
 def blob_centroid(mask: np.ndarray, min_area: float) -> np.ndarray | None:
     """Area centroid (col, row) of the largest component, or None."""
-    comp = largest_component(mask, min_area)
-    if comp is None:
+    found = _largest_component_px(mask, min_area)
+    if found is None:
         return None
-    rows, cols = np.nonzero(comp)
+    _, rows, cols = found
     return np.array([cols.mean(), rows.mean()])
 
 
@@ -211,19 +239,20 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     ``scale``: frame size / 1024 (the thresholds in ``cfg`` are given at 1024 px). ``score``: optional
     ``score(y0, y1, x0, x1) -> (h, w)`` soft margin of the class (> 0 inside) for sub-pixel edges.
     """
-    comp = largest_component(mask, cfg.min_line_area * scale * scale)
-    if comp is None:
+    found = _largest_component_px(mask, cfg.min_line_area * scale * scale)
+    if found is None:
         return None
-    out = _line_from_band(comp, trocar, occluder, elliptic_cap, fov, cfg, scale, score)
+    comp, rows, cols = found
+    out = _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, scale, score)
     if out is None and cfg.rim_stubs and fov is not None:
-        out = _line_from_stub(comp, occluder, fov, cfg, scale)
+        out = _line_from_stub(comp, rows, cols, occluder, fov, cfg, scale)
     return out
 
 
-def _line_from_band(comp, trocar, occluder, elliptic_cap, fov, cfg, scale, score) -> LineFeature | None:
-    """:func:`extract_line` for a component with a band behind its cap (steps 2–4 of the module docstring)."""
+def _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, scale, score) -> LineFeature | None:
+    """:func:`extract_line` for a component with a band behind its cap (steps 2–4 of the module docstring);
+    ``rows, cols``: its pixels (``np.nonzero(comp)``)."""
     H, W = comp.shape
-    rows, cols = np.nonzero(comp)
     xy = np.stack([cols, rows], 1).astype(float)
     c, u = _pca(xy)
     s = (xy - c) @ u
@@ -304,7 +333,7 @@ def _line_from_band(comp, trocar, occluder, elliptic_cap, fov, cfg, scale, score
     # of its arc was seen (checked above: edges beyond the rim or the frame are never used)
     if not _tip_acceptable(centre, res, comp.shape, fov, cfg, scale):
         return None
-    return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(comp.sum()), residual=res)
+    return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(rows.size), residual=res)
 
 
 def _tip_acceptable(centre: np.ndarray, res: float, shape: tuple[int, int], fov, cfg: FeatureConfig,
@@ -320,11 +349,11 @@ def _tip_acceptable(centre: np.ndarray, res: float, shape: tuple[int, int], fov,
     return res <= cfg.max_cap_residual * max(scale * 2, 0.5)
 
 
-def _line_from_stub(comp: np.ndarray, occluder: np.ndarray | None, fov: tuple[float, float, float],
-                    cfg: FeatureConfig, scale: float) -> LineFeature | None:
-    """A component cut by the field-of-view rim right behind its cap: the tip from the cap's arc alone."""
+def _line_from_stub(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, occluder: np.ndarray | None,
+                    fov: tuple[float, float, float], cfg: FeatureConfig, scale: float) -> LineFeature | None:
+    """A component cut by the field-of-view rim right behind its cap: the tip from the cap's arc alone;
+    ``rows, cols``: its pixels (``np.nonzero(comp)``)."""
     H, W = comp.shape
-    rows, cols = np.nonzero(comp)
     y0, y1 = max(int(rows.min()) - 2, 0), min(int(rows.max()) + 3, H)
     x0, x1 = max(int(cols.min()) - 2, 0), min(int(cols.max()) + 3, W)
     gy, gx = np.mgrid[y0:y1, x0:x1]
@@ -383,7 +412,7 @@ def _line_from_stub(comp: np.ndarray, occluder: np.ndarray | None, fov: tuple[fl
         return None  # the arc must face away from where the object enters the view
     if not _tip_acceptable(centre, res, comp.shape, fov, cfg, scale):
         return None
-    return LineFeature(tip=centre, direction=u, half_width=float(radius), area=int(comp.sum()), residual=res,
+    return LineFeature(tip=centre, direction=u, half_width=float(radius), area=int(rows.size), residual=res,
                        stub=True)
 
 
@@ -448,13 +477,15 @@ def claim_for_cannula_shadow(labels: np.ndarray, static: np.ndarray) -> np.ndarr
     cs = labels == CANNULA_SHADOW
     if not extra.any() or not cs.any():
         return labels
+    y0, y1, x0, x1 = _bbox(extra | cs)  # the components lie within it: labelled there only
+    extra, cs = extra[y0:y1, x0:x1], cs[y0:y1, x0:x1]
     _, lab = cv2.connectedComponents(np.ascontiguousarray(extra | cs, dtype=np.uint8), connectivity=8)
     touching = np.unique(lab[cs])
     claim = extra & np.isin(lab, touching[touching > 0])
     if not claim.any():
         return labels
     out = labels.copy()
-    out[claim] = CANNULA_SHADOW
+    out[y0:y1, x0:x1][claim] = CANNULA_SHADOW
     return out
 
 
