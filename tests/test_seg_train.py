@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from eyels.perception.seg_train import evaluate_checkpoint, train_segmenter
@@ -92,6 +93,25 @@ def test_bad_values_fail_early(tmp_path):
     for bad in ("[1,1,1,2]", "[1,1,1,2,0]"):
         with pytest.raises(ValueError, match=r"train.class_weights = .*5 positive numbers, one per class"):
             train_segmenter(_cfg(tmp_path, f"train.class_weights={bad}"), tmp_path / "r")
+
+
+def test_the_loss_at_the_frames_size_trains_and_bad_sizes_fail(tmp_path):
+    from eyels.perception.seg_data import synthetic_frames
+    from eyels.perception.seg_train import make_batch
+
+    fs = synthetic_frames(0, 2, 64)
+    rng = np.random.default_rng(0)
+    x, y = make_batch(fs, np.array([0, 1]), 32, None, rng, "frame")
+    assert x.shape == (2, 3, 32, 32) and y.shape == (2, 64, 64) and y.dtype == torch.int64
+    np.testing.assert_array_equal(y.numpy(), np.stack(fs.masks))  # the frame's own labels, not resized
+    x, y = make_batch(fs, np.array([0, 1]), 32, None, rng)
+    assert y.shape == (2, 5, 32, 32) and torch.allclose(y.sum(1), torch.ones(2, 32, 32))
+    m = train_segmenter(_cfg(tmp_path, "train.steps=4", "train.loss_size=frame"), tmp_path / "run")
+    assert m["steps_done"] == 4
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    assert all(float(r["loss"]) > 0 for r in rows if r["loss"])
+    with pytest.raises(ValueError, match="train.loss_size = 'full'"):
+        train_segmenter(_cfg(tmp_path, "train.loss_size=full"), tmp_path / "r")
 
 
 def test_class_weights_weigh_the_cross_entropy():

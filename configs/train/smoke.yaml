@@ -10,6 +10,7 @@ train:
   warmup: 0.1
   weight_decay: 0.0001
   dice_weight: 1.0
+  loss_size: net        # net | frame (configs/train/default.yaml)
   class_weights: null   # cross-entropy weight per class (background, cannula, cannula_shadow, target, target_shadow)
   log_every: 5
   val_every: 10

@@ -98,8 +98,9 @@ def soft_target(mask: np.ndarray, size: int) -> np.ndarray:
     return onehot.transpose(2, 0, 1)
 
 
-def make_batch(fs: FrameSet, idx: np.ndarray, size: int, aug, rng: np.random.Generator):
-    """Augmented (x (B,3,S,S) float, y (B,C,S,S) soft labels) for frames ``idx``."""
+def make_batch(fs: FrameSet, idx: np.ndarray, size: int, aug, rng: np.random.Generator, loss_size: str = "net"):
+    """Augmented (x (B,3,S,S) float, y) for frames ``idx``: y (B,C,S,S) soft labels at the net's size, or with
+    ``loss_size="frame"`` (B,H,W) int64 labels at the frame's size."""
     xs, ys = [], []
     for i in idx:
         img, msk = fs.images[i], fs.masks[i]
@@ -109,7 +110,7 @@ def make_batch(fs: FrameSet, idx: np.ndarray, size: int, aug, rng: np.random.Gen
             out = aug(image=img, mask=msk)
             img, msk = out["image"], out["mask"]
         xs.append(preprocess(img, size)[0])
-        ys.append(soft_target(msk, size))
+        ys.append(soft_target(msk, size) if loss_size == "net" else msk.astype(np.int64))
     return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys))
 
 
@@ -193,6 +194,10 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     if not float(tc.lr) > 0:
         raise ValueError(f"train.lr = {tc.lr}; allowed: > 0")
     class_w = _class_weights(tc.get("class_weights"))  # checked before any frame is rendered
+    loss_size = str(tc.get("loss_size", "net"))
+    if loss_size not in ("net", "frame"):
+        raise ValueError(f"train.loss_size = {loss_size!r}; allowed: 'net' (soft labels at the net's input size) "
+                         "or 'frame' (the logits upsampled to the frame, against its labels)")
     t_data = time.perf_counter()
     train_fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
     val_fs = _frames(cfg, cfg.val.seed, cfg.val.num_frames)
@@ -254,10 +259,15 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     while step < steps:
         rng = np.random.default_rng([int(cfg.seed), step])
         idx = rng.integers(0, len(train_fs), bs)
-        x, y = make_batch(train_fs, idx, size, aug, rng)
+        x, y = make_batch(train_fs, idx, size, aug, rng, loss_size)
         x = x.contiguous(memory_format=torch.channels_last)
         logits = model(x)
-        ce = F.cross_entropy(logits, y, weight=class_w)
+        if loss_size == "frame":  # as the segmenter upsamples them (half-pixel centres, eyels.perception.segmenter)
+            logits = F.interpolate(logits, size=y.shape[-2:], mode="bilinear", align_corners=False)
+        if loss_size == "frame":  # weighted per pixel, mean over pixels: the soft labels' convention
+            ce = F.cross_entropy(logits, y, weight=class_w, reduction="none").mean()
+        else:
+            ce = F.cross_entropy(logits, y, weight=class_w)
         dl = dice_loss(logits, y)
         loss = ce + float(tc.dice_weight) * dl
         opt.zero_grad(set_to_none=True)
