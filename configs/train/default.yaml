@@ -9,7 +9,9 @@ dice_weight: 1.0
 class_weights: [1.0, 1.0, 1.0, 2.5, 2.5]   # cross-entropy weight per class (background, cannula, cannula_shadow,
                                            # target, target_shadow); the small target classes count 2.5×
 loss_size: net          # net: CE + Dice against soft labels at the net's input size (area-averaged masks);
-                        # frame: the logits upsampled to the frame (as in use) against the frame's labels
+                        # frame: the logits upsampled to the frame (as in use) against the frame's labels;
+                        # tried (v7, docs/RESULTS.md): target IoU 0.869 -> 0.878, mAP50-95 0.839 -> 0.849, but
+                        # shadow tip p95 3.86 -> 4.47 px and 1.6x the step time, so not the default
 log_every: 10
 val_every: 450
 save_every: 50
