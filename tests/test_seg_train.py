@@ -115,7 +115,6 @@ def test_the_loss_at_the_frames_size_trains_and_bad_sizes_fail(tmp_path):
 
 
 def test_class_weights_weigh_the_cross_entropy():
-    import torch
     from torch.nn import functional as F
 
     from eyels.perception.seg_train import _class_weights

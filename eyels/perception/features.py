@@ -477,9 +477,10 @@ def claim_for_cannula_shadow(labels: np.ndarray, static: np.ndarray) -> np.ndarr
     cs = labels == CANNULA_SHADOW
     if not extra.any() or not cs.any():
         return labels
-    y0, y1, x0, x1 = _bbox(extra | cs)  # the components lie within it: labelled there only
+    both = extra | cs
+    y0, y1, x0, x1 = _bbox(both)  # the components lie within it: labelled there only
     extra, cs = extra[y0:y1, x0:x1], cs[y0:y1, x0:x1]
-    _, lab = cv2.connectedComponents(np.ascontiguousarray(extra | cs, dtype=np.uint8), connectivity=8)
+    _, lab = cv2.connectedComponents(np.ascontiguousarray(both[y0:y1, x0:x1], dtype=np.uint8), connectivity=8)
     touching = np.unique(lab[cs])
     claim = extra & np.isin(lab, touching[touching > 0])
     if not claim.any():

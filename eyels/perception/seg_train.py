@@ -262,9 +262,10 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
         x, y = make_batch(train_fs, idx, size, aug, rng, loss_size)
         x = x.contiguous(memory_format=torch.channels_last)
         logits = model(x)
-        if loss_size == "frame":  # as the segmenter upsamples them (half-pixel centres, eyels.perception.segmenter)
+        if loss_size == "frame":
+            # upsampled as the segmenter does (half-pixel centres); the CE weighted per pixel and averaged over
+            # pixels, the soft labels' convention
             logits = F.interpolate(logits, size=y.shape[-2:], mode="bilinear", align_corners=False)
-        if loss_size == "frame":  # weighted per pixel, mean over pixels: the soft labels' convention
             ce = F.cross_entropy(logits, y, weight=class_w, reduction="none").mean()
         else:
             ce = F.cross_entropy(logits, y, weight=class_w)
