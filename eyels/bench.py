@@ -74,14 +74,24 @@ def bench_segmenter() -> list[Row]:
     """Segmenter inference (torch and ONNX Runtime) and the whole learned-loop step (issue 4)."""
     from eyels.perception.bench import measure_inference, measure_learned_loop
 
-    rows = []
+    rows, to_labels = [], None
     for backend in ("torch", "onnx"):
         m = measure_inference(backend=backend, threads=2, n_frames=200)
         rows.append(_row(f"segmenter inference ({backend}), input {m['input_size']} px, 2 threads",
                          m["fps"], "frames/s", 100.0))
+        to_labels = m["frame_to_labels_fps"] if backend == "torch" else to_labels
+    rows.append(_row("frame → labels (torch): resize + net + upsample + argmax, 512 px, 2 threads",
+                     to_labels, "frames/s"))
+    guided = {"mode": "guided"}
+    m = measure_inference(backend="torch", threads=2, n_frames=200, refine=guided)
+    rows.append(_row("frame → labels (torch), refined against the frame's edges (refine.mode=guided)",
+                     m["frame_to_labels_fps"], "frames/s"))
     m = measure_learned_loop(n_steps=300, threads=2)
     rows.append(_row("learned loop step (render + segment + extract + decide), 512 px, 2 threads",
                      m["steps_per_s"], "steps/s", 30.0, note=m.get("breakdown", "")))
+    m = measure_learned_loop(n_steps=300, threads=2, refine=guided)
+    rows.append(_row("… the same with perception.refine.mode=guided (off in the loop by default)",
+                     m["steps_per_s"], "steps/s", note=m.get("breakdown", "")))
     return rows
 
 

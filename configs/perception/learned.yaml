@@ -18,6 +18,10 @@ shadow_tip_bias_px: 0.0   # the net's shadow-tip bias along the shadow's directi
                           # The shipped net's on its own servo approaches: 1.6 (train/seg.py mode=eval ...
                           # data.loop_fraction=1 data.loop_runs=[learned servo]: shadow_tip_px.along_median 0.82 px
                           # at 512); used by experiment=servo_learned_calibrated (docs/RESULTS.md)
+refine:                   # edge-aware refinement of the net's class probabilities at the frame's size (a guided
+  mode: none              # filter, eyels.perception.refine): none | guided
+  radius_px: 8.0          # window radius (px at 1024)
+  eps: 1.0e-4             # regulariser (brightness in [0, 1], squared)
 features:                 # overrides of eyels.perception.features.FeatureConfig (px at 1024)
   # accept a shadow cap seen on one side only (under the cannula, at the rim) from 45° of arc (library
   # default 100°): less accurate (GT masks: shadow-tip p95 2.5 px instead of 1.3) but the shadow is lost

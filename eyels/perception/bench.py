@@ -21,9 +21,10 @@ def _frame(seed: int = 0) -> np.ndarray:
 
 
 def measure_inference(backend: str = "torch", threads: int = 2, n_frames: int = 200,
-                      checkpoint: str = DEFAULT_CHECKPOINT) -> dict:
-    """Frames/s of the net alone at its input size (batch 1), and of a whole 512-px frame → class map."""
-    seg = Segmenter(resolve_checkpoint(checkpoint), backend=backend, threads=threads)
+                      checkpoint: str = DEFAULT_CHECKPOINT, refine: dict | None = None) -> dict:
+    """Frames/s of the net alone at its input size (batch 1), and of a whole 512-px frame → class map
+    (refined per ``refine``, ``eyels.perception.refine``)."""
+    seg = Segmenter(resolve_checkpoint(checkpoint), backend=backend, threads=threads, refine=refine)
     image = _frame()
     fps = measure_fps(seg, n=n_frames, warmup=10, x=preprocess(image, seg.input_size))
     t0 = time.perf_counter()
@@ -35,15 +36,15 @@ def measure_inference(backend: str = "torch", threads: int = 2, n_frames: int = 
 
 
 def measure_learned_loop(n_steps: int = 300, threads: int = 2, controller: str = "paper",
-                         checkpoint: str = DEFAULT_CHECKPOINT) -> dict:
-    """Steps/s of the learned loop (render + segment + extract + decide + robot step) at 512 px."""
+                         checkpoint: str = DEFAULT_CHECKPOINT, refine: dict | None = None) -> dict:
+    """Steps/s of the learned loop (render + segment [+ refine] + extract + decide + robot step) at 512 px."""
     from eyels.closed_loop import EpisodeConfig, compose_config, run_episode
     from eyels.control import make_controller
     from eyels.robot import robot_config_from
 
     cfg = compose_config([f"controller={controller}"])
     ctrl = make_controller(dict(cfg.controller))
-    perception = LearnedPerception(checkpoint=checkpoint, threads=threads)
+    perception = LearnedPerception(checkpoint=checkpoint, threads=threads, refine=refine)
     ep_cfg = EpisodeConfig(max_steps=n_steps, robot=robot_config_from(dict(cfg.robot)))
     steps, k = 0, 0
     t0 = time.perf_counter()

@@ -47,7 +47,8 @@ class LearnedPerception:
 
     ``checkpoint``: the segmenter (``checkpoints/segmenter.pt``); ``backend``: 'torch' | 'onnx';
     ``threads``: CPU threads of the net; ``onnx_path``: where to cache the exported ONNX model (None: in
-    memory); ``trocar``: 'given' (hand-marked) | 'estimated' (the closed loop probes and calls
+    memory); ``refine``: the fields of :class:`~eyels.perception.refine.RefineConfig` (None: off), the net's
+    probabilities refined against the frame's edges; ``trocar``: 'given' (hand-marked) | 'estimated' (the closed loop probes and calls
     :meth:`set_trocar`); ``mark_error_px``: Gaussian hand-marking error; ``features``: overrides of
     :class:`~eyels.perception.features.FeatureConfig`; ``render_cfg``: the renderer's settings (the
     closed loop passes ``cfg.render``). ``masks``: 'net' (the segmenter's) | 'truth' (the renderer's exact
@@ -68,11 +69,11 @@ class LearnedPerception:
                  onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
                  probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None,
                  masks: str = "net", static_target_shadow: bool = False, shadow_tip_bias_px: float = 0.0,
-                 **_ignored):
+                 refine: dict | None = None, **_ignored):
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
                                          "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
-                                         "features, masks, static_target_shadow, shadow_tip_bias_px")
+                                         "features, masks, static_target_shadow, shadow_tip_bias_px, refine")
         if masks not in MASK_SOURCES:
             raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
         if trocar not in TROCAR_MODES:
@@ -91,7 +92,8 @@ class LearnedPerception:
         self.renderer = Renderer(render_config_from(render_cfg))
         self.masks = masks
         self.segmenter = None if masks == "truth" else Segmenter(resolve_checkpoint(checkpoint), backend=backend,
-                                                                 threads=int(threads), onnx_path=onnx_path)
+                                                                 threads=int(threads), onnx_path=onnx_path,
+                                                                 refine=refine)
         self.trocar = trocar
         self.mark_error_px = float(mark_error_px)
         self.probe_span_deg = float(probe_span_deg)

@@ -11,6 +11,7 @@ metrics and a resumable ``last.pt`` live in ``out_dir``.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import time
@@ -29,8 +30,9 @@ from eyels.perception.features import FeatureConfig, extract_features
 from eyels.perception.model import CLASS_NAMES, NUM_CLASSES, build_model, count_parameters
 from eyels.perception.seg_data import CACHE_VERSION, KEYPOINT_ORDER, FrameSet, build_augment, frame_set
 from eyels.perception.seg_metrics import SegMetrics, keypoint_summary
-from eyels.perception.segmenter import (Segmenter, library_versions, measure_fps, preprocess, save_checkpoint,
-                                        upsample_logits)
+from eyels.perception.refine import refined_logits
+from eyels.perception.segmenter import (Segmenter, library_versions, measure_fps, preprocess, refine_config,
+                                        save_checkpoint, upsample_logits)
 
 TIP, SHADOW_TIP, TROCAR = KEYPOINT_ORDER.index("cannula_tip"), KEYPOINT_ORDER.index("cannula_shadow_tip"), \
     KEYPOINT_ORDER.index("trocar")
@@ -173,11 +175,14 @@ def evaluate_frames(seg_fn, fs: FrameSet, fcfg: FeatureConfig = FeatureConfig(),
     return out
 
 
-def _torch_seg_fn(model: torch.nn.Module, size: int):
+def _torch_seg_fn(model: torch.nn.Module, size: int, refine=None):
+    """``image -> (H, W, C)`` logits of ``model`` at the frame's size, refined per ``refine`` (``cfg.refine``)."""
+    rc = refine_config(refine)
+
     def fn(image: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             lg = model(torch.from_numpy(preprocess(image, size)))[0].numpy()
-        return upsample_logits(lg, image.shape[:2])
+        return refined_logits(image, upsample_logits(lg, image.shape[:2]), rc)
     return fn
 
 
@@ -247,7 +252,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
 
     def validate() -> dict:
         model.eval()
-        m = evaluate_frames(_torch_seg_fn(model, size), val_fs, full=False)
+        m = evaluate_frames(_torch_seg_fn(model, size, cfg.get("refine")), val_fs, full=False)
         model.train()
         return m
 
@@ -309,12 +314,13 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     train_s = elapsed + time.perf_counter() - t0
     model.eval()
     t_eval = time.perf_counter()
-    metrics = evaluate_frames(_torch_seg_fn(model, size), val_fs, full=True)
+    metrics = evaluate_frames(_torch_seg_fn(model, size, cfg.get("refine")), val_fs, full=True)
     eval_s = time.perf_counter() - t_eval
     meta = {"train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1), "eval_seconds": round(eval_s, 1),
             "steps_done": step, "steps": steps, "parameters": count_parameters(model),
             "data": {"source": cfg.data.source, "seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)},
-            "val": {"seed": int(cfg.val.seed), "num_frames": int(cfg.val.num_frames)}, "threads": int(cfg.threads)}
+            "val": {"seed": int(cfg.val.seed), "num_frames": int(cfg.val.num_frames)}, "threads": int(cfg.threads),
+            "refine": dataclasses.asdict(refine_config(cfg.get("refine")))}
     ckpt = Path(cfg.checkpoint)
     model = model.to(memory_format=torch.contiguous_format)
     save_checkpoint(ckpt, model, model_cfg, size, metrics=metrics, train_meta=meta, train_cfg=cfg_yaml)
@@ -333,6 +339,10 @@ def model_card(metrics: dict, meta: dict, cfg_yaml: str, ckpt: Path, model_cfg: 
                eval_note: str = "") -> str:
     """Markdown model card: metrics, config, data seeds, training time, library versions."""
     v = library_versions()
+    rc = metrics.get("refine") or meta.get("refine") or {"mode": "none"}
+    refined = ("" if rc["mode"] == "none" else
+               f" The figures below are of the probabilities refined against the frame's edges (`eyels.perception.refine`, "
+               f"{rc['mode']} filter, radius {rc['radius_px']:g} px at 1024, eps {rc['eps']:g}).")
     rows = "\n".join(f"| {c} | {_fmt(metrics['iou'][c])} | {_fmt(metrics.get('dice', {}).get(c))} |"
                      for c in CLASS_NAMES)
     kp = "\n".join(
@@ -343,7 +353,7 @@ def model_card(metrics: dict, meta: dict, cfg_yaml: str, ckpt: Path, model_cfg: 
 
 A compact U-Net (`eyels.perception.model.UNet`, {meta['parameters']:,} parameters, no pretrained weights) for the
 five DESIGN §2 classes, run on the frame area-resized to {size}×{size}; its logits are upsampled bilinearly to the
-frame. Tips come from the masks (`eyels.perception.features`), not from a keypoint head.
+frame. Tips come from the masks (`eyels.perception.features`), not from a keypoint head.{refined}
 
 Model config: `{json.dumps(model_cfg)}`
 
@@ -387,7 +397,7 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
     """``mode=eval``: the checkpoint on ``data.num_frames`` frames of ``data.seed`` → ``out_dir/metrics.json``."""
     out_dir = Path(out_dir)
     torch.set_num_threads(int(cfg.threads))
-    seg = Segmenter(cfg.checkpoint, backend=str(cfg.backend), threads=int(cfg.threads))
+    seg = Segmenter(cfg.checkpoint, backend=str(cfg.backend), threads=int(cfg.threads), refine=cfg.get("refine"))
     fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
     fcfg = eval_feature_config(cfg.get("features"))
     t = time.perf_counter()
@@ -410,7 +420,8 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
     m.update({"checkpoint": str(cfg.checkpoint), "backend": str(cfg.backend), "threads": int(cfg.threads),
               "data": {"source": cfg.data.source, "seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)},
               "input_size": seg.input_size, "versions": library_versions(),
-              "features": {k: v for k, v in (cfg.get("features") or {}).items()}})
+              "features": {k: v for k, v in (cfg.get("features") or {}).items()},
+              "refine": dataclasses.asdict(seg.refine)})
     write_json(out_dir / "metrics.json", m)
     print(json.dumps({k: m[k] for k in ("iou", "map50", "map50_95", "tip_px", "shadow_tip_px", "frames_per_s",
                                         "frames_per_s_by_backend")}, indent=1))
@@ -432,7 +443,9 @@ def _card_with_eval(ckpt: Path, m: dict, cfg: DictConfig) -> None:
             f"data.num_frames={cfg.data.num_frames} {loop}out_dir=... update_card=true` ({m['threads']} threads). "
             f"Net alone at {m['input_size']}×{m['input_size']}, batch 1: "
             + ", ".join(f"{k} {v:.0f} frames/s" for k, v in fps.items())
-            + f"; whole perception step (resize + net + upsample + argmax + tips, torch): "
+            + f"; whole perception step (resize + net + upsample + "
+            + ("" if m.get("refine", {}).get("mode", "none") == "none" else "refinement + ")
+            + f"argmax + tips, torch): "
             f"{m['perception_frames_per_s']:.0f} frames/s. The training-time validation (seed "
             f"{blob.get('train_meta', {}).get('val', {}).get('seed')}) is in `metrics` inside the checkpoint.")
     text = model_card(m, meta, blob.get("train_cfg", ""), ckpt, dict(blob["model_cfg"]), int(blob["input_size"]),

@@ -19,6 +19,7 @@ import torch
 
 from eyels.io import write_with
 from eyels.perception.model import CLASS_NAMES, build_model
+from eyels.perception.refine import RefineConfig, refined_labels, refined_logits
 
 CHECKPOINT_FORMAT = "eyels-segmenter/1"
 BACKENDS = ("torch", "onnx")
@@ -107,15 +108,19 @@ class Segmenter:
     """Runs a checkpoint with ``backend`` 'torch' or 'onnx' (ONNX Runtime) on ``threads`` CPU threads.
 
     The ONNX model is exported from the checkpoint on first use (or read from ``onnx_path`` if it
-    exists and is newer than the checkpoint).
+    exists and is newer than the checkpoint). ``refine`` (:class:`RefineConfig` or its fields as a dict)
+    refines the upsampled class probabilities against the frame's edges (``eyels.perception.refine``);
+    by default it is off.
     """
 
     def __init__(self, checkpoint: str | Path, backend: str = "torch", threads: int = 2,
-                 onnx_path: str | Path | None = None, frame_size: int | None = 512):
+                 onnx_path: str | Path | None = None, frame_size: int | None = 512,
+                 refine: RefineConfig | Mapping | None = None):
         if backend not in BACKENDS:
             raise SegmenterError(f"perception.backend = {backend!r}; allowed: {list(BACKENDS)}")
         if not (isinstance(threads, int) and threads >= 1):
             raise SegmenterError(f"perception.threads = {threads!r}; allowed: an integer ≥ 1")
+        self.refine = refine_config(refine)
         self.checkpoint = Path(checkpoint)
         blob = load_checkpoint(self.checkpoint)
         self.input_size = int(blob["input_size"])
@@ -180,15 +185,31 @@ class Segmenter:
         return self.run(preprocess(image, self.input_size))[0]
 
     def frame_logits(self, image: np.ndarray) -> np.ndarray:
-        """(H, W, C) logits upsampled to the frame."""
-        return upsample_logits(self.logits(image), image.shape[:2])
+        """(H, W, C) logits upsampled to the frame; with ``refine`` on, the log of the refined probabilities
+        (the same argmax and softmax as those probabilities)."""
+        return refined_logits(image, upsample_logits(self.logits(image), image.shape[:2]), self.refine)
 
     def predict(self, image: np.ndarray) -> np.ndarray:
-        """(H, W) uint8 label mask (DESIGN §2 classes) at the frame's size: argmax of the upsampled logits."""
+        """(H, W) uint8 label mask (DESIGN §2 classes) at the frame's size: argmax of the upsampled logits
+        (of the refined probabilities with ``refine`` on)."""
+        if self.refine.mode != "none":
+            return refined_labels(image, upsample_logits(self.logits(image), image.shape[:2]), self.refine)
         if self._session is not None and self._label_size == image.shape[0] == image.shape[1]:
             x = preprocess(image, self.input_size)
             return self._session.run(["labels"], {self._input_name: x})[0][0]
         return np.argmax(self.frame_logits(image), axis=2).astype(np.uint8)
+
+
+def refine_config(refine: RefineConfig | Mapping | None) -> RefineConfig:
+    """``refine`` as a checked :class:`RefineConfig` (None: off); a bad field fails as :class:`SegmenterError`."""
+    if refine is None:
+        return RefineConfig()
+    try:
+        cfg = refine if isinstance(refine, RefineConfig) else RefineConfig(**dict(refine))
+        return cfg.validate()
+    except (TypeError, ValueError) as e:
+        raise SegmenterError(f"segmenter refine {dict(refine) if isinstance(refine, Mapping) else refine!r}: {e}; "
+                             "fields: mode (none | guided), radius_px (px at 1024), eps") from e
 
 
 def measure_fps(seg: Segmenter, n: int = 50, batch: int = 1, warmup: int = 3, x: np.ndarray | None = None) -> float:
