@@ -74,6 +74,8 @@ def test_eval_mode_writes_metrics_json(tmp_path):
         assert {"median", "p95"} <= set(m[key])
     assert m["frames_per_s"] > 0 and m["data"]["seed"] == 5 and m["num_frames"] == 4
     assert m["features"] == {}
+    assert m["refine"] == {"mode": "guided", "radius_px": 8.0, "eps": 1e-4}  # the default of every evaluation here
+    assert "refined against the frame's edges" in (tmp_path / "seg.md").read_text()
 
 
 def test_eval_feature_overrides():
@@ -93,6 +95,11 @@ def test_bad_values_fail_early(tmp_path):
     for bad in ("[1,1,1,2]", "[1,1,1,2,0]"):
         with pytest.raises(ValueError, match=r"train.class_weights = .*5 positive numbers, one per class"):
             train_segmenter(_cfg(tmp_path, f"train.class_weights={bad}"), tmp_path / "r")
+    from eyels.perception.segmenter import SegmenterError
+
+    with pytest.raises(SegmenterError, match="refine.mode = 'bilateral'"):
+        train_segmenter(_cfg(tmp_path, "refine.mode=bilateral"), tmp_path / "r")
+    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())  # failed before writing
 
 
 def test_the_loss_at_the_frames_size_trains_and_bad_sizes_fail(tmp_path):

@@ -199,6 +199,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     if not float(tc.lr) > 0:
         raise ValueError(f"train.lr = {tc.lr}; allowed: > 0")
     class_w = _class_weights(tc.get("class_weights"))  # checked before any frame is rendered
+    refine = refine_config(cfg.get("refine"))  # (as is this)
     loss_size = str(tc.get("loss_size", "net"))
     if loss_size not in ("net", "frame"):
         raise ValueError(f"train.loss_size = {loss_size!r}; allowed: 'net' (soft labels at the net's input size) "
@@ -252,7 +253,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
 
     def validate() -> dict:
         model.eval()
-        m = evaluate_frames(_torch_seg_fn(model, size, cfg.get("refine")), val_fs, full=False)
+        m = evaluate_frames(_torch_seg_fn(model, size, refine), val_fs, full=False)
         model.train()
         return m
 
@@ -314,13 +315,13 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     train_s = elapsed + time.perf_counter() - t0
     model.eval()
     t_eval = time.perf_counter()
-    metrics = evaluate_frames(_torch_seg_fn(model, size, cfg.get("refine")), val_fs, full=True)
+    metrics = evaluate_frames(_torch_seg_fn(model, size, refine), val_fs, full=True)
     eval_s = time.perf_counter() - t_eval
     meta = {"train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1), "eval_seconds": round(eval_s, 1),
             "steps_done": step, "steps": steps, "parameters": count_parameters(model),
             "data": {"source": cfg.data.source, "seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)},
             "val": {"seed": int(cfg.val.seed), "num_frames": int(cfg.val.num_frames)}, "threads": int(cfg.threads),
-            "refine": dataclasses.asdict(refine_config(cfg.get("refine")))}
+            "refine": dataclasses.asdict(refine)}
     ckpt = Path(cfg.checkpoint)
     model = model.to(memory_format=torch.contiguous_format)
     save_checkpoint(ckpt, model, model_cfg, size, metrics=metrics, train_meta=meta, train_cfg=cfg_yaml)
