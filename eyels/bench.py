@@ -74,14 +74,11 @@ def bench_segmenter() -> list[Row]:
     """Segmenter inference (torch and ONNX Runtime) and the whole learned-loop step (issue 4)."""
     from eyels.perception.bench import measure_inference, measure_learned_loop
 
-    rows, to_labels = [], None
-    for backend in ("torch", "onnx"):
-        m = measure_inference(backend=backend, threads=2, n_frames=200)
-        rows.append(_row(f"segmenter inference ({backend}), input {m['input_size']} px, 2 threads",
-                         m["fps"], "frames/s", 100.0))
-        to_labels = m["frame_to_labels_fps"] if backend == "torch" else to_labels
+    by_backend = {b: measure_inference(backend=b, threads=2, n_frames=200) for b in ("torch", "onnx")}
+    rows = [_row(f"segmenter inference ({b}), input {m['input_size']} px, 2 threads", m["fps"], "frames/s", 100.0)
+            for b, m in by_backend.items()]
     rows.append(_row("frame → labels (torch): resize + net + upsample + argmax, 512 px, 2 threads",
-                     to_labels, "frames/s"))
+                     by_backend["torch"]["frame_to_labels_fps"], "frames/s"))
     guided = {"mode": "guided"}
     m = measure_inference(backend="torch", threads=2, n_frames=200, refine=guided)
     rows.append(_row("frame → labels (torch), refined against the frame's edges (refine.mode=guided)",

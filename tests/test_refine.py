@@ -32,7 +32,8 @@ def _naive_guided_filter(g: np.ndarray, p: np.ndarray, r: int, eps: float) -> np
     q = np.zeros((h, w))
     for i in range(h):
         for j in range(w):
-            q[i, j] = ap[i:i + 2 * r + 1, j:j + 2 * r + 1].mean() * g[i, j] + bp[i:i + 2 * r + 1, j:j + 2 * r + 1].mean()
+            win = (slice(i, i + 2 * r + 1), slice(j, j + 2 * r + 1))
+            q[i, j] = ap[win].mean() * g[i, j] + bp[win].mean()
     return q
 
 

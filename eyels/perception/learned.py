@@ -48,9 +48,9 @@ class LearnedPerception:
     ``checkpoint``: the segmenter (``checkpoints/segmenter.pt``); ``backend``: 'torch' | 'onnx';
     ``threads``: CPU threads of the net; ``onnx_path``: where to cache the exported ONNX model (None: in
     memory); ``refine``: the fields of :class:`~eyels.perception.refine.RefineConfig` (None: off), the net's
-    probabilities refined against the frame's edges; ``trocar``: 'given' (hand-marked) | 'estimated' (the closed loop probes and calls
-    :meth:`set_trocar`); ``mark_error_px``: Gaussian hand-marking error; ``features``: overrides of
-    :class:`~eyels.perception.features.FeatureConfig`; ``render_cfg``: the renderer's settings (the
+    probabilities refined against the frame's edges; ``trocar``: 'given' (hand-marked) | 'estimated' (the
+    closed loop probes and calls :meth:`set_trocar`); ``mark_error_px``: Gaussian hand-marking error;
+    ``features``: overrides of :class:`~eyels.perception.features.FeatureConfig`; ``render_cfg``: the renderer's settings (the
     closed loop passes ``cfg.render``). ``masks``: 'net' (the segmenter's) | 'truth' (the renderer's exact
     label mask: the mask → tip extraction alone, as if the segmenter were perfect; no checkpoint is loaded).
     ``static_target_shadow``: the target shadow's region is taken from the first frame after the marks

@@ -342,8 +342,8 @@ def model_card(metrics: dict, meta: dict, cfg_yaml: str, ckpt: Path, model_cfg: 
     v = library_versions()
     rc = metrics.get("refine") or meta.get("refine") or {"mode": "none"}
     refined = ("" if rc["mode"] == "none" else
-               f" The figures below are of the probabilities refined against the frame's edges (`eyels.perception.refine`, "
-               f"{rc['mode']} filter, radius {rc['radius_px']:g} px at 1024, eps {rc['eps']:g}).")
+               " The figures below are of the probabilities refined against the frame's edges "
+               f"(`eyels.perception.refine`, {rc['mode']} filter, radius {rc['radius_px']:g} px at 1024, eps {rc['eps']:g}).")
     rows = "\n".join(f"| {c} | {_fmt(metrics['iou'][c])} | {_fmt(metrics.get('dice', {}).get(c))} |"
                      for c in CLASS_NAMES)
     kp = "\n".join(
@@ -445,7 +445,7 @@ def _card_with_eval(ckpt: Path, m: dict, cfg: DictConfig) -> None:
             f"Net alone at {m['input_size']}×{m['input_size']}, batch 1: "
             + ", ".join(f"{k} {v:.0f} frames/s" for k, v in fps.items())
             + f"; whole perception step (resize + net + upsample + "
-            + ("" if m.get("refine", {}).get("mode", "none") == "none" else "refinement + ")
+            + ("" if m["refine"]["mode"] == "none" else "refinement + ")
             + f"argmax + tips, torch): "
             f"{m['perception_frames_per_s']:.0f} frames/s. The training-time validation (seed "
             f"{blob.get('train_meta', {}).get('val', {}).get('seed')}) is in `metrics` inside the checkpoint.")

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import torch
 
+from eyels.config_keys import known_fields
 from eyels.io import write_with
 from eyels.perception.model import CLASS_NAMES, build_model
 from eyels.perception.refine import RefineConfig, refined_labels, refined_logits
@@ -201,15 +202,17 @@ class Segmenter:
 
 
 def refine_config(refine: RefineConfig | Mapping | None) -> RefineConfig:
-    """``refine`` as a checked :class:`RefineConfig` (None: off); a bad field fails as :class:`SegmenterError`."""
-    if refine is None:
-        return RefineConfig()
+    """``refine`` as a checked :class:`RefineConfig` (None: off); an unknown or bad field fails as
+    :class:`SegmenterError`."""
+    if isinstance(refine, RefineConfig):
+        cfg = refine
+    else:
+        d, _ = known_fields(RefineConfig, refine, "refine", SegmenterError)
+        cfg = RefineConfig(**d)
     try:
-        cfg = refine if isinstance(refine, RefineConfig) else RefineConfig(**dict(refine))
         return cfg.validate()
-    except (TypeError, ValueError) as e:
-        raise SegmenterError(f"segmenter refine {dict(refine) if isinstance(refine, Mapping) else refine!r}: {e}; "
-                             "fields: mode (none | guided), radius_px (px at 1024), eps") from e
+    except ValueError as e:
+        raise SegmenterError(f"segmenter {e}; fields: mode (none | guided), radius_px (px at 1024), eps") from e
 
 
 def measure_fps(seg: Segmenter, n: int = 50, batch: int = 1, warmup: int = 3, x: np.ndarray | None = None) -> float:
