@@ -16,7 +16,8 @@ update_card: false                # eval: rewrite the checkpoint's model card wi
 refine:                           # edge-aware refinement of the upsampled class probabilities against the frame's edges
   mode: guided                    # (a guided filter, eyels.perception.refine): none | guided. Used by every evaluation
   radius_px: 8.0                  # here (training-time validation, the card, mode=eval); seed 777: target IoU
-  eps: 1.0e-4                     # 0.866 -> 0.895, mAP50-95 0.830 -> 0.897 (docs/RESULTS.md). Window radius px at 1024
+  eps: 1.0e-4                     # 0.866 -> 0.900, mAP50-95 0.830 -> 0.901 (docs/RESULTS.md). Window radius px at 1024
+  target_guide: grey              # the target plane's guide: value | grey (the others: value channel)
 features: {}                      # eval: overrides of the mask → tip extraction (eyels.perception.features.FeatureConfig),
                                   # e.g. +features.rim_stubs=true +features.min_partial_arc_deg=45 (as perception=learned)
 

@@ -93,6 +93,26 @@ def test_edge_tiles_give_the_whole_frame_filters_labels():
     assert (whole != np.argmax(logits, axis=2)).sum() > 10  # the refinement did change labels
 
 
+def test_target_plane_follows_its_own_guide():
+    """A target that differs from the red fundus in its green, not in max(R, G, B): only the grey guide finds its
+    edge, and the target's guide changes no other plane."""
+    image = np.zeros((40, 40, 3), np.uint8)
+    image[:] = (200, 60, 40)  # fundus
+    image[:, 20:] = (200, 170, 40)  # target: the same value channel, a brighter grey level
+    truth = np.zeros((40, 40), np.float32)
+    truth[:, 20:] = 1
+    blurred = cv2.GaussianBlur(truth, (0, 0), 3)
+    logits = np.zeros((40, 40, 5), np.float32)
+    logits[..., 0] = 6 * (1 - blurred)
+    logits[..., 3] = 6 * blurred
+    logits[:8, :8, 1] = 8  # a cannula corner, away from the target
+    fg = {g: refined_foreground(image, logits, RefineConfig("guided", radius_px=80, target_guide=g))
+          for g in ("value", "grey")}
+    np.testing.assert_array_equal(np.delete(fg["value"], 2, axis=2), np.delete(fg["grey"], 2, axis=2))
+    err = {g: np.abs(fg[g][20, 10:30, 2] - truth[20, 10:30]).mean() for g in fg}
+    assert err["grey"] < 0.1 < err["value"], err
+
+
 def test_refine_none_changes_nothing_and_bad_settings_fail():
     rng = np.random.default_rng(1)
     logits = rng.standard_normal((8, 8, 5)).astype(np.float32)
@@ -102,7 +122,8 @@ def test_refine_none_changes_nothing_and_bad_settings_fail():
         refined_foreground(image[:4], logits, RefineConfig("guided"))
     assert RefineConfig(radius_px=8).radius_at(512) == 4 and RefineConfig(radius_px=1).radius_at(256) == 1
     for bad, name in (({"mode": "bilateral"}, "refine.mode"), ({"mode": "guided", "radius_px": 0}, "refine.radius_px"),
-                      ({"mode": "guided", "eps": -1}, "refine.eps"), ({"mode": "guided", "radius": 3}, "radius")):
+                      ({"mode": "guided", "eps": -1}, "refine.eps"), ({"mode": "guided", "radius": 3}, "radius"),
+                      ({"mode": "guided", "target_guide": "rgb"}, "refine.target_guide")):
         with pytest.raises(SegmenterError, match=name):
             refine_config(bad)
 

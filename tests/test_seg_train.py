@@ -74,8 +74,21 @@ def test_eval_mode_writes_metrics_json(tmp_path):
         assert {"median", "p95"} <= set(m[key])
     assert m["frames_per_s"] > 0 and m["data"]["seed"] == 5 and m["num_frames"] == 4
     assert m["features"] == {}
-    assert m["refine"] == {"mode": "guided", "radius_px": 8.0, "eps": 1e-4}  # the default of every evaluation here
+    assert m["refine"] == {"mode": "guided", "radius_px": 8.0, "eps": 1e-4, "target_guide": "grey"}  # every evaluation's
     assert "refined against the frame's edges" in (tmp_path / "seg.md").read_text()
+
+
+def test_update_card_keeps_the_hand_written_notes(tmp_path):
+    from eyels.perception.seg_train import NOTES_BEGIN, NOTES_END
+
+    train_segmenter(_cfg(tmp_path, "train.steps=2"), tmp_path / "run")
+    card = tmp_path / "seg.md"
+    notes = f"{NOTES_BEGIN}\nTrained as v9 from a hand-picked config.\n{NOTES_END}"
+    card.write_text(card.read_text().replace("## Training", notes + "\n\n## Training"))
+    evaluate_checkpoint(_cfg(tmp_path, "mode=eval", "data.seed=5", "data.num_frames=3", "update_card=true"), tmp_path / "ev")
+    text = card.read_text()
+    assert "Held-out metrics (seed 5, 3 frames)" in text and text.count(notes) == 1
+    assert text.index(notes) < text.index("## Training")
 
 
 def test_eval_feature_overrides():

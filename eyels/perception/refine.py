@@ -10,8 +10,11 @@ own brightness, so the upsampled edges snap to the image's edges:
 
 over square windows w of radius r. The guide I is the frame's value channel (max of R, G, B) in
 [0, 1]: on the validation frames (seed 90001) it did about as well as a three-channel guide, which
-needs a 3×3 solve per pixel, and better on the cannula's tip than the grey level. The filter is
-linear in p, so the background plane is one minus the others.
+needs a 3×3 solve per pixel, and better on the cannula's tip than the grey level. The target's plane
+has its own guide, the grey level by default: the red fundus fills the value channel, so a target's
+rim shows more in the green-weighted grey (validation target IoU 0.931 against 0.923 with the value
+channel; the other classes were best with the value channel). The filter is linear in p, so the
+background plane is one minus the others.
 """
 
 from __future__ import annotations
@@ -22,16 +25,20 @@ import cv2
 import numpy as np
 
 REFINE_MODES = ("none", "guided")
+GUIDES = ("value", "grey")
+TARGET_PLANE = 2  # the target's index among the foreground planes (classes 1 … 4; DESIGN §2)
 
 
 @dataclass(frozen=True)
 class RefineConfig:
     """``mode``: none | guided. ``radius_px``: window radius in px **at 1024** (scaled to the frame, at
-    least 1 px). ``eps``: the filter's regulariser, in (brightness in [0, 1])²; smaller follows weaker edges."""
+    least 1 px). ``eps``: the filter's regulariser, in (brightness in [0, 1])²; smaller follows weaker edges.
+    ``target_guide``: the guide of the target's plane, value | grey (the other planes use the value channel)."""
 
     mode: str = "none"
     radius_px: float = 8.0
     eps: float = 1e-4
+    target_guide: str = "grey"
 
     def validate(self) -> RefineConfig:
         if self.mode not in REFINE_MODES:
@@ -40,6 +47,8 @@ class RefineConfig:
             raise ValueError(f"refine.radius_px = {self.radius_px!r}; allowed: (0, 64] px at 1024")
         if not 0.0 < float(self.eps) <= 1.0:
             raise ValueError(f"refine.eps = {self.eps!r}; allowed: (0, 1]")
+        if self.target_guide not in GUIDES:
+            raise ValueError(f"refine.target_guide = {self.target_guide!r}; allowed: {list(GUIDES)}")
         return self
 
     def radius_at(self, size: int) -> int:
@@ -47,9 +56,13 @@ class RefineConfig:
         return max(1, int(round(float(self.radius_px) * size / 1024.0)))
 
 
-def guide_of(image: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 RGB → (H, W) float32 value channel (max of R, G, B) in [0, 1]."""
-    v = cv2.max(cv2.max(image[..., 0], image[..., 1]), image[..., 2])
+def guide_of(image: np.ndarray, kind: str = "value") -> np.ndarray:
+    """(H, W, 3) uint8 RGB → (H, W) float32 guide in [0, 1]: ``value`` (max of R, G, B) or ``grey``
+    (cv2's luma, 0.299 R + 0.587 G + 0.114 B)."""
+    if kind == "grey":
+        v = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    else:
+        v = cv2.max(cv2.max(image[..., 0], image[..., 1]), image[..., 2])
     return v.astype(np.float32) * np.float32(1.0 / 255.0)
 
 
@@ -91,13 +104,24 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps: float) -
     return q if n > 1 else q[..., None]
 
 
+def filter_foreground(image: np.ndarray, fg: np.ndarray, radius: int, cfg: RefineConfig) -> np.ndarray:
+    """(H, W, C − 1) foreground probabilities of ``image`` → the same guided-filtered at ``radius`` px: every
+    plane against the value channel, the target's against ``cfg.target_guide``."""
+    q = guided_filter(guide_of(image), fg, radius, cfg.eps)
+    if cfg.target_guide != "value" and fg.shape[2] > TARGET_PLANE:
+        t = np.ascontiguousarray(fg[..., TARGET_PLANE:TARGET_PLANE + 1])
+        q[..., TARGET_PLANE] = guided_filter(guide_of(image, cfg.target_guide), t, radius, cfg.eps)[..., 0]
+    return q
+
+
 def refined_foreground(image: np.ndarray, logits: np.ndarray, cfg: RefineConfig) -> np.ndarray:
     """(H, W, C) logits of ``image`` (H, W, 3) uint8, upsampled to the frame → (H, W, C − 1) refined
-    probabilities of the foreground classes: their softmax, guided-filtered against the frame's value channel.
-    (Upsampling probabilities instead of logits gave blunter shadow tips on the validation frames.)"""
+    probabilities of the foreground classes: their softmax, guided-filtered against the frame (see
+    :func:`filter_foreground`). (Upsampling probabilities instead of logits gave blunter shadow tips on the
+    validation frames.)"""
     if image.shape[:2] != logits.shape[:2]:
         raise ValueError(f"image {image.shape} and logits {logits.shape} must share (H, W)")
-    return guided_filter(guide_of(image), softmax_foreground(logits), cfg.radius_at(image.shape[0]), cfg.eps)
+    return filter_foreground(image, softmax_foreground(logits), cfg.radius_at(image.shape[0]), cfg)
 
 
 def probs_from_foreground(fg: np.ndarray) -> np.ndarray:
@@ -165,7 +189,7 @@ def refined_labels(image: np.ndarray, logits: np.ndarray, cfg: RefineConfig, til
     img_s = np.concatenate([img_p[y:y + win, x:x + win] for y, x in zip(ys, xs)], axis=0)
     log_s = np.concatenate([log_p[y:y + win, x:x + win] for y, x in zip(ys, xs)], axis=0)
     # the stacked windows are filtered at the frame's radius: RefineConfig scales radius_px by the height
-    sub = labels_from_foreground(guided_filter(guide_of(img_s), softmax_foreground(log_s), r, cfg.eps))
+    sub = labels_from_foreground(filter_foreground(img_s, softmax_foreground(log_s), r, cfg))
     out = np.zeros((ny * tile, nx * tile), np.uint8)
     out[:h, :w] = lab
     for k, (y, x) in enumerate(zip(ys, xs)):

@@ -336,14 +336,27 @@ def _fmt(v, nd: int = 3) -> str:
     return "—" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
 
 
+_GUIDE_NAMES = {"value": "value channel", "grey": "grey level"}
+NOTES_BEGIN, NOTES_END = "<!-- notes: kept by update_card -->", "<!-- /notes -->"
+
+
+def card_notes(card: str) -> str:
+    """The hand-written block of a model card, from ``NOTES_BEGIN`` to ``NOTES_END`` inclusive ("" if none)."""
+    i, j = card.find(NOTES_BEGIN), card.find(NOTES_END)
+    return card[i:j + len(NOTES_END)] if 0 <= i < j else ""
+
+
 def model_card(metrics: dict, meta: dict, cfg_yaml: str, ckpt: Path, model_cfg: dict, size: int,
-               eval_note: str = "") -> str:
-    """Markdown model card: metrics, config, data seeds, training time, library versions."""
+               eval_note: str = "", notes: str = "") -> str:
+    """Markdown model card: metrics, config, data seeds, training time, library versions; ``notes`` (a
+    hand-written block, see :func:`card_notes`) after the metrics."""
     v = library_versions()
     rc = metrics.get("refine") or meta.get("refine") or {"mode": "none"}
     refined = ("" if rc["mode"] == "none" else
                " The figures below are of the probabilities refined against the frame's edges "
-               f"(`eyels.perception.refine`, {rc['mode']} filter, radius {rc['radius_px']:g} px at 1024, eps {rc['eps']:g}).")
+               f"(`eyels.perception.refine`, {rc['mode']} filter, radius {rc['radius_px']:g} px at 1024, eps {rc['eps']:g}, "
+               f""
+               f"the target's plane guided by the {_GUIDE_NAMES[rc.get('target_guide', 'value')]}, the others by the value channel).")
     rows = "\n".join(f"| {c} | {_fmt(metrics['iou'][c])} | {_fmt(metrics.get('dice', {}).get(c))} |"
                      for c in CLASS_NAMES)
     kp = "\n".join(
@@ -370,7 +383,7 @@ per frame, mean over the 4 foreground classes).
 | keypoint (px at the frame size) | median | p95 | found | GT-mask median | GT-mask p95 |
 |---|---|---|---|---|---|
 {kp}
-
+{chr(10) + notes + chr(10) if notes else ""}
 ## Training
 
 - data: {meta['data']['source']} frames, seed {meta['data']['seed']}, {meta['data']['num_frames']} frames
@@ -432,9 +445,12 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
 
 
 def _card_with_eval(ckpt: Path, m: dict, cfg: DictConfig) -> None:
-    """Rewrite the checkpoint's model card with these held-out figures as its headline."""
+    """Rewrite the checkpoint's model card with these held-out figures as its headline, keeping its
+    hand-written notes block (:func:`card_notes`)."""
     from eyels.perception.segmenter import load_checkpoint
 
+    card = ckpt.with_suffix(".md")
+    notes = card_notes(card.read_text()) if card.is_file() else ""
     blob = load_checkpoint(ckpt)
     meta = dict(blob.get("train_meta") or {})
     meta["val"] = {"seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)}
@@ -450,8 +466,8 @@ def _card_with_eval(ckpt: Path, m: dict, cfg: DictConfig) -> None:
             f"{m['perception_frames_per_s']:.0f} frames/s. The training-time validation (seed "
             f"{blob.get('train_meta', {}).get('val', {}).get('seed')}) is in `metrics` inside the checkpoint.")
     text = model_card(m, meta, blob.get("train_cfg", ""), ckpt, dict(blob["model_cfg"]), int(blob["input_size"]),
-                      eval_note=note)
-    write_text(ckpt.with_suffix(".md"), text)
+                      eval_note=note, notes=notes)
+    write_text(card, text)
 
 
 def run(cfg: DictConfig, out_dir: str | Path) -> dict:
