@@ -112,6 +112,56 @@ def test_a_stub_cut_by_the_rim_behind_its_cap(ang):
     assert _line_from_stub(m, *np.nonzero(m), None, fov, FeatureConfig(rim_stubs=True), 0.5) is not None
 
 
+def test_shadow_direction_from_its_edges_where_the_rim_cuts_the_band_obliquely():
+    """A shadow band entering the view at 40° to the rim's normal: the PCA of its pixels tilts (the rim cuts one
+    edge shorter), the two-edge fit does not."""
+    fov = (255.5, 255.5, 240.0)
+    yy, xx = np.mgrid[0:512, 0:512]
+    ang, hw = 40.0, 14.0
+    d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
+    tip = np.array([fov[0] - fov[2] + 40.0, fov[1]])
+    m = capsule(512, tip, ang, hw, 300) & (np.hypot(xx - fov[0], yy - fov[1]) < fov[2])
+    err = {}
+    for edges in (False, True):
+        f = extract_line(m, _trocar(tip, ang), elliptic_cap=True, fov=fov, cfg=FeatureConfig(shadow_dir_edges=edges))
+        assert f is not None and np.linalg.norm(f.tip - tip) < 1.0
+        err[edges] = math.degrees(math.acos(min(1.0, float(f.direction @ d))))
+    assert err[True] < 1.0 < 5.0 < err[False], err
+
+
+@pytest.mark.parametrize("ang, inset, light_deg", [(0.0, 1.0, 200.0), (40.0, 0.0, 220.0), (-30.0, 2.0, 160.0)])
+def test_a_cap_cut_at_its_centre_by_the_rim_is_placed_on_the_light_line(ang, inset, light_deg):
+    """The shadow's cap lies across the rim (its centre ``inset`` px inside): neither the band nor the stub fit
+    places it; on the line from the light tip through the cannula tip it is found to within 1 px. A line that
+    misses the shadow, or a cap centred beyond the rim, gives no tip."""
+    fov = (255.5, 255.5, 240.0)
+    yy, xx = np.mgrid[0:512, 0:512]
+    inview = np.hypot(xx - fov[0], yy - fov[1]) < fov[2]
+    w = np.array([math.cos(math.radians(light_deg)), math.sin(math.radians(light_deg))])
+    cannula_deg = math.degrees(math.atan2(w[1], w[0])) + 30.0
+
+    def scene(inset_px):
+        """(labels, trocar, light tip, shadow tip): light tip, cannula tip and shadow tip on one line."""
+        s = np.array([fov[0] - fov[2] + inset_px, fov[1]])
+        t = s - 90.0 * w
+        lab = np.zeros((512, 512), np.uint8)
+        lab[capsule(512, s, ang, 14.0, 300) & inview] = CANNULA_SHADOW
+        lab[capsule(512, t, cannula_deg, 7.0, 150)] = 1
+        return lab, _trocar(t, cannula_deg), s - 400.0 * w, s
+
+    lab, trocar, light, s = scene(inset)
+    on = FeatureConfig(rim_stubs=True, light_line=True)
+    assert extract_features(lab, trocar, fov=fov, cfg=FeatureConfig(rim_stubs=True), blobs=False,
+                            light_tip=light).shadow is None
+    f = extract_features(lab, trocar, fov=fov, cfg=on, blobs=False, light_tip=light)
+    assert f.shadow is not None and f.shadow.stub and np.linalg.norm(f.shadow.tip - s) < 1.0
+    assert extract_features(lab, trocar, fov=fov, cfg=on, blobs=False).shadow is None  # no light tip marked
+    off_line = light + 60.0 * np.array([-w[1], w[0]])
+    assert extract_features(lab, trocar, fov=fov, cfg=on, blobs=False, light_tip=off_line).shadow is None
+    lab, trocar, light, _ = scene(-6.0)  # the cap's centre 6 px beyond the rim: not in view
+    assert extract_features(lab, trocar, fov=fov, cfg=on, blobs=False, light_tip=light).shadow is None
+
+
 def test_occluded_edges_are_not_used():
     # shadow capsule whose cap is half covered by the cannula: edges against the occluder are skipped
     tip = np.array([250.0, 250.0])
@@ -197,6 +247,8 @@ def test_feature_config_validation():
         FeatureConfig(cap_half_angle_deg=5).validate()
     with pytest.raises(ValueError, match="min_line_area"):
         FeatureConfig(min_line_area=-1).validate()
+    with pytest.raises(ValueError, match="light_line_min_deg"):
+        FeatureConfig(light_line_min_deg=0.0).validate()
     with pytest.raises(ValueError, match="labels"):
         extract_features(np.zeros((4, 4, 3)), np.zeros(2))
 

@@ -49,6 +49,7 @@ def test_instantiate_reset_observe(tiny_ckpt):
     np.testing.assert_allclose(obs.target, m.target)
     np.testing.assert_allclose(obs.trocar, m.trocar)
     assert p.timings["frames"] == 1 and p.timings["render"] > 0
+    assert p.fcfg.shadow_dir_edges and p.fcfg.light_line and p.fcfg.rim_stubs  # perception=learned's extraction
     p.set_trocar([1.0, 2.0])
     assert np.allclose(p.observe(scene, rng).trocar, [1, 2])
 

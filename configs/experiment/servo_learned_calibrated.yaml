@@ -15,5 +15,7 @@ defaults:
 perception:
   static_target_shadow: true
   shadow_tip_bias_px: 1.6
+  features:
+    shadow_dir_edges: false  # the bias is subtracted along the shadow's direction: as in the measured 500-target run
 controller:
   two_fits_max_alt_unc_mm: 1.0

@@ -32,3 +32,10 @@ features:                 # overrides of eyels.perception.features.FeatureConfig
   # circle (GT masks: 2-3 px behind the true tip). "Not visible" there made the paper's blind insertion
   # go on to contact
   rim_stubs: true
+  # the shadow's direction from its band's two edges (library default: the PCA of its pixels, which tilts by a
+  # median 14°, up to 40°, where the rim cuts the band obliquely; the edges: median 1.6°, on poses of paper x
+  # learned episodes). Only the paper's p_esp (and the shadow-tip bias correction) read the direction
+  shadow_dir_edges: true
+  # a shadow whose cap the rim cuts near its centre: its tip on the line from the hand-marked light tip through
+  # the cannula tip (where the oracle still sees it). A "stub" tip: presence for paper, no depth for servo
+  light_line: true

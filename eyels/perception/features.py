@@ -15,6 +15,11 @@ The estimator:
    and a least-squares circle through them (Kåsa, refined by Gauss-Newton; a cap seen on one side only:
    a circle of the band's half-width through the visible arc). For the shadow a direct least-squares
    ellipse through the front half of the cap then places its centre, when it is plausible.
+5. with ``shadow_dir_edges`` the shadow's direction is re-estimated from its band's two long edges just
+   behind the cap (one direction shared by two parallel lines), not from the PCA of its pixels: where the
+   rim cuts the band obliquely, or one edge is lost, the pixels' PCA tilts (on the poses of paper × learned
+   episodes: median 14°, up to 41°, against 1.6° for the edges, oracle directions as truth), and the
+   paper's p_esp = l_cs ∩ l_lp→t moves with the tilt. The tip is the same either way.
 
 A line object cut by the field-of-view rim right behind its cap (a *stub*: the shadow entering the view)
 has no band to fit a line to. When the steps above fail on a component that touches the rim, its tip is
@@ -23,6 +28,17 @@ point triples), accepted only if that circle's arc spans ``stub_min_arc_deg``; i
 mid-direction (the cap is symmetric about the line). ``rim_stubs``: off in the library default (the
 segmenter's keypoint figures), on in ``perception=learned`` (a shadow there is seen, and the paper's blind
 insertion must stop); on ground-truth masks such a tip lies 1–4 px behind the true one.
+
+A shadow whose cap the rim cuts near its centre has neither a band fit nor a stub. With ``light_line``
+(and the hand-marked light-probe tip) its tip is then where the band's centre line crosses the image line
+from the light tip through the cannula tip: the shadow of the tip lies on the 3-D ray from the light
+through the tip, and a line's image is a line through its points' images. Accepted only where the two
+lines cross at ``light_line_min_deg`` or more, within the field of view, beyond the cannula tip from the
+light, and near the band's visible front end, which the rim must cut (the same cut the oracle reports as
+visible up to the rim). A cap with no band behind it: the circle through its visible arc whose centre lies
+on that line (a 1-D search along the line, then least squares), spanning ``light_line_min_arc_deg``, its
+centre within one radius of the rim. Such a tip is a ``stub`` (presence for the paper's controller and the
+robust wrapper's guard; no depth measurement for servo and metric).
 
 A class that is missing, too small, cut by the frame or the field-of-view rim at its tip end, or whose
 cap fit is implausible gives ``None`` ("not visible"), never a guess.
@@ -61,6 +77,11 @@ class FeatureConfig:
     stub_inlier_px: float = 2.0  # ... boundary points this close to the cap circle are its arc (px at 1024)
     stub_min_arc_deg: float = 150.0  # ... which must span this much angle
     stub_max_len: float = 3.0  # ... and the whole component lies within this many cap radii of the tip
+    shadow_dir_edges: bool = False  # the shadow's direction from its band's two edges (else: PCA of its pixels)
+    min_edge_points: int = 5  # ... boundary points an edge needs to count
+    light_line: bool = False  # a rim-cut shadow cap: its tip where the band meets the line light tip → cannula tip
+    light_line_min_deg: float = 15.0  # ... if the two lines cross at this angle or more
+    light_line_min_arc_deg: float = 90.0  # ... or, a cap with no band: the circle on that line through this much arc
 
     def validate(self) -> "FeatureConfig":
         for name in ("min_line_area", "min_blob_area", "band_to_hw", "cannula_band_to_hw", "cap_half_angle_deg", "rim_margin",
@@ -70,6 +91,8 @@ class FeatureConfig:
                 raise ValueError(f"features.{name} = {v!r}; allowed: a number ≥ 0")
         if not 10 <= self.cap_half_angle_deg <= 90:
             raise ValueError(f"features.cap_half_angle_deg = {self.cap_half_angle_deg}; allowed: [10, 90]")
+        if not 1.0 <= float(self.light_line_min_deg) <= 90.0:
+            raise ValueError(f"features.light_line_min_deg = {self.light_line_min_deg}; allowed: [1, 90] deg")
         return self
 
 
@@ -333,7 +356,45 @@ def _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, 
     # of its arc was seen (checked above: edges beyond the rim or the frame are never used)
     if not _tip_acceptable(centre, res, comp.shape, fov, cfg, scale):
         return None
+    if elliptic_cap and cfg.shadow_dir_edges:
+        u = _edge_direction(comp, centre, r, u, occluder, fov, cfg)
     return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(rows.size), residual=res)
+
+
+def _edge_direction(comp: np.ndarray, centre: np.ndarray, r: float, u: np.ndarray, occluder: np.ndarray | None,
+                    fov, cfg: FeatureConfig) -> np.ndarray:
+    """The band's direction from its two long edges just behind the cap (``band_to_hw`` half-widths): one
+    direction shared by two parallel lines (the pooled scatter of each side's boundary points about its own
+    mean), so a rim or an occluder that cuts one edge shorter, or cuts the band obliquely, does not tilt it
+    as it tilts the PCA of the band's pixels. ``u`` itself when neither side has ``min_edge_points``."""
+    H, W = comp.shape
+    reach = int((cfg.band_to_hw + 1.5) * r + 4)
+    x0, x1 = int(max(centre[0] - reach, 0)), int(min(centre[0] + reach + 1, W))
+    y0, y1 = int(max(centre[1] - reach, 0)), int(min(centre[1] + reach + 1, H))
+    inside = comp[y0:y1, x0:x1]
+    outside = ~inside
+    if occluder is not None:
+        outside &= ~occluder[y0:y1, x0:x1]
+    if fov is not None:
+        gy, gx = np.mgrid[y0:y1, x0:x1]
+        outside &= np.hypot(gx - fov[0], gy - fov[1]) < fov[2] - 2.0
+    bp = boundary_points(inside, outside) + np.array([x0, y0])
+    out = u
+    for _ in range(3):
+        d = bp - centre
+        s, q = d @ out, d @ np.array([-out[1], out[0]])
+        band = (s < -0.3 * r) & (s > -cfg.band_to_hw * r) & (np.abs(q) > 0.5 * r) & (np.abs(q) < 1.6 * r)
+        scatter = np.zeros((2, 2))
+        for side in (band & (q > 0), band & (q < 0)):
+            if side.sum() >= cfg.min_edge_points:
+                e = bp[side] - bp[side].mean(0)
+                scatter += e.T @ e
+        if not scatter.any():
+            return out
+        w, v = np.linalg.eigh(scatter)
+        n = v[:, int(np.argmax(w))]
+        out = n if n @ out > 0 else -n
+    return out
 
 
 def _tip_acceptable(centre: np.ndarray, res: float, shape: tuple[int, int], fov, cfg: FeatureConfig,
@@ -394,17 +455,10 @@ def _line_from_stub(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, occlud
     centre, radius, res = fit_circle(inl)
     if not lo <= radius <= hi:
         return None
-    v = inl - centre
-    ang = np.arctan2(v[:, 1], v[:, 0])
-    mid = np.array([np.cos(ang).mean(), np.sin(ang).mean()])
-    if np.hypot(*mid) < 1e-6:
+    arc = _arc_axis(inl, centre)
+    if arc is None or arc[1] < cfg.stub_min_arc_deg:
         return None
-    u = mid / np.hypot(*mid)
-    # the arc's angular span about its mid-direction
-    da = ang - math.atan2(u[1], u[0])
-    rel = np.degrees(np.arctan2(np.sin(da), np.cos(da)))
-    if rel.max() - rel.min() < cfg.stub_min_arc_deg:
-        return None
+    u = arc[0]
     if float(np.hypot(cols - centre[0], rows - centre[1]).max()) > cfg.stub_max_len * radius:
         return None  # a longer object is no stub: the band fit's verdict stands
     rim_c = np.array([gx[at_rim].mean(), gy[at_rim].mean()])
@@ -416,16 +470,162 @@ def _line_from_stub(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, occlud
                        stub=True)
 
 
+def shadow_on_light_line(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarray, trocar: np.ndarray,
+                         fov: tuple[float, float, float], cfg: FeatureConfig = FeatureConfig(),
+                         scale: float = 0.5, occluder: np.ndarray | None = None) -> LineFeature | None:
+    """The tip of a shadow ``mask`` whose cap the field-of-view rim cuts, on the image line from ``light_tip``
+    through the cannula ``tip`` (beyond it): where the band's centre line crosses that line, or, for a cap
+    with no band behind it, the centre on that line of the circle through the cap's visible arc. None when
+    neither fits (see the module docstring). ``occluder``: pixels whose edges with the shadow are not its edges."""
+    found = _largest_component_px(mask, cfg.min_line_area * scale * scale)
+    if found is None:
+        return None
+    comp, rows, cols = found
+    xy = np.stack([cols, rows], 1).astype(float)
+    # the net leaves the darkened last px before the rim unlabelled: "at the rim" is within this of it
+    rim_px = 3.0 + 2.0 * cfg.rim_margin * scale
+    if not (np.hypot(xy[:, 0] - fov[0], xy[:, 1] - fov[1]) > fov[2] - rim_px).any():
+        return None  # not cut by the rim: the band and stub fits' verdict stands
+    t = np.asarray(tip.tip, float)
+    v = t - np.asarray(light_tip, float)
+    if np.hypot(*v) < 1e-6:
+        return None
+    v = v / np.hypot(*v)
+    out = _band_crossing(xy, t, v, trocar, fov, cfg, scale, rim_px)
+    if out is None:
+        out = _cap_on_line(comp, rows, cols, t, v, occluder, fov, cfg, scale, rim_px)
+    # up to the rim itself, where the oracle too still sees a tip (its cap is then cut at its centre), give or
+    # take the rim margin
+    H, W = mask.shape
+    if (out is None or not (0.0 <= out.tip[0] <= W - 1 and 0.0 <= out.tip[1] <= H - 1)
+            or math.hypot(out.tip[0] - fov[0], out.tip[1] - fov[1]) > fov[2] + cfg.rim_margin * scale):
+        return None
+    return out
+
+
+def _band_crossing(xy: np.ndarray, t: np.ndarray, v: np.ndarray, trocar: np.ndarray, fov, cfg: FeatureConfig,
+                   scale: float, rim_px: float) -> LineFeature | None:
+    """:func:`shadow_on_light_line` for a band cut across by the rim: its centre line ∩ the line t + a·v."""
+    c, u = _pca(xy)
+    s = (xy - c) @ u
+    if np.linalg.norm(c + s.min() * u - trocar) > np.linalg.norm(c + s.max() * u - trocar):
+        u, s = -u, -s
+    front = float(s.max())
+    # the band's last stretch: its half-width (area per unit length) and centre line
+    reach = min(front - float(s.min()), 120.0 * scale)
+    near = s > front - reach
+    hw = max(float(near.sum()) / max(reach, 1.0) / 2.0, 1.0)
+    near = s > front - min(reach, 8.0 * hw)
+    if near.sum() < 10 or reach < 3.0 * hw:
+        return None  # no band to speak of
+    c, ub = _pca(xy[near])
+    u = ub if ub @ u > 0 else -ub
+    front = float(((xy[near] - c) @ u).max())
+    det = float(u[0] * v[1] - u[1] * v[0])  # sin of the crossing angle
+    if abs(det) < math.sin(math.radians(cfg.light_line_min_deg)):
+        return None
+    d = c - t  # t + a·v = c + b·u (Cramer's rule)
+    a = float(u[0] * d[1] - u[1] * d[0]) / det
+    b = float(v[0] * d[1] - v[1] * d[0]) / det
+    if a <= 0.0 or not front - 3.0 * hw <= b <= front + hw:
+        return None
+    p = c + b * u
+    # the front must be the rim's cut, across the band: band pixels at the rim near the crossing
+    at_rim = np.hypot(xy[near, 0] - fov[0], xy[near, 1] - fov[1]) > fov[2] - rim_px
+    if not at_rim.any() or float(np.hypot(*(xy[near][at_rim] - p).T).min()) > 2.0 * hw:
+        return None
+    sr = (xy[near][at_rim] - c) @ u
+    if float(sr.max() - sr.min()) > 2.0 * hw:
+        return None  # the rim runs along the band, not across it: its visible part's centre line is off
+    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub=True)
+
+
+def _cap_on_line(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, t: np.ndarray, v: np.ndarray,
+                 occluder: np.ndarray | None, fov, cfg: FeatureConfig, scale: float, rim_px: float) -> LineFeature | None:
+    """:func:`shadow_on_light_line` for a cap with no band: the circle centred on t + a·v through the cap's
+    visible arc. The line enters the cap at a_in, and a circle centred on it at a has radius a − a_in: a 1-D
+    search for the a with most boundary points on its circle, refined by least squares on (a, radius)."""
+    H, W = comp.shape
+    lo, hi = (r * scale for r in cfg.stub_radius_px)
+    # where the line first enters the component, beyond the cannula tip
+    steps = np.arange(0.0, 2.0 * fov[2], 0.5)
+    pts = t[None, :] + steps[:, None] * v[None, :]
+    ok = (pts[:, 0] >= 0) & (pts[:, 1] >= 0) & (pts[:, 0] <= W - 1) & (pts[:, 1] <= H - 1)
+    hit = np.zeros(len(steps), bool)
+    q = np.round(pts[ok]).astype(int)
+    hit[ok] = comp[q[:, 1], q[:, 0]]
+    if not hit.any():
+        return None
+    a_in = float(steps[int(np.argmax(hit))])
+    y0, y1 = max(int(rows.min()) - 2, 0), min(int(rows.max()) + 3, H)
+    x0, x1 = max(int(cols.min()) - 2, 0), min(int(cols.max()) + 3, W)
+    gy, gx = np.mgrid[y0:y1, x0:x1]
+    inside = comp[y0:y1, x0:x1]
+    outside = ~inside & (np.hypot(gx - fov[0], gy - fov[1]) < fov[2] - 1.0) & (gx > 0) & (gy > 0) & (gx < W - 1) & (gy < H - 1)
+    if occluder is not None:
+        outside &= ~occluder[y0:y1, x0:x1]
+    bp = boundary_points(inside, outside) + np.array([x0, y0])
+    if len(bp) < cfg.min_cap_points:
+        return None
+    tol = cfg.stub_inlier_px * scale
+    cand = np.arange(a_in + lo, a_in + hi, 0.5)
+    if len(cand) == 0:
+        return None
+    centres = t[None, :] + cand[:, None] * v[None, :]
+    dist = np.hypot(bp[None, :, 0] - centres[:, None, 0], bp[None, :, 1] - centres[:, None, 1])
+    k = int(np.argmax((np.abs(dist - (cand - a_in)[:, None]) < tol).sum(1)))
+    a, rho = float(cand[k]), float(cand[k] - a_in)
+    for _ in range(5):  # Gauss-Newton on (a, rho) over the inliers
+        c = t + a * v
+        d = bp - c
+        dn = np.hypot(d[:, 0], d[:, 1])
+        inl = np.abs(dn - rho) < tol
+        if inl.sum() < cfg.min_cap_points:
+            return None
+        J = np.stack([-(d[inl] @ v) / np.maximum(dn[inl], 1e-9), -np.ones(int(inl.sum()))], 1)
+        step = np.linalg.lstsq(J, -(dn[inl] - rho), rcond=None)[0]
+        a, rho = a + float(step[0]), rho + float(step[1])
+    c = t + a * v
+    d = bp - c
+    dn = np.hypot(d[:, 0], d[:, 1])
+    inl = np.abs(dn - rho) < tol
+    if a <= 0.0 or not lo <= rho <= hi or inl.sum() < cfg.min_cap_points:
+        return None
+    if fov[2] - math.hypot(c[0] - fov[0], c[1] - fov[1]) > rho + rim_px:
+        return None  # the rim does not cut this cap: not the case this fit is for
+    res = float(np.sqrt(np.mean((dn[inl] - rho) ** 2)))
+    arc = _arc_axis(bp[inl], c)
+    if arc is None or arc[1] < cfg.light_line_min_arc_deg or res > cfg.max_cap_residual * max(scale * 2, 0.5):
+        return None
+    return LineFeature(tip=c, direction=arc[0], half_width=rho, area=int(rows.size), residual=res, stub=True)
+
+
+def _arc_axis(points: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """An arc of ``points`` about ``centre``: its unit mid-direction and its angular span (deg) about it; None
+    when the points surround the centre evenly (no mid-direction)."""
+    v = points - centre
+    ang = np.arctan2(v[:, 1], v[:, 0])
+    mid = np.array([np.cos(ang).mean(), np.sin(ang).mean()])
+    if np.hypot(*mid) < 1e-6:
+        return None
+    u = mid / np.hypot(*mid)
+    da = ang - math.atan2(u[1], u[0])
+    rel = np.degrees(np.arctan2(np.sin(da), np.cos(da)))
+    return u, float(rel.max() - rel.min())
+
+
 def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, float, float] | None = None,
                      cfg: FeatureConfig = FeatureConfig(), blobs: bool = True,
-                     logits: np.ndarray | None = None, shadow_occluder: np.ndarray | None = None) -> Features:
+                     logits: np.ndarray | None = None, shadow_occluder: np.ndarray | None = None,
+                     light_tip: np.ndarray | None = None) -> Features:
     """All features of a (H, W) label mask (DESIGN §2 classes); ``trocar`` (col, row) px.
 
     ``blobs=False`` skips the target / target-shadow centroids (hand-marked in the closed loop).
     ``logits``: the (H, W, C) frame logits the labels came from; their class margins place the edges
     at sub-pixel positions (without them an edge sits midway between its two pixels).
     ``shadow_occluder``: pixels besides the cannula whose edges with the cannula shadow are no shadow
-    edges (the target in front of it, the target's own shadow under it: dark on dark).
+    edges (the target in front of it, the target's own shadow under it: dark on dark). ``light_tip``: the
+    hand-marked light-probe tip (col, row) px, for ``cfg.light_line`` (:func:`shadow_on_light_line`).
     """
     labels = np.asarray(labels)
     if labels.ndim != 2:
@@ -443,6 +643,8 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
     occ = can if shadow_occluder is None else can | shadow_occluder
     sh = extract_line(labels == CANNULA_SHADOW, trocar, occluder=occ, elliptic_cap=cfg.shadow_ellipse, fov=fov,
                       cfg=cfg, scale=scale, score=score(CANNULA_SHADOW))
+    if sh is None and cfg.light_line and tip is not None and light_tip is not None and fov is not None:
+        sh = shadow_on_light_line(labels == CANNULA_SHADOW, tip, light_tip, trocar, fov, cfg, scale, occluder=occ)
     if not blobs:
         return Features(tip, sh, None, None)
     amin = cfg.min_blob_area * scale * scale

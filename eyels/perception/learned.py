@@ -136,7 +136,7 @@ class LearnedPerception:
         if self.static_target_shadow:
             labels, occ = self._static_target_shadow(labels, marks, scene.camera.size)
         feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=self.fcfg, blobs=False,
-                                 shadow_occluder=occ)
+                                 shadow_occluder=occ, light_tip=marks.light_tip)
         gap = shadow_gap_px(labels, feats)
         if (self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub
                 and not marks_retinal(marks.target, marks.target_shadow, scene.camera.size)):
