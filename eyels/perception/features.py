@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from eyels.geometry import intersect_lines_2d
 from eyels.perception.marks import HandMarks
 from eyels.perception.observation import Observation
 
@@ -210,6 +211,36 @@ def _pca(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return c, v[:, np.argmax(w)]
 
 
+def _axis_from_trocar(xy: np.ndarray, trocar: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PCA centre ``c`` and unit axis ``u`` of the points ``xy``, ``u`` oriented from the trocar to the far end
+    (the end farther from the trocar is the tip end), and each point's coordinate ``s`` along it."""
+    c, u = _pca(xy)
+    s = (xy - c) @ u
+    if np.linalg.norm(c + s.min() * u - trocar) > np.linalg.norm(c + s.max() * u - trocar):
+        u, s = -u, -s
+    return c, u, s
+
+
+def _visible_boundary(comp: np.ndarray, box: tuple[int, int, int, int], occluder: np.ndarray | None, fov,
+                      rim_gap: float = 1.0, frame_edge: bool = False, score: np.ndarray | None = None) -> np.ndarray:
+    """Sub-pixel boundary points (col, row) of ``comp`` within ``box`` = (y0, y1, x0, x1) against visible
+    background only: not ``occluder``, more than ``rim_gap`` px inside the field-of-view rim (beyond it nothing
+    is seen) and, with ``frame_edge``, not on the frame's outermost pixels."""
+    y0, y1, x0, x1 = box
+    inside = comp[y0:y1, x0:x1]
+    outside = ~inside
+    if occluder is not None:
+        outside &= ~occluder[y0:y1, x0:x1]
+    if fov is not None or frame_edge:
+        gy, gx = np.mgrid[y0:y1, x0:x1]
+        if fov is not None:
+            outside &= np.hypot(gx - fov[0], gy - fov[1]) < fov[2] - rim_gap
+        if frame_edge:
+            H, W = comp.shape
+            outside &= (gx > 0) & (gy > 0) & (gx < W - 1) & (gy < H - 1)
+    return boundary_points(inside, outside, score) + np.array([x0, y0])
+
+
 def fit_circle(pts: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Least-squares circle through points (N, 2): centre, radius, rms radial residual (px).
 
@@ -277,11 +308,7 @@ def _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, 
     ``rows, cols``: its pixels (``np.nonzero(comp)``)."""
     H, W = comp.shape
     xy = np.stack([cols, rows], 1).astype(float)
-    c, u = _pca(xy)
-    s = (xy - c) @ u
-    # orient u from the trocar to the far end: the end farther from the trocar is the tip end
-    if np.linalg.norm(c + s.min() * u - trocar) > np.linalg.norm(c + s.max() * u - trocar):
-        u, s = -u, -s
+    c, u, s = _axis_from_trocar(xy, trocar)
     front = float(s.max())
     # half-width near the front: area per unit length of the last stretch of the band
     near = s > front - cfg.band_to_hw * 2 * max(len(xy) / max(front - float(s.min()), 1.0) / 2.0, 1.0)
@@ -294,14 +321,8 @@ def _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, 
     y0, y1 = int(max(centre[1] - reach, 0)), int(min(centre[1] + reach + 1, H))
     if x1 - x0 < 3 or y1 - y0 < 3:
         return None
-    inside = comp[y0:y1, x0:x1]
-    outside = ~inside
-    if occluder is not None:
-        outside &= ~occluder[y0:y1, x0:x1]
-    if fov is not None:  # beyond the field-of-view rim nothing is seen: no edge there
-        gy, gx = np.mgrid[y0:y1, x0:x1]
-        outside &= np.hypot(gx - fov[0], gy - fov[1]) < fov[2] - 1.0
-    bp_all = boundary_points(inside, outside, None if score is None else score(y0, y1, x0, x1)) + np.array([x0, y0])
+    bp_all = _visible_boundary(comp, (y0, y1, x0, x1), occluder, fov,
+                               score=None if score is None else score(y0, y1, x0, x1))
     res = float("inf")
     partial = False
     for _ in range(3):
@@ -371,14 +392,7 @@ def _edge_direction(comp: np.ndarray, centre: np.ndarray, r: float, u: np.ndarra
     reach = int((cfg.band_to_hw + 1.5) * r + 4)
     x0, x1 = int(max(centre[0] - reach, 0)), int(min(centre[0] + reach + 1, W))
     y0, y1 = int(max(centre[1] - reach, 0)), int(min(centre[1] + reach + 1, H))
-    inside = comp[y0:y1, x0:x1]
-    outside = ~inside
-    if occluder is not None:
-        outside &= ~occluder[y0:y1, x0:x1]
-    if fov is not None:
-        gy, gx = np.mgrid[y0:y1, x0:x1]
-        outside &= np.hypot(gx - fov[0], gy - fov[1]) < fov[2] - 2.0
-    bp = boundary_points(inside, outside) + np.array([x0, y0])
+    bp = _visible_boundary(comp, (y0, y1, x0, x1), occluder, fov, rim_gap=2.0)
     out = u
     for _ in range(3):
         d = bp - centre
@@ -506,10 +520,7 @@ def shadow_on_light_line(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarr
 def _band_crossing(xy: np.ndarray, t: np.ndarray, v: np.ndarray, trocar: np.ndarray, fov, cfg: FeatureConfig,
                    scale: float, rim_px: float) -> LineFeature | None:
     """:func:`shadow_on_light_line` for a band cut across by the rim: its centre line ∩ the line t + a·v."""
-    c, u = _pca(xy)
-    s = (xy - c) @ u
-    if np.linalg.norm(c + s.min() * u - trocar) > np.linalg.norm(c + s.max() * u - trocar):
-        u, s = -u, -s
+    c, u, s = _axis_from_trocar(xy, trocar)
     front = float(s.max())
     # the band's last stretch: its half-width (area per unit length) and centre line
     reach = min(front - float(s.min()), 120.0 * scale)
@@ -521,15 +532,12 @@ def _band_crossing(xy: np.ndarray, t: np.ndarray, v: np.ndarray, trocar: np.ndar
     c, ub = _pca(xy[near])
     u = ub if ub @ u > 0 else -ub
     front = float(((xy[near] - c) @ u).max())
-    det = float(u[0] * v[1] - u[1] * v[0])  # sin of the crossing angle
-    if abs(det) < math.sin(math.radians(cfg.light_line_min_deg)):
-        return None
-    d = c - t  # t + a·v = c + b·u (Cramer's rule)
-    a = float(u[0] * d[1] - u[1] * d[0]) / det
-    b = float(v[0] * d[1] - v[1] * d[0]) / det
+    p = intersect_lines_2d(t, v, c, u, min_sin=math.sin(math.radians(cfg.light_line_min_deg)))
+    if p is None:
+        return None  # the two lines cross too flat
+    a, b = float((p - t) @ v), float((p - c) @ u)  # p = t + a·v = c + b·u (u, v unit)
     if a <= 0.0 or not front - 3.0 * hw <= b <= front + hw:
         return None
-    p = c + b * u
     # the front must be the rim's cut, across the band: band pixels at the rim near the crossing
     at_rim = np.hypot(xy[near, 0] - fov[0], xy[near, 1] - fov[1]) > fov[2] - rim_px
     if not at_rim.any() or float(np.hypot(*(xy[near][at_rim] - p).T).min()) > 2.0 * hw:
@@ -557,14 +565,9 @@ def _cap_on_line(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, t: np.nda
     if not hit.any():
         return None
     a_in = float(steps[int(np.argmax(hit))])
-    y0, y1 = max(int(rows.min()) - 2, 0), min(int(rows.max()) + 3, H)
-    x0, x1 = max(int(cols.min()) - 2, 0), min(int(cols.max()) + 3, W)
-    gy, gx = np.mgrid[y0:y1, x0:x1]
-    inside = comp[y0:y1, x0:x1]
-    outside = ~inside & (np.hypot(gx - fov[0], gy - fov[1]) < fov[2] - 1.0) & (gx > 0) & (gy > 0) & (gx < W - 1) & (gy < H - 1)
-    if occluder is not None:
-        outside &= ~occluder[y0:y1, x0:x1]
-    bp = boundary_points(inside, outside) + np.array([x0, y0])
+    box = (max(int(rows.min()) - 2, 0), min(int(rows.max()) + 3, H), max(int(cols.min()) - 2, 0),
+           min(int(cols.max()) + 3, W))
+    bp = _visible_boundary(comp, box, occluder, fov, frame_edge=True)
     if len(bp) < cfg.min_cap_points:
         return None
     tol = cfg.stub_inlier_px * scale
@@ -641,10 +644,11 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
 
     tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale, score=score(CANNULA))
     occ = can if shadow_occluder is None else can | shadow_occluder
-    sh = extract_line(labels == CANNULA_SHADOW, trocar, occluder=occ, elliptic_cap=cfg.shadow_ellipse, fov=fov,
+    shadow = labels == CANNULA_SHADOW
+    sh = extract_line(shadow, trocar, occluder=occ, elliptic_cap=cfg.shadow_ellipse, fov=fov,
                       cfg=cfg, scale=scale, score=score(CANNULA_SHADOW))
     if sh is None and cfg.light_line and tip is not None and light_tip is not None and fov is not None:
-        sh = shadow_on_light_line(labels == CANNULA_SHADOW, tip, light_tip, trocar, fov, cfg, scale, occluder=occ)
+        sh = shadow_on_light_line(shadow, tip, light_tip, trocar, fov, cfg, scale, occluder=occ)
     if not blobs:
         return Features(tip, sh, None, None)
     amin = cfg.min_blob_area * scale * scale

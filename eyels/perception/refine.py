@@ -107,10 +107,14 @@ def guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps: float) -
 def filter_foreground(image: np.ndarray, fg: np.ndarray, radius: int, cfg: RefineConfig) -> np.ndarray:
     """(H, W, C − 1) foreground probabilities of ``image`` → the same guided-filtered at ``radius`` px: every
     plane against the value channel, the target's against ``cfg.target_guide``."""
-    q = guided_filter(guide_of(image), fg, radius, cfg.eps)
-    if cfg.target_guide != "value" and fg.shape[2] > TARGET_PLANE:
-        t = np.ascontiguousarray(fg[..., TARGET_PLANE:TARGET_PLANE + 1])
-        q[..., TARGET_PLANE] = guided_filter(guide_of(image, cfg.target_guide), t, radius, cfg.eps)[..., 0]
+    if cfg.target_guide == "value" or fg.shape[2] <= TARGET_PLANE:
+        return guided_filter(guide_of(image), fg, radius, cfg.eps)
+    # each plane is filtered on its own: the target's is not filtered against the value channel at all
+    others = [c for c in range(fg.shape[2]) if c != TARGET_PLANE]
+    q = np.empty_like(fg, dtype=np.float32)
+    q[..., others] = guided_filter(guide_of(image), np.ascontiguousarray(fg[..., others]), radius, cfg.eps)
+    t = np.ascontiguousarray(fg[..., TARGET_PLANE:TARGET_PLANE + 1])
+    q[..., TARGET_PLANE] = guided_filter(guide_of(image, cfg.target_guide), t, radius, cfg.eps)[..., 0]
     return q
 
 
