@@ -33,6 +33,8 @@ data:                             # train: the training frames; eval: the frames
                                   # approaches (paper; servo with the light moved), eyels.perception.loop_frames.
                                   # v4 (shipped): paper x learned 200: 14 -> 24 successes, 0 contacts (RESULTS).
                                   # mode=eval: 0 = the random-pose frames of the earlier tables, 1 = loop frames only
+  rim_fraction: 0.0               # of the random-pose frames: poses with the cannula's shadow tip on the field-of-view
+                                  # rim (eyels.perception.seg_data.sample_rim_pose), its cap cut by the rim
   loop_runs: null                 # the closed-loop runs recorded, each a list of overrides (null: the paper's and the
                                   # servo's, oracle perception). A run with perception=learned records where that net's
                                   # own errors take the loop (one DAgger round); its checkpoint's digest keys the cache

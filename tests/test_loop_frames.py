@@ -84,3 +84,28 @@ def test_loop_runs_replace_the_recorded_runs_and_learned_runs_key_on_their_check
     ls = loop_scenes(3, 6, {"image_size": 256}, progress=False, runs=learned(k1), max_steps=60)
     os_ = loop_scenes(3, 6, {"image_size": 256}, progress=False, runs=servo, max_steps=60)
     assert len(ls) == 6 and not np.array_equal(tips(ls), tips(os_))
+
+
+def test_rim_poses_put_the_shadow_tip_on_the_field_of_view_rim():
+    from eyels import geometry as g
+    from eyels.perception.seg_data import sample_rim_pose, sample_pose_variety
+    from eyels.scene import episode_rng, sample_scene, scene_config_from
+
+    cfg = scene_config_from({"image_size": 512})
+
+    def rho(scene):
+        c = np.array([scene.camera.center] * 2)
+        S = g.shadow_point(np.asarray(scene.light.position, float), scene.tip, scene.eye_radius)
+        return (float(np.linalg.norm(g.project(scene.camera, S) - c)),
+                float(np.linalg.norm(g.project(scene.camera, scene.tip) - c)),
+                g.fov_radius_px(scene.camera, scene.visible_radius, scene.eye_radius))
+
+    on_rim = at_random = 0
+    for k in range(12):
+        rng = episode_rng(3, k)
+        scene = sample_scene(rng, cfg)
+        s_rho, t_rho, R = rho(sample_rim_pose(np.random.default_rng(k), scene))
+        on_rim += int(R - 24.0 <= s_rho <= R + 12.0 and t_rho <= R - 16.0)
+        s_rho, _, R = rho(sample_pose_variety(np.random.default_rng(k), scene))
+        at_random += int(R - 24.0 <= s_rho <= R + 12.0)
+    assert on_rim == 12 and at_random <= 4

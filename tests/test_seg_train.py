@@ -194,3 +194,25 @@ def test_eval_reports_the_signed_tip_bias_along_the_line():
     assert abs(exact["shadow_tip_px"]["along_median"]) < 0.5
     assert 1.5 < long["shadow_tip_px"]["along_median"] - exact["shadow_tip_px"]["along_median"] < 2.5
     assert long["tip_px"]["along_median"] == exact["tip_px"]["along_median"]  # the cannula's unchanged
+
+
+def test_init_starts_from_a_checkpoints_weights_and_refuses_another_model(tmp_path):
+    from eyels.perception.segmenter import load_checkpoint
+
+    first = tmp_path / "first"
+    first.mkdir()
+    train_segmenter(_cfg(first, "train.steps=2"), first / "run")
+    w0 = load_checkpoint(first / "seg.pt")["state_dict"]
+    # zero steps of learning (lr ~ 0): the fine-tune's weights are the init's, not a fresh random init
+    m = train_segmenter(_cfg(tmp_path, "train.steps=1", "train.lr=1e-12", f"train.init={first / 'seg.pt'}"),
+                        tmp_path / "run")
+    w1 = load_checkpoint(tmp_path / "seg.pt")["state_dict"]
+    conv = next(k for k in w0 if k.endswith("weight") and w0[k].ndim == 4)
+    assert torch.allclose(w0[conv], w1[conv], atol=1e-6)
+    assert m["init"]["path"] == str(first / "seg.pt") and len(m["init"]["sha1"]) == 40
+    fresh = train_segmenter(_cfg(tmp_path, "train.steps=1", "train.lr=1e-12", "seed=5",
+                                 f"checkpoint={tmp_path / 'fresh.pt'}"), tmp_path / "fresh")
+    assert "init" not in fresh
+    assert not torch.allclose(w0[conv], load_checkpoint(tmp_path / "fresh.pt")["state_dict"][conv], atol=1e-6)
+    with pytest.raises(ValueError, match=r"train.init = .* holds model .* but the config asks for"):
+        train_segmenter(_cfg(tmp_path, "model=unet", f"train.init={first / 'seg.pt'}"), tmp_path / "r")

@@ -5,6 +5,9 @@ checkpoint: checkpoints/segmenter.pt   # relative paths: working directory first
 masks: net                # net (the segmenter) | truth (the renderer's exact masks: the extraction alone)
 backend: torch            # torch | onnx (ONNX Runtime; exported from the checkpoint on first use)
 threads: 1                # CPU threads of the net (1: torch with 2 threads stalls badly on a busy 2-core machine)
+fast: true                # BatchNorm folded into the convs (torch) and a class-by-class argmax: labels equal up to
+                          # near-ties (1 px in 400 frames), ~5 ms a frame faster; false: the bit-exact path of runs
+                          # recorded before 2026-12-17 (docs/RESULTS.md, "Speed on an AVX2-only CPU")
 onnx_path: null           # cache the exported ONNX model here (null: in memory)
 trocar: given             # given (hand-marked) | estimated (least squares from probing lines)
 mark_error_px: 0.0        # Gaussian error of the hand marks (px of the actual frame)

@@ -1,5 +1,6 @@
 # The default training schedule (the shipped checkpoint).
 name: default
+init: null              # a checkpoint to start from (fine-tuning; same model and input size), null: random init
 steps: 3300
 batch_size: 8
 lr: 0.004

@@ -4,6 +4,7 @@ defaults:
   - override /model: tiny
 train:
   name: smoke
+  init: null            # a checkpoint to start from (configs/train/default.yaml)
   steps: 20
   batch_size: 4
   lr: 0.004

@@ -57,6 +57,8 @@ class LearnedPerception:
     (its component at the marked point); later target-shadow pixels outside it that touch the cannula
     shadow are cannula shadow (:func:`~eyels.perception.features.claim_for_cannula_shadow`), and the
     cannula shadow's edges against it or the target are not used for its tip.
+    ``fast``: the segmenter's fast path (:class:`~eyels.perception.segmenter.Segmenter`; False: the bit-exact
+    path of the runs recorded before 2026-12-17).
     ``shadow_tip_bias_px``: the segmenter's measured shadow-tip bias along the shadow's direction (px at
     1024; > 0: the net's shadow is that much too long), subtracted from the shadow tips found from the band
     (rim stubs are placed otherwise) while the target is a floating one (its marks apart). ``train/seg.py
@@ -69,11 +71,11 @@ class LearnedPerception:
                  onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
                  probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None,
                  masks: str = "net", static_target_shadow: bool = False, shadow_tip_bias_px: float = 0.0,
-                 refine: dict | None = None, **_ignored):
+                 refine: dict | None = None, fast: bool = True, **_ignored):
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
                                          "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
-                                         "features, masks, static_target_shadow, shadow_tip_bias_px, refine")
+                                         "features, masks, static_target_shadow, shadow_tip_bias_px, refine, fast")
         if masks not in MASK_SOURCES:
             raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
         if trocar not in TROCAR_MODES:
@@ -93,7 +95,7 @@ class LearnedPerception:
         self.masks = masks
         self.segmenter = None if masks == "truth" else Segmenter(resolve_checkpoint(checkpoint), backend=backend,
                                                                  threads=int(threads), onnx_path=onnx_path,
-                                                                 refine=refine)
+                                                                 refine=refine, fast=bool(fast))
         self.trocar = trocar
         self.mark_error_px = float(mark_error_px)
         self.probe_span_deg = float(probe_span_deg)

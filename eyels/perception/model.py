@@ -7,11 +7,13 @@ No pretrained weights are used or downloaded.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
 from torch.nn import functional as F
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 #: DESIGN §2 segmentation classes, index = label value.
 CLASS_NAMES = ("background", "cannula", "cannula_shadow", "target", "target_shadow")
@@ -112,3 +114,26 @@ def build_model(name: str = "unet", **kwargs) -> nn.Module:
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def fuse_conv_bn(model: nn.Module) -> nn.Module:
+    """An eval-mode copy of ``model`` with every Conv2d followed by a BatchNorm2d (in a Sequential) folded into
+    one Conv2d: the same function up to float rounding (~1e-5 on the logits), ~25 % faster on the CPU in
+    eager torch (ONNX Runtime folds them itself). For inference only: the copy has no BatchNorm to train."""
+    return _fused(copy.deepcopy(model).eval())
+
+
+def _fused(m: nn.Module) -> nn.Module:
+    if isinstance(m, nn.Sequential):
+        mods, out, i = list(m), [], 0
+        while i < len(mods):
+            if isinstance(mods[i], nn.Conv2d) and i + 1 < len(mods) and isinstance(mods[i + 1], nn.BatchNorm2d):
+                out.append(fuse_conv_bn_eval(mods[i], mods[i + 1]))
+                i += 2
+            else:
+                out.append(_fused(mods[i]))
+                i += 1
+        return nn.Sequential(*out)
+    for name, child in list(m.named_children()):
+        setattr(m, name, _fused(child))
+    return m

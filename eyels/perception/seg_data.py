@@ -47,16 +47,17 @@ def _key(d: dict) -> str:
 def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = None,
               render_cfg: dict | None = None, cache_dir: str | Path | None = None, size: int = 512,
               progress: bool = True, frames_per_texture: int = 20, ray_fraction: float = 0.0,
-              loop_fraction: float = 0.0, loop_runs=None) -> FrameSet:
+              loop_fraction: float = 0.0, loop_runs=None, rim_fraction: float = 0.0) -> FrameSet:
     """``num_frames`` frames from ``source`` ('render' | 'synthetic') with ``seed``; cached if ``cache_dir``.
 
     Rendered frames share a fundus texture in runs of ``frames_per_texture`` (a new texture costs
     ~0.3 s, a frame with a cached one ~12 ms); every run of a different seed has its own textures.
     The last ``loop_fraction`` of the rendered frames are scenes recorded from oracle closed-loop
     approaches (``eyels.perception.loop_frames``; ``loop_runs`` None: its default runs), each with its
-    own texture.
+    own texture. ``rim_fraction`` of the other (random-pose) frames put the cannula's shadow tip on the
+    field-of-view rim (:func:`sample_rim_pose`).
     """
-    for name, v in (("ray_fraction", ray_fraction), ("loop_fraction", loop_fraction)):
+    for name, v in (("ray_fraction", ray_fraction), ("loop_fraction", loop_fraction), ("rim_fraction", rim_fraction)):
         if not 0.0 <= float(v) <= 1.0:
             raise ValueError(f"data.{name} = {v!r}; allowed: [0, 1]")
     if not (isinstance(frames_per_texture, int) and frames_per_texture >= 1):
@@ -74,6 +75,8 @@ def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = 
             from eyels.perception.loop_frames import runs_key
 
             spec["loop_runs"] = runs_key(loop_runs)
+    if rim_fraction > 0.0:  # (0: the key of the frame sets made before this option)
+        spec["rim"] = float(rim_fraction)
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"{source}-s{seed}-n{num_frames}-{_key(spec)}.npz"
@@ -116,6 +119,8 @@ def _render_frames(spec: dict, progress: bool) -> FrameSet:
         else:
             tex = int(np.random.default_rng([spec["seed"], k // spec["fpt"], 5]).integers(0, 2**31 - 1))
             scene = sample_pose_variety(rng, sample_scene(rng, scfg, texture_seed=tex), spec["ray"])
+            if spec.get("rim", 0.0) > 0.0 and np.random.default_rng([spec["seed"], k, 13]).uniform() < spec["rim"]:
+                scene = sample_rim_pose(np.random.default_rng([spec["seed"], k, 17]), scene)
         fr = renderer.render(scene, rng)
         if imgs is None:
             H, W = fr.mask.shape
@@ -156,6 +161,33 @@ def sample_pose_variety(rng: np.random.Generator, scene, ray_fraction: float = 0
     zmin = float(g.retina_z(tip[0], tip[1])) + 0.15
     tip[2] = max(tip[2], zmin)
     return scene.with_pose(g.pose_from_tip(np.asarray(scene.rcm), tip))
+
+
+def sample_rim_pose(rng: np.random.Generator, scene, inside_px: float = 24.0, outside_px: float = 12.0,
+                    tip_margin_px: float = 16.0, tries: int = 400):
+    """A pose whose cannula shadow tip lies on the field-of-view rim (from ``inside_px`` inside it to
+    ``outside_px`` beyond, px at 512) with the cannula tip in view (``tip_margin_px`` inside the rim):
+    the shadow's cap cut by the rim, which the paper's controller meets at the view's edge and which random
+    poses seldom give. Tips are drawn as :func:`sample_pose_variety` does; after ``tries`` draws without
+    one, the last draw (any pose) is returned."""
+    from eyels import geometry as g
+
+    cam = scene.camera
+    s = cam.size / 512.0
+    fov_r = g.fov_radius_px(cam, scene.visible_radius, scene.eye_radius)
+    L = np.asarray(scene.light.position, float)
+    c = np.array([cam.center, cam.center])
+    out = scene
+    for _ in range(tries):
+        out = sample_pose_variety(rng, scene)
+        tip = out.tip
+        if np.linalg.norm(g.project(cam, tip) - c) > fov_r - tip_margin_px * s:
+            continue
+        S = g.shadow_point(L, tip, scene.eye_radius)
+        rho = float(np.linalg.norm(g.project(cam, S) - c))
+        if fov_r - inside_px * s <= rho <= fov_r + outside_px * s:
+            return out
+    return out
 
 
 def synthetic_frames(seed: int, n: int, size: int = 128) -> FrameSet:

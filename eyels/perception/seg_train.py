@@ -55,7 +55,8 @@ def _frames(cfg: DictConfig, seed: int, n: int, progress: bool = True) -> FrameS
                      frames_per_texture=int(cfg.data.get("frames_per_texture", 20)),
                      ray_fraction=float(cfg.data.get("ray_fraction", 0.0)),
                      loop_fraction=float(cfg.data.get("loop_fraction", 0.0)),
-                     loop_runs=_loop_runs(cfg.data.get("loop_runs")))
+                     loop_runs=_loop_runs(cfg.data.get("loop_runs")),
+                     rim_fraction=float(cfg.data.get("rim_fraction", 0.0)))
 
 
 def _loop_runs(v):
@@ -186,6 +187,25 @@ def _torch_seg_fn(model: torch.nn.Module, size: int, refine=None):
     return fn
 
 
+def _init_weights(model: torch.nn.Module, init, model_cfg: dict, size: int) -> dict | None:
+    """``train.init``: start from this checkpoint's weights (fine-tuning) instead of a random init; it must
+    have the configured model and input size. Returns {path, sha1} of the file (None: random init)."""
+    if init in (None, ""):
+        return None
+    import hashlib
+
+    from eyels.perception.learned import resolve_checkpoint
+    from eyels.perception.segmenter import load_checkpoint
+
+    path = resolve_checkpoint(str(init))
+    blob = load_checkpoint(path)
+    if dict(blob["model_cfg"]) != dict(model_cfg) or int(blob["input_size"]) != int(size):
+        raise ValueError(f"train.init = {str(init)!r} holds model {blob['model_cfg']} at input {blob['input_size']} px, "
+                         f"but the config asks for {model_cfg} at {size} px: pick the matching model=... or another init")
+    model.load_state_dict(blob["state_dict"])
+    return {"path": str(init), "sha1": hashlib.sha1(path.read_bytes()).hexdigest()}
+
+
 def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     """Train per ``cfg`` (see configs/seg.yaml); returns the held-out metrics."""
     out_dir = Path(out_dir)
@@ -210,6 +230,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     data_s = time.perf_counter() - t_data
     torch.manual_seed(int(cfg.seed))
     model = build_model(**model_cfg)
+    init = _init_weights(model, tc.get("init"), model_cfg, size)
     model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=float(tc.lr), weight_decay=float(tc.weight_decay))
     steps = int(tc.steps)
@@ -322,6 +343,8 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
             "data": {"source": cfg.data.source, "seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)},
             "val": {"seed": int(cfg.val.seed), "num_frames": int(cfg.val.num_frames)}, "threads": int(cfg.threads),
             "refine": dataclasses.asdict(refine)}
+    if init is not None:
+        meta["init"] = init
     ckpt = Path(cfg.checkpoint)
     model = model.to(memory_format=torch.contiguous_format)
     save_checkpoint(ckpt, model, model_cfg, size, metrics=metrics, train_meta=meta, train_cfg=cfg_yaml)
