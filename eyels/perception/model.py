@@ -118,8 +118,8 @@ def count_parameters(model: nn.Module) -> int:
 
 def fuse_conv_bn(model: nn.Module) -> nn.Module:
     """An eval-mode copy of ``model`` with every Conv2d followed by a BatchNorm2d (in a Sequential) folded into
-    one Conv2d: the same function up to float rounding (~1e-5 on the logits), ~25 % faster on the CPU in
-    eager torch (ONNX Runtime folds them itself). For inference only: the copy has no BatchNorm to train."""
+    one Conv2d: the same function up to float rounding (~1e-5 on the logits), 3–25 % faster on the AMD EPYC
+    in eager torch, depending on its load (ONNX Runtime folds them itself). For inference only: the copy has no BatchNorm to train."""
     return _fused(copy.deepcopy(model).eval())
 
 

@@ -192,10 +192,9 @@ def _init_weights(model: torch.nn.Module, init, model_cfg: dict, size: int) -> d
     have the configured model and input size. Returns {path, sha1} of the file (None: random init)."""
     if init in (None, ""):
         return None
-    import hashlib
-
     from eyels.perception.learned import resolve_checkpoint
     from eyels.perception.segmenter import load_checkpoint
+    from eyels.resume import checkpoint_digest
 
     path = resolve_checkpoint(str(init))
     blob = load_checkpoint(path)
@@ -203,7 +202,7 @@ def _init_weights(model: torch.nn.Module, init, model_cfg: dict, size: int) -> d
         raise ValueError(f"train.init = {str(init)!r} holds model {blob['model_cfg']} at input {blob['input_size']} px, "
                          f"but the config asks for {model_cfg} at {size} px: pick the matching model=... or another init")
     model.load_state_dict(blob["state_dict"])
-    return {"path": str(init), "sha1": hashlib.sha1(path.read_bytes()).hexdigest()}
+    return {"path": str(init), "sha1": checkpoint_digest({"checkpoint": str(init)})}
 
 
 def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:

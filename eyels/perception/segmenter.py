@@ -136,7 +136,7 @@ class Segmenter:
     by default it is off. ``fast`` (default): torch runs the net with its BatchNorms folded into the convs
     (:func:`~eyels.perception.model.fuse_conv_bn`) and the labels come from :func:`labels_from_logits`; both
     change the logits or their upsampling in the last bits only (a label flips at a near-tie pixel: 1 pixel in
-    400 frames of the shipped net), for ~25 % of the net's time and ~4 ms per 512 px frame. ``fast=False`` is
+    400 frames of the shipped net), for 3–25 % of the net's time and ~4 ms per 512 px frame. ``fast=False`` is
     the bit-exact path of the runs recorded before 2026-12-17.
     """
 
