@@ -296,6 +296,35 @@ def test_floating_arrival_ignores_a_shadow_bias_across_the_light_line_only():
     assert not cmd.arrive
 
 
+def test_along_line_samples_take_the_tight_threshold_along_the_light_line_only():
+    from eyels.control.servo import _on_ray
+
+    u = np.array([0.6, 0.8])
+    across = np.array([-0.8, 0.6])
+    # a 5 px offset across the line: a keypoint inconsistency, within the loose threshold
+    assert _on_ray(5.0 * across, u, 2.0, 6.0, along_only=True)
+    assert not _on_ray(5.0 * across, u, 2.0, 6.0, along_only=False)
+    assert not _on_ray(7.0 * across, u, 2.0, 6.0, along_only=True)  # beyond the loose one
+    # along the line it is a depth error: the tight threshold either way
+    assert not _on_ray(3.0 * u, u, 2.0, 6.0, along_only=True)
+    assert _on_ray(1.5 * u + 1.0 * across, u, 2.0, 6.0, along_only=True)
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_floating_endgame_counts_the_whole_light_ray_as_near_its_end(on):
+    # a floating target: the tip on the light line far above the target, its shadow on the target shadow,
+    # with a tip-shadow gap far beyond 3 × the occlusion radius
+    cfg = dataclasses.replace(CFG, floating_endgame=on)
+    mem = _probed_memory()
+    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
+    mem = dataclasses.replace(mem, B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True)
+    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
+    tip = target + 0.5 * (light - target)
+    _, mem = decide(cfg, _obs(tip=tuple(tip), shadow=(300.0, 330.0)), mem)
+    assert mem.last_gap > 3.0 * 34.0 / 2
+    assert mem.near_end is on
+
+
 # --------------------------------------------------------------------------- closed loop on benchmark scenes
 
 

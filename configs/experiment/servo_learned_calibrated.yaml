@@ -4,7 +4,10 @@
 #   shadow_tip_px.along_median, 0.82 px at 512 on the frames of its own servo approaches to non-benchmark
 #   scenes, is 1.6 px at 1024; the measuring command is in docs/RESULTS.md), for floating targets only,
 # - the static target shadow (perception.static_target_shadow),
-# - a retinal floor that ignores a second light-ray fit less certain than 1 mm (controller.two_fits_max_alt_unc_mm).
+# - a retinal floor that ignores a second light-ray fit less certain than 1 mm (controller.two_fits_max_alt_unc_mm),
+# - light-ray samples judged by the shadow's along-line error (controller.along_line_samples: across the line the
+#   keypoints' inconsistency, up to on_ray_px, is no depth error),
+# - a floating target's shadow lost on the light ray ends on the joints (controller.floating_endgame).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -19,3 +22,5 @@ perception:
     shadow_dir_edges: false  # the bias is subtracted along the shadow's direction: as in the measured 500-target run
 controller:
   two_fits_max_alt_unc_mm: 1.0
+  along_line_samples: true
+  floating_endgame: true

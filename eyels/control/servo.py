@@ -52,6 +52,12 @@ Imperfect perception and robots (measured, not configured):
   ``rough_frac`` the light-ray samples are taken closer to the target shadow (``careful``).
 - A shadow lost mid-approach is descended on only within its last visible certificate less the
   descent since (joints): the light cone may not cover the whole view.
+- *A segmenter's keypoints* (two options, off by default, on in ``experiment=servo_learned_calibrated``):
+  ``along_line_samples`` — where the tight sample threshold applies, only the shadow's error *along* the light
+  line must be small; across it, up to ``on_ray_px``, is the keypoints' inconsistency (the tip's bias magnified
+  in its shadow, the shadow tip's own bias), which no motion removes and which carries no depth.
+  ``floating_endgame`` — a floating target's shadow lost on the light ray (the slide holds it on the target
+  shadow, against which a segmenter loses its cap) ends on the joints as a retinal one does, at any gap.
 """
 
 from __future__ import annotations
@@ -140,6 +146,8 @@ class ServoConfig:
     rough_frac: float = 0.03  # measured actuation noise (relative std of executed steps) above this: careful samples
     rough_sample_px: float = 8.0  # ... within this of the target shadow (px at 1024)
     sample_floor_mm: float = 0.005  # careful: a light-ray sample's smallest std (mm)
+    floating_endgame: bool = False  # floating: a shadow lost on the light ray ends on the joints (endgame), at any gap
+    along_line_samples: bool = False  # the tight sample threshold on the shadow's along-line error only (across: on_ray_px)
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -294,6 +302,15 @@ def hidden_below_px(tip: np.ndarray, u: np.ndarray, trocar: np.ndarray, occ: flo
         return occ
     sin = math.sqrt(max(0.0, 1.0 - cos * cos))
     return math.inf if sin * 1e6 < occ else max(occ, occ / sin)
+
+
+def _on_ray(e_sh: np.ndarray, u_t: np.ndarray, tight: float, loose: float, along_only: bool) -> bool:
+    """The shadow on the target shadow for a light-ray sample: |e_sh| ≤ ``tight`` px; with ``along_only``,
+    its along-line part ≤ ``tight`` and its across-line part ≤ ``loose`` (the across part is the keypoints'
+    inconsistency once the tip is on the light line: no motion removes it, and it carries no depth)."""
+    if along_only:
+        return abs(float(e_sh @ u_t)) <= tight and abs(float(e_sh @ _perp(u_t))) <= loose
+    return float(np.hypot(*e_sh)) <= tight
 
 
 def _mat(t) -> np.ndarray | None:
@@ -503,6 +520,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             sh = pred_s + a * (sh_raw - pred_s)
     mem = replace(mem, filt=(tuple(tip), None if sh is None else tuple(sh)))
     settle_px = on_ray_loose = th.on_ray
+    along = cfg.along_line_samples and (careful or cfg.tight_samples)  # (only where the tight threshold applies)
     if careful or cfg.tight_samples:
         samp = cfg.sample_px if noisy or not careful else cfg.rough_sample_px
         th = replace(th, on_ray=min(th.on_ray, max(scale_px(samp, obs.size), cfg.noise_sigmas * se_sh)))
@@ -554,11 +572,11 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         c, m, p, k_z, k_d = frame
         f3 = float((sh - ts) @ u_t)
         f1 = float(e_tip @ _perp(u_t))
-        if (noisy and float(np.hypot(*(sh - ts))) <= settle_px and se_sh > cfg.settle_mm * k_z
+        if (noisy and _on_ray(sh - ts, u_t, settle_px, on_ray_loose, along) and se_sh > cfg.settle_mm * k_z
                 and mem.settle < cfg.settle_max_frames):
             # a light-ray sample is only as good as its shadow: hold still and average a few frames first
             return _hold_still(mem, joints, tip_raw, sh_raw, v)
-        if float(np.hypot(*(sh - ts))) <= th.on_ray:
+        if _on_ray(sh - ts, u_t, th.on_ray, on_ray_loose, along):
             # the light-ray point seen at the same d lies ≈ −f3/k_z along the camera ray c; k_z is refitted
             # with the ray (β), since B's estimate of it lags. With noise, the sample's std (mm) from the
             # shadow's and the tip's standard errors, and the std of d (px)
@@ -645,14 +663,16 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         # for exact keypoints, and for measured ones it is their inconsistency (a segmenter's bias), which no
         # motion removes — required within ``on_ray_px`` only
         if (not retinal and float(np.hypot(*e_tip)) <= th.tol and abs(f3) <= th.tol
-                and abs(float(e_sh @ _perp(u_t))) <= th.on_ray):
+                and abs(float(e_sh @ _perp(u_t))) <= (on_ray_loose if along else th.on_ray)):
             return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
         c, m, p, k_z, k_d = frame
         f1 = float(e_tip @ _perp(u_t))  # tip off the light line (px)
         d = float(e_tip @ u_t)  # tip short of (−) the target along the light line (px)
-        on_ray = float(np.hypot(*e_sh)) <= th.on_ray
+        on_ray = _on_ray(e_sh, u_t, th.on_ray, on_ray_loose, along)
         # (near the end: on the ray within the loose threshold; the tight one only decides the samples)
-        mem = replace(mem, near_end=float(np.hypot(*e_sh)) <= on_ray_loose and gap <= 3.0 * th.occ, last_gap=gap)
+        # (a floating target's shadow stays far from the tip: with ``floating_endgame`` on the ray is near enough)
+        close = gap <= 3.0 * th.occ or (cfg.floating_endgame and not retinal)
+        mem = replace(mem, near_end=float(np.hypot(*e_sh)) <= on_ray_loose and close, last_gap=gap)
         # progress along the line only once the shadow is on the target shadow (the tip on the light ray)
         # (at most ``slide_frac`` of the remaining image distance per frame, so the ray is sampled densely near its end)
         # before that (acquiring the ray), hold the tip's image at the waypoint's distance along the line
@@ -676,14 +696,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             max_down = math.inf
         else:
             max_down = cfg.descent_frac * h_cert
-        dzc = -(f3 + k_d * dd) / k_z  # height change along the camera ray that keeps the shadow on target
-        if dzc < -max_down:
-            dd_lim = (max_down * k_z - f3) / k_d if abs(k_d) > 1e-9 else 0.0
-            dd = dd_lim if dd_lim * dd > 0.0 and abs(dd_lim) < abs(dd) else 0.0
-            dzc = max(-(f3 + k_d * dd) / k_z, -max_down)
-        dv = _bounded(m * dd + p * (-cfg.gain * f1) + c * dzc, cfg.max_step_mm)
-        if floor > -math.inf and v[2] + dv[2] < floor:  # the guard
-            dv[2] = floor - v[2]
+        dv, guarded = _slide_step(cfg, frame, f1, f3, dd, max_down, floor, v)
+        if guarded:
             return _move(mem, joints, tip_raw, sh_raw, v, dv, "guard")
         return _move(mem, joints, tip_raw, sh_raw, v, dv, "widen" if widening else "slide")
 
@@ -738,6 +752,24 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     if not mem.shadow_seen:
         mem = replace(mem, blind_descent_mm=mem.blind_descent_mm + max(0.0, -float(dv[2])))
     return _move(mem, joints, tip_raw, sh_raw, v, dv, "enable_shadow" if not mem.shadow_seen else "shadow_lost")
+
+
+def _slide_step(cfg: ServoConfig, frame, f1: float, f3: float, dd: float, max_down: float, floor: float,
+                v: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The slide's tip displacement (mm) for the image errors ``f1`` (tip off the light line, px), ``f3``
+    (shadow beyond the target shadow along it, px) and the wanted progress ``dd`` (px along the line), with at
+    most ``max_down`` mm of descent (less progress then) and never below ``floor``; (dv, guard fired)."""
+    c, m, p, k_z, k_d = frame
+    dzc = -(f3 + k_d * dd) / k_z  # height change along the camera ray that keeps the shadow on target
+    if dzc < -max_down:
+        dd_lim = (max_down * k_z - f3) / k_d if abs(k_d) > 1e-9 else 0.0
+        dd = dd_lim if dd_lim * dd > 0.0 and abs(dd_lim) < abs(dd) else 0.0
+        dzc = max(-(f3 + k_d * dd) / k_z, -max_down)
+    dv = _bounded(m * dd + p * (-cfg.gain * f1) + c * dzc, cfg.max_step_mm)
+    if floor > -math.inf and v[2] + dv[2] < floor:  # the guard
+        dv[2] = floor - v[2]
+        return dv, True
+    return dv, False
 
 
 def _waypoint_reach(cfg: ServoConfig, size: int, target: np.ndarray, light: np.ndarray) -> float:
