@@ -665,7 +665,6 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         if (not retinal and float(np.hypot(*e_tip)) <= th.tol and abs(f3) <= th.tol
                 and abs(float(e_sh @ _perp(u_t))) <= (on_ray_loose if along else th.on_ray)):
             return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
-        c, m, p, k_z, k_d = frame
         f1 = float(e_tip @ _perp(u_t))  # tip off the light line (px)
         d = float(e_tip @ u_t)  # tip short of (−) the target along the light line (px)
         on_ray = _on_ray(e_sh, u_t, th.on_ray, on_ray_loose, along)
