@@ -249,6 +249,10 @@ def test_feature_config_validation():
         FeatureConfig(min_line_area=-1).validate()
     with pytest.raises(ValueError, match="light_line_min_deg"):
         FeatureConfig(light_line_min_deg=0.0).validate()
+    with pytest.raises(ValueError, match="shaft_width_tol"):
+        FeatureConfig(shaft_width_tol=0.0).validate()
+    with pytest.raises(ValueError, match="shaft_cap_min_arc_deg"):
+        FeatureConfig(shaft_cap_min_arc_deg=200.0).validate()
     with pytest.raises(ValueError, match="labels"):
         extract_features(np.zeros((4, 4, 3)), np.zeros(2))
 
@@ -309,3 +313,40 @@ def test_gt_masks_to_keypoints_within_1px(rendered):
     # sub-pixel on most frames but not all (measured on 300 frames: median 0.41 px, p95 1.3 px)
     assert len(sh_err) >= 10
     assert np.median(sh_err) < 0.7 and np.mean(sh_err < 1.0) >= 0.7 and sh_err.max() < 2.5, np.round(sh_err, 2)
+
+
+def _merged_cases():
+    import json
+    from pathlib import Path
+    here = Path(__file__).parent / "fixtures"
+    meta = json.loads((here / "net_cannula_merged.json").read_text())
+    return [(here / c["mask"], c) for c in meta["cases"]]
+
+
+@pytest.mark.parametrize("path,case", _merged_cases(), ids=lambda x: getattr(x, "stem", ""))
+def test_a_cannula_tip_merged_with_its_shadow_is_found_on_the_shaft(path, case):
+    # the shipped net's cannula masks where the tip meets its shadow: a lobe on the cap; the band's cap fit
+    # gives no tip (a hold in the closed loop) or one several px off with a radius too large; the shaft's centre
+    # line and width place it
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) > 0
+    trocar, fov, gt = np.array(case["trocar"]), tuple(case["fov"]), np.array(case["gt_tip"])
+    f0 = extract_line(m, trocar, fov=fov, scale=0.5)
+    assert f0 is None or np.linalg.norm(f0.tip - gt) > 3.0
+    f = extract_line(m, trocar, fov=fov, scale=0.5, cfg=FeatureConfig(shaft_cap_fit=True))
+    assert f is not None and np.linalg.norm(f.tip - gt) < 2.0
+
+
+@pytest.mark.parametrize("ang", [0.0, 160.0, 250.0])
+def test_the_shaft_fit_leaves_a_clean_cap_alone_and_ignores_a_lobe(ang):
+    tip, hw = np.array([300.0, 260.0]), 13.0
+    m = capsule(512, tip, ang, hw, 250)
+    on = FeatureConfig(shaft_cap_fit=True)
+    clean = extract_line(m, _trocar(tip, ang), cfg=on)
+    assert clean is not None and np.array_equal(clean.tip, extract_line(m, _trocar(tip, ang)).tip)
+    a = math.radians(ang + 80.0)  # a lobe on the cap's side (the shadow's edge, merged)
+    c = tip + hw * np.array([math.cos(a), math.sin(a)])
+    yy, xx = np.mgrid[0:512, 0:512]
+    m |= np.hypot(xx - c[0], yy - c[1]) <= 0.8 * hw
+    assert np.linalg.norm(extract_line(m, _trocar(tip, ang)).tip - tip) > 5.0  # the plain cap fit takes the lobe
+    f = extract_line(m, _trocar(tip, ang), cfg=on)
+    assert f is not None and np.linalg.norm(f.tip - tip) < 1.0 and abs(f.half_width - hw) < 0.6

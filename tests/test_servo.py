@@ -325,6 +325,34 @@ def test_floating_endgame_counts_the_whole_light_ray_as_near_its_end(on):
     assert mem.near_end is on
 
 
+def test_probe_missing_axes_probes_the_axis_no_recorded_move_covers():
+    from eyels.control.servo import _probe_axis
+
+    z, x, y = ((0.0, 0.0, -0.2), (0.0, 0.0)), ((0.2, 0.0, 0.0), (0.0, 0.0)), ((0.0, -0.2, 0.0), (0.0, 0.0))
+    assert _probe_axis((), 0, 0.2) == 0
+    assert _probe_axis((z, x), 2, 0.2) == 2  # y is missing
+    # z, x, z (a y probe lost the shadow, the round began again): y, not z as k % 3 would give
+    assert _probe_axis((z, x, z), 3, 0.2) == 2
+    assert _probe_axis((x, y), 5, 0.2) == 0
+    assert _probe_axis((z, x, y), 4, 0.2) == 1  # all covered: the plain round
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_probe_missing_axes_keeps_moves_that_do_not_span_yet(on):
+    # three recorded shadow probes z, x, z: no Jacobian yet. Without the option they are dropped and probing
+    # starts over at z; with it they are kept and the next probe goes along y
+    cfg = dataclasses.replace(CFG, probe_missing_axes=on)
+    mem = _probed_memory()
+    z, x = ((0.0, 0.0, -0.2), (0.0, 3.0)), ((0.2, 0.0, 0.0), (12.0, 0.0))
+    mem = dataclasses.replace(mem, probes_b=(z, x, z), probes_b_issued=3, shadow_seen=True)
+    cmd, mem = decide(cfg, _obs(tip=(200.0, 200.0), shadow=(240.0, 260.0)), mem)
+    assert cmd.phase == "probe_shadow" and mem.B is None
+    assert len(mem.probes_b) == (3 if on else 0)
+    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
+        - rcm.tip_offset(JOINTS)
+    assert bool(abs(dv[1]) > 0.1) is on and bool(abs(dv[2]) > 0.1) is (not on)
+
+
 # --------------------------------------------------------------------------- closed loop on benchmark scenes
 
 

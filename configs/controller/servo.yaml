@@ -67,6 +67,7 @@ correction_unc: 0.3        # careful: relative error of the samples' off-ray cor
 tight_samples: false       # true: the tight sample threshold also without noise
 floating_endgame: false    # floating: a shadow lost on the light ray (on the target shadow) ends on the joints (endgame) at any tip-shadow gap
 along_line_samples: false  # true: the tight sample (and arrival) threshold on the shadow's along-line error only; across the line within on_ray_px
+probe_missing_axes: false  # true: shadow probes keep the moves that showed the shadow and probe the axes they miss
 dead_reckoning: true       # a lost shadow: descend only within the last visible certificate less the descent since
 second_opinion: true       # retinal floor also above the light ray × camera ray end, when that is higher
 floor_two_fits: true       # measured keypoint noise (learned perception): retinal floor above both the careful and the plain light-ray fit

@@ -7,7 +7,11 @@
 # - a retinal floor that ignores a second light-ray fit less certain than 1 mm (controller.two_fits_max_alt_unc_mm),
 # - light-ray samples judged by the shadow's along-line error (controller.along_line_samples: across the line the
 #   keypoints' inconsistency, up to on_ray_px, is no depth error),
-# - a floating target's shadow lost on the light ray ends on the joints (controller.floating_endgame).
+# - a floating target's shadow lost on the light ray ends on the joints (controller.floating_endgame),
+# - the cannula's tip, where the net merges it with its shadow, placed on the shaft's centre line with the shaft's
+#   width (perception.features.shaft_cap_fit),
+# - shadow probes that keep the moves which showed the shadow and probe the axes they miss
+#   (controller.probe_missing_axes).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -20,7 +24,9 @@ perception:
   shadow_tip_bias_px: 1.6
   features:
     shadow_dir_edges: false  # the bias is subtracted along the shadow's direction: as in the measured 500-target run
+    shaft_cap_fit: true
 controller:
   two_fits_max_alt_unc_mm: 1.0
   along_line_samples: true
   floating_endgame: true
+  probe_missing_axes: true

@@ -58,6 +58,10 @@ Imperfect perception and robots (measured, not configured):
   in its shadow, the shadow tip's own bias), which no motion removes and which carries no depth.
   ``floating_endgame`` — a floating target's shadow lost on the light ray (the slide holds it on the target
   shadow, against which a segmenter loses its cap) ends on the joints as a retinal one does, at any gap.
+  ``probe_missing_axes`` — the shadow's probes go round z, x, y, and a probe whose next frame misses the
+  shadow yields no move; three recorded moves that do not span the three axes (z, x, z) were dropped and
+  probing began again, so a shadow a segmenter loses now and then ran out of probes. With the option the
+  recorded moves are kept (the last six) and the next probe goes along the first axis none of them covers.
 """
 
 from __future__ import annotations
@@ -148,6 +152,7 @@ class ServoConfig:
     sample_floor_mm: float = 0.005  # careful: a light-ray sample's smallest std (mm)
     floating_endgame: bool = False  # floating: a shadow lost on the light ray ends on the joints (endgame), at any gap
     along_line_samples: bool = False  # the tight sample threshold on the shadow's along-line error only (across: on_ray_px)
+    probe_missing_axes: bool = False  # shadow probes: keep the moves that showed it, probe the axes they miss
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -540,7 +545,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         try:
             B = jacobian.jacobian_from_moves([p[0] for p in mem.probes_b], [p[1] for p in mem.probes_b])
         except ValueError:
-            mem = replace(mem, probes_b=())
+            mem = replace(mem, probes_b=mem.probes_b[-6:] if cfg.probe_missing_axes else ())
     mem = replace(mem, A=None if A is None else tuple(A.ravel()), B=None if B is None else tuple(B.ravel()))
     sx = 1.0 if e_tip[0] < 0 else -1.0  # image column grows with +x, row with −y (DESIGN §2): a first guess only
     sy = -1.0 if e_tip[1] < 0 else 1.0
@@ -653,7 +658,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
                                phase="lost"), mem
             down = cfg.descent_frac * h_cert > cfg.shadow_probe_mm
             dirs = (np.array([0.0, 0.0, -1.0 if down else 1.0]), np.array([sx, 0.0, 0.0]), np.array([0.0, sy, 0.0]))
-            step = cfg.shadow_probe_mm * dirs[k % 3] * (1.0 if k % 3 == 0 or (k // 3) % 2 == 0 else -1.0)
+            axis = _probe_axis(mem.probes_b, k, cfg.shadow_probe_mm) if cfg.probe_missing_axes else k % 3
+            step = cfg.shadow_probe_mm * dirs[axis] * (1.0 if axis == 0 or (k // 3) % 2 == 0 else -1.0)
             mem = replace(mem, probes_b_issued=k + 1)
             return _move(mem, joints, tip_raw, sh_raw, v, step, "probe_shadow")
         e_sh = sh - ts
@@ -775,6 +781,13 @@ def _waypoint_reach(cfg: ServoConfig, size: int, target: np.ndarray, light: np.n
     """Image distance (px) from the target, towards the light, at which the light ray is acquired."""
     dist = float(np.hypot(*(light - target)))
     return min(max(cfg.waypoint_frac * dist, scale_px(cfg.waypoint_min_px, size)), 0.8 * dist)
+
+
+def _probe_axis(moves: tuple, k: int, probe_mm: float) -> int:
+    """The next shadow probe's axis (0: z, 1: x, 2: y, the order of the probes): the first one that no
+    recorded move (``moves``: (dv, dpx) pairs, dv in mm as x, y, z) covers by half a probe, else ``k`` mod 3."""
+    covered = [any(abs(m[0][(2, 0, 1)[a]]) >= 0.5 * probe_mm for m in moves) for a in range(3)]
+    return next((a for a in range(3) if not covered[a]), k % 3)
 
 
 def _perp(u: np.ndarray) -> np.ndarray:

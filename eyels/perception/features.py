@@ -20,6 +20,12 @@ The estimator:
    rim cuts the band obliquely, or one edge is lost, the pixels' PCA tilts (on the poses of paper × learned
    episodes: median 14°, up to 41°, against 1.6° for the edges, oracle directions as truth), and the
    paper's p_esp = l_cs ∩ l_lp→t moves with the tilt. The tip is the same either way.
+6. with ``shaft_cap_fit``, for the cannula (a straight shaft of one width): where the tip meets its
+   shadow, a segmenter may grow a lobe on the cap, and the cap fit then fails (no tip) or takes a circle
+   through the lobe (a tip several px off, a radius too large). When it fails, or its radius and the
+   shaft's half-width (measured 4–12 half-widths behind the front) differ by ``shaft_width_tol``, the tip
+   is placed on the shaft's centre line at the median of the positions the cap's boundary points give
+   for a circle of the shaft's half-width; the lobe's points disagree with it and are left out.
 
 A line object cut by the field-of-view rim right behind its cap (a *stub*: the shadow entering the view)
 has no band to fit a line to. When the steps above fail on a component that touches the rim, its tip is
@@ -83,6 +89,9 @@ class FeatureConfig:
     light_line: bool = False  # a rim-cut shadow cap: its tip where the band meets the line light tip → cannula tip
     light_line_min_deg: float = 15.0  # ... if the two lines cross at this angle or more
     light_line_min_arc_deg: float = 90.0  # ... or, a cap with no band: the circle on that line through this much arc
+    shaft_cap_fit: bool = False  # cannula: a failed cap fit is retried on the shaft's centre line and width (a tip merged with its shadow)
+    shaft_cap_min_arc_deg: float = 90.0  # ... the cap's agreeing boundary points must span this much arc
+    shaft_width_tol: float = 0.2  # ... also retried when the cap's radius and the shaft's half-width differ by this fraction
 
     def validate(self) -> "FeatureConfig":
         for name in ("min_line_area", "min_blob_area", "band_to_hw", "cannula_band_to_hw", "cap_half_angle_deg", "rim_margin",
@@ -94,6 +103,10 @@ class FeatureConfig:
             raise ValueError(f"features.cap_half_angle_deg = {self.cap_half_angle_deg}; allowed: [10, 90]")
         if not 1.0 <= float(self.light_line_min_deg) <= 90.0:
             raise ValueError(f"features.light_line_min_deg = {self.light_line_min_deg}; allowed: [1, 90] deg")
+        if not 0.0 < float(self.shaft_width_tol) <= 1.0:
+            raise ValueError(f"features.shaft_width_tol = {self.shaft_width_tol}; allowed: (0, 1] (a fraction of the shaft's half-width)")
+        if not 10.0 <= float(self.shaft_cap_min_arc_deg) <= 180.0:
+            raise ValueError(f"features.shaft_cap_min_arc_deg = {self.shaft_cap_min_arc_deg}; allowed: [10, 180] deg")
         return self
 
 
@@ -221,6 +234,13 @@ def _axis_from_trocar(xy: np.ndarray, trocar: np.ndarray) -> tuple[np.ndarray, n
     return c, u, s
 
 
+def _box_around(centre: np.ndarray, reach: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1): the pixels within ``reach`` of ``centre`` (col, row), clipped to a frame of ``shape``."""
+    H, W = shape
+    return (int(max(centre[1] - reach, 0)), int(min(centre[1] + reach + 1, H)),
+            int(max(centre[0] - reach, 0)), int(min(centre[0] + reach + 1, W)))
+
+
 def _visible_boundary(comp: np.ndarray, box: tuple[int, int, int, int], occluder: np.ndarray | None, fov,
                       rim_gap: float = 1.0, frame_edge: bool = False, score: np.ndarray | None = None) -> np.ndarray:
     """Sub-pixel boundary points (col, row) of ``comp`` within ``box`` = (y0, y1, x0, x1) against visible
@@ -298,6 +318,10 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
         return None
     comp, rows, cols = found
     out = _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, scale, score)
+    if not elliptic_cap and cfg.shaft_cap_fit:
+        shaft = _shaft_line(rows, cols, trocar)
+        if shaft is not None and (out is None or abs(out.half_width - shaft[2]) > cfg.shaft_width_tol * shaft[2]):
+            out = _cap_on_shaft(comp, rows, cols, shaft, occluder, fov, cfg, scale) or out
     if out is None and cfg.rim_stubs and fov is not None:
         out = _line_from_stub(comp, rows, cols, occluder, fov, cfg, scale)
     return out
@@ -306,7 +330,6 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
 def _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, scale, score) -> LineFeature | None:
     """:func:`extract_line` for a component with a band behind its cap (steps 2–4 of the module docstring);
     ``rows, cols``: its pixels (``np.nonzero(comp)``)."""
-    H, W = comp.shape
     xy = np.stack([cols, rows], 1).astype(float)
     c, u, s = _axis_from_trocar(xy, trocar)
     front = float(s.max())
@@ -316,9 +339,7 @@ def _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, 
     r = max(near.sum() / max(L, 1.0) / 2.0, 1.0)
     centre = c + (front - r) * u
     # boundary of the object against visible background (not against an occluder), near the tip
-    reach = int(4 * r + 4)
-    x0, x1 = int(max(centre[0] - reach, 0)), int(min(centre[0] + reach + 1, W))
-    y0, y1 = int(max(centre[1] - reach, 0)), int(min(centre[1] + reach + 1, H))
+    y0, y1, x0, x1 = _box_around(centre, int(4 * r + 4), comp.shape)
     if x1 - x0 < 3 or y1 - y0 < 3:
         return None
     bp_all = _visible_boundary(comp, (y0, y1, x0, x1), occluder, fov,
@@ -382,17 +403,72 @@ def _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, 
     return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(rows.size), residual=res)
 
 
+def _shaft_line(rows: np.ndarray, cols: np.ndarray, trocar: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """A straight shaft's centre line (point, unit direction towards the tip) and half-width (px), from its
+    stretch 4–12 rough half-widths behind the front, away from the cap (where a segmenter may merge the tip
+    with its shadow); the half-width is the median over 1-px slices across the line of half their pixel
+    count. ``None`` for a component too short to have that stretch."""
+    xy = np.stack([cols, rows], 1).astype(float)
+    c, u, s = _axis_from_trocar(xy, trocar)
+    front = float(s.max())
+    r0 = max(len(xy) / max(front - float(s.min()), 1.0) / 2.0, 1.0)
+    shaft = (s >= front - 12.0 * r0) & (s < front - 4.0 * r0)
+    if float(s.min()) > front - 12.0 * r0 or shaft.sum() < 10:
+        return None
+    c_b, u_b = _pca(xy[shaft])
+    u = u_b if u_b @ u > 0 else -u_b
+    t = (xy[shaft] - c_b) @ u
+    counts = np.bincount(np.floor(t - t.min()).astype(int))
+    return c_b, u, max(float(np.median(counts[counts > 0])) / 2.0, 1.0)
+
+
+def _cap_on_shaft(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, shaft: tuple[np.ndarray, np.ndarray, float],
+                  occluder: np.ndarray | None, fov, cfg: FeatureConfig, scale: float) -> LineFeature | None:
+    """A straight shaft's tip on its centre line ``shaft`` = (point, direction, half-width r) from
+    :func:`_shaft_line`: the tip's position s along the line is the median of s_p = t_p − √(r² − q_p²) over
+    the cap's boundary points (t_p, q_p: along and across the line). Points of a lobe (the tip merged with
+    its shadow) disagree with the median and are left out; at least ``min_cap_points`` must agree within
+    2 px (at 1024) and span ``shaft_cap_min_arc_deg`` of arc."""
+    c_b, u, r = shaft
+    front_t = float(((np.stack([cols, rows], 1) - c_b) @ u).max())
+    box = _box_around(c_b + (front_t - r) * u, int(3 * r + 4), comp.shape)
+    if box[1] - box[0] < 3 or box[3] - box[2] < 3:
+        return None
+    bp = _visible_boundary(comp, box, occluder, fov)
+    n = np.array([-u[1], u[0]])
+    t, q = (bp - c_b) @ u, (bp - c_b) @ n
+    cap = (np.abs(q) < 0.95 * r) & (t > front_t - 2.5 * r)
+    if cap.sum() < cfg.min_cap_points:
+        return None
+    s_p = t[cap] - np.sqrt(r * r - q[cap] ** 2)
+    s_tip = float(np.median(s_p))
+    centre = c_b + s_tip * u
+    d = bp[cap] - centre
+    err = np.hypot(d[:, 0], d[:, 1]) - r
+    ok = np.abs(err) <= max(2.0 * scale, 0.5)
+    if ok.sum() < cfg.min_cap_points:
+        return None
+    ang = np.degrees(np.arctan2(d[ok] @ n, d[ok] @ u))
+    if ang.max() - ang.min() < cfg.shaft_cap_min_arc_deg:
+        return None
+    s_tip = float(np.median(s_p[ok]))
+    centre = c_b + s_tip * u
+    d = bp[cap][ok] - centre
+    res = float(np.sqrt(np.mean((np.hypot(d[:, 0], d[:, 1]) - r) ** 2)))
+    if not _tip_acceptable(centre, res, comp.shape, fov, cfg, scale):
+        return None
+    return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(rows.size), residual=res)
+
+
 def _edge_direction(comp: np.ndarray, centre: np.ndarray, r: float, u: np.ndarray, occluder: np.ndarray | None,
                     fov, cfg: FeatureConfig) -> np.ndarray:
     """The band's direction from its two long edges just behind the cap (``band_to_hw`` half-widths): one
     direction shared by two parallel lines (the pooled scatter of each side's boundary points about its own
     mean), so a rim or an occluder that cuts one edge shorter, or cuts the band obliquely, does not tilt it
     as it tilts the PCA of the band's pixels. ``u`` itself when neither side has ``min_edge_points``."""
-    H, W = comp.shape
-    reach = int((cfg.band_to_hw + 1.5) * r + 4)
-    x0, x1 = int(max(centre[0] - reach, 0)), int(min(centre[0] + reach + 1, W))
-    y0, y1 = int(max(centre[1] - reach, 0)), int(min(centre[1] + reach + 1, H))
-    bp = _visible_boundary(comp, (y0, y1, x0, x1), occluder, fov, rim_gap=2.0)
+    bp = _visible_boundary(comp, _box_around(centre, int((cfg.band_to_hw + 1.5) * r + 4), comp.shape), occluder, fov,
+                           rim_gap=2.0)
     out = u
     for _ in range(3):
         d = bp - centre
