@@ -353,6 +353,28 @@ def test_probe_missing_axes_keeps_moves_that_do_not_span_yet(on):
     assert bool(abs(dv[1]) > 0.1) is on and bool(abs(dv[2]) > 0.1) is (not on)
 
 
+@pytest.mark.parametrize("on", [False, True])
+def test_floating_stub_shadow_counts_for_floating_targets_only(on):
+    from eyels.control.robust import RobustConfig, RobustController
+    from eyels.control.servo import ServoController, keeps_stub_shadow
+
+    cfg = dataclasses.replace(CFG, floating_stub_shadow=on)
+    stub = dataclasses.replace(_obs(shadow=(240.0, 300.0)), info={"shadow_stub": True})
+    retinal = dataclasses.replace(stub, target_shadow=stub.target.copy())
+    assert keeps_stub_shadow(cfg, stub) is on and keeps_stub_shadow(cfg, retinal) is False
+    _, mem = decide(cfg, stub, _probed_memory())
+    assert mem.shadow_seen is on
+    _, mem = decide(cfg, retinal, _probed_memory())
+    assert mem.shadow_seen is False
+    # the robust wrapper (on for learned perception) passes the stub on exactly when servo keeps it
+    seen = []
+    ctrl = RobustController(ServoController(cfg), RobustConfig())
+    inner_decide = ctrl.inner.decide
+    ctrl.inner.decide = lambda o, m: (seen.append(o.shadow_tip is not None), inner_decide(o, m))[1]
+    ctrl.decide(stub, ctrl.init_memory(stub))
+    assert seen == [on]
+
+
 # --------------------------------------------------------------------------- closed loop on benchmark scenes
 
 

@@ -68,6 +68,7 @@ tight_samples: false       # true: the tight sample threshold also without noise
 floating_endgame: false    # floating: a shadow lost on the light ray (on the target shadow) ends on the joints (endgame) at any tip-shadow gap
 along_line_samples: false  # true: the tight sample (and arrival) threshold on the shadow's along-line error only; across the line within on_ray_px
 probe_missing_axes: false  # true: shadow probes keep the moves that showed the shadow and probe the axes they miss
+floating_stub_shadow: false # true: for a floating target a rim stub's shadow tip counts as seen (retinal: never)
 dead_reckoning: true       # a lost shadow: descend only within the last visible certificate less the descent since
 second_opinion: true       # retinal floor also above the light ray × camera ray end, when that is higher
 floor_two_fits: true       # measured keypoint noise (learned perception): retinal floor above both the careful and the plain light-ray fit

@@ -11,7 +11,8 @@
 # - the cannula's tip, where the net merges it with its shadow, placed on the shaft's centre line with the shaft's
 #   width (perception.features.shaft_cap_fit),
 # - shadow probes that keep the moves which showed the shadow and probe the axes they miss
-#   (controller.probe_missing_axes).
+#   (controller.probe_missing_axes),
+# - a floating target's rim-stub shadow tip counted as seen (controller.floating_stub_shadow; retinal: never).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -30,3 +31,4 @@ controller:
   along_line_samples: true
   floating_endgame: true
   probe_missing_axes: true
+  floating_stub_shadow: true

@@ -329,7 +329,8 @@ class RobustController:
     def decide(self, obs: Observation, mem: RobustMemory) -> tuple[Command, RobustMemory]:
         cfg = self.cfg
         events: dict = {}
-        if getattr(self.inner, "own_retina_guard", False):
+        keeps_stub = getattr(self.inner, "keeps_stub_shadow", None)
+        if getattr(self.inner, "own_retina_guard", False) and not (keeps_stub is not None and keeps_stub(obs)):
             obs = without_stub_shadow(obs)  # servo, metric: not visible, as they see it themselves
         if cfg.temporal is not None:
             obs, filt, events = filter_observation(cfg.temporal, mem.filt, obs)

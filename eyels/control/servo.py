@@ -62,6 +62,9 @@ Imperfect perception and robots (measured, not configured):
   shadow yields no move; three recorded moves that do not span the three axes (z, x, z) were dropped and
   probing began again, so a shadow a segmenter loses now and then ran out of probes. With the option the
   recorded moves are kept (the last six) and the next probe goes along the first axis none of them covers.
+  ``floating_stub_shadow`` — for a floating target a rim stub's shadow tip counts as seen (for a retinal
+  one never: its 1–4 px bias puts the extrapolated retina too low). The floating target's shadow near the
+  view's rim is where the slide must hold the shadow, and there only a stub is seen.
 """
 
 from __future__ import annotations
@@ -153,6 +156,7 @@ class ServoConfig:
     floating_endgame: bool = False  # floating: a shadow lost on the light ray ends on the joints (endgame), at any gap
     along_line_samples: bool = False  # the tight sample threshold on the shadow's along-line error only (across: on_ray_px)
     probe_missing_axes: bool = False  # shadow probes: keep the moves that showed it, probe the axes they miss
+    floating_stub_shadow: bool = False  # floating targets: a rim stub's shadow tip counts as seen (retinal: never)
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -415,9 +419,17 @@ def _limit_descent(dv: np.ndarray, max_down: float) -> np.ndarray:
     return dv
 
 
+def keeps_stub_shadow(cfg: ServoConfig, obs: Observation) -> bool:
+    """Does servo take a rim stub's shadow tip (``obs.info["shadow_stub"]``) as seen: only with
+    ``floating_stub_shadow`` and a floating target (its marks apart), never for a retinal one."""
+    return (cfg.floating_stub_shadow and obs.target is not None and obs.target_shadow is not None
+            and not marks_retinal(obs.target, obs.target_shadow, obs.size, cfg.retinal_px))
+
+
 def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Command, ServoMemory]:
     """One frame of the servo controller (the pure function behind :class:`ServoController`)."""
-    obs = without_stub_shadow(obs)  # a rim stub's shadow tip is no depth measurement
+    if not keeps_stub_shadow(cfg, obs):
+        obs = without_stub_shadow(obs)  # a rim stub's shadow tip is no depth measurement
     th = _thresholds(cfg, obs.size)
     mem = replace(mem, frame=mem.frame + 1)
     if obs.joints is None:
@@ -936,6 +948,9 @@ class ServoController:
 
     def init_memory(self, obs: Observation) -> ServoMemory:
         return ServoMemory()
+
+    def keeps_stub_shadow(self, obs: Observation) -> bool:
+        return keeps_stub_shadow(self.cfg, obs)
 
     def decide(self, obs: Observation, memory: ServoMemory) -> tuple[Command, ServoMemory]:
         return decide(self.cfg, obs, memory)
