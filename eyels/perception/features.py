@@ -89,7 +89,7 @@ class FeatureConfig:
     light_line: bool = False  # a rim-cut shadow cap: its tip where the band meets the line light tip → cannula tip
     light_line_min_deg: float = 15.0  # ... if the two lines cross at this angle or more
     light_line_min_arc_deg: float = 90.0  # ... or, a cap with no band: the circle on that line through this much arc
-    shaft_cap_fit: bool = False  # cannula: a failed cap fit is retried on the shaft's centre line and width (a tip merged with its shadow)
+    shaft_cap_fit: bool = False  # the cannula (a line fitted without elliptic_cap): a failed or too-wide cap fit is retried on the shaft's centre line and width (a tip merged with its shadow)
     shaft_cap_min_arc_deg: float = 90.0  # ... the cap's agreeing boundary points must span this much arc
     shaft_width_tol: float = 0.2  # ... also retried when the cap's radius and the shaft's half-width differ by this fraction
 
