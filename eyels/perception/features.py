@@ -317,21 +317,22 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     if found is None:
         return None
     comp, rows, cols = found
-    out = _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, scale, score)
+    xy = np.stack([cols, rows], 1).astype(float)
+    axis = _axis_from_trocar(xy, trocar)
+    out = _line_from_band(comp, xy, axis, occluder, elliptic_cap, fov, cfg, scale, score)
     if not elliptic_cap and cfg.shaft_cap_fit:
-        shaft = _shaft_line(rows, cols, trocar)
+        shaft = _shaft_line(xy, axis)
         if shaft is not None and (out is None or abs(out.half_width - shaft[2]) > cfg.shaft_width_tol * shaft[2]):
-            out = _cap_on_shaft(comp, rows, cols, shaft, occluder, fov, cfg, scale) or out
+            out = _cap_on_shaft(comp, xy, shaft, occluder, fov, cfg, scale) or out
     if out is None and cfg.rim_stubs and fov is not None:
         out = _line_from_stub(comp, rows, cols, occluder, fov, cfg, scale)
     return out
 
 
-def _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, scale, score) -> LineFeature | None:
+def _line_from_band(comp, xy, axis, occluder, elliptic_cap, fov, cfg, scale, score) -> LineFeature | None:
     """:func:`extract_line` for a component with a band behind its cap (steps 2–4 of the module docstring);
-    ``rows, cols``: its pixels (``np.nonzero(comp)``)."""
-    xy = np.stack([cols, rows], 1).astype(float)
-    c, u, s = _axis_from_trocar(xy, trocar)
+    ``xy``: its pixels (col, row), ``axis``: their :func:`_axis_from_trocar`."""
+    c, u, s = axis
     front = float(s.max())
     # half-width near the front: area per unit length of the last stretch of the band
     near = s > front - cfg.band_to_hw * 2 * max(len(xy) / max(front - float(s.min()), 1.0) / 2.0, 1.0)
@@ -400,17 +401,17 @@ def _line_from_band(comp, rows, cols, trocar, occluder, elliptic_cap, fov, cfg, 
         return None
     if elliptic_cap and cfg.shadow_dir_edges:
         u = _edge_direction(comp, centre, r, u, occluder, fov, cfg)
-    return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(rows.size), residual=res)
+    return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=len(xy), residual=res)
 
 
-def _shaft_line(rows: np.ndarray, cols: np.ndarray, trocar: np.ndarray
+def _shaft_line(xy: np.ndarray, axis: tuple[np.ndarray, np.ndarray, np.ndarray]
                 ) -> tuple[np.ndarray, np.ndarray, float] | None:
     """A straight shaft's centre line (point, unit direction towards the tip) and half-width (px), from its
     stretch 4–12 rough half-widths behind the front, away from the cap (where a segmenter may merge the tip
     with its shadow); the half-width is the median over 1-px slices across the line of half their pixel
-    count. ``None`` for a component too short to have that stretch."""
-    xy = np.stack([cols, rows], 1).astype(float)
-    c, u, s = _axis_from_trocar(xy, trocar)
+    count. ``xy``: the component's pixels (col, row), ``axis``: their :func:`_axis_from_trocar`. ``None`` for a
+    component too short to have that stretch."""
+    c, u, s = axis
     front = float(s.max())
     r0 = max(len(xy) / max(front - float(s.min()), 1.0) / 2.0, 1.0)
     shaft = (s >= front - 12.0 * r0) & (s < front - 4.0 * r0)
@@ -423,7 +424,7 @@ def _shaft_line(rows: np.ndarray, cols: np.ndarray, trocar: np.ndarray
     return c_b, u, max(float(np.median(counts[counts > 0])) / 2.0, 1.0)
 
 
-def _cap_on_shaft(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, shaft: tuple[np.ndarray, np.ndarray, float],
+def _cap_on_shaft(comp: np.ndarray, xy: np.ndarray, shaft: tuple[np.ndarray, np.ndarray, float],
                   occluder: np.ndarray | None, fov, cfg: FeatureConfig, scale: float) -> LineFeature | None:
     """A straight shaft's tip on its centre line ``shaft`` = (point, direction, half-width r) from
     :func:`_shaft_line`: the tip's position s along the line is the median of s_p = t_p − √(r² − q_p²) over
@@ -431,7 +432,7 @@ def _cap_on_shaft(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, shaft: t
     its shadow) disagree with the median and are left out; at least ``min_cap_points`` must agree within
     2 px (at 1024) and span ``shaft_cap_min_arc_deg`` of arc."""
     c_b, u, r = shaft
-    front_t = float(((np.stack([cols, rows], 1) - c_b) @ u).max())
+    front_t = float(((xy - c_b) @ u).max())
     box = _box_around(c_b + (front_t - r) * u, int(3 * r + 4), comp.shape)
     if box[1] - box[0] < 3 or box[3] - box[2] < 3:
         return None
@@ -458,7 +459,7 @@ def _cap_on_shaft(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, shaft: t
     res = float(np.sqrt(np.mean((np.hypot(d[:, 0], d[:, 1]) - r) ** 2)))
     if not _tip_acceptable(centre, res, comp.shape, fov, cfg, scale):
         return None
-    return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=int(rows.size), residual=res)
+    return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=len(xy), residual=res)
 
 
 def _edge_direction(comp: np.ndarray, centre: np.ndarray, r: float, u: np.ndarray, occluder: np.ndarray | None,
