@@ -188,6 +188,7 @@ def test_every_config_composes():
     assert c.controller.two_fits_max_alt_unc_mm > 0
     assert c.controller.along_line_samples and c.controller.floating_endgame
     assert c.perception.features.shaft_cap_fit and c.controller.probe_missing_axes and c.controller.floating_stub_shadow
+    assert c.perception.floating_features.min_partial_arc_deg < c.perception.features.min_partial_arc_deg
     from eyels.closed_loop import make_payload
 
     make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)

@@ -129,6 +129,35 @@ def test_shadow_tip_bias_moves_floating_targets_band_tips_back_along_the_shadow(
         LearnedPerception(masks="truth", shadow_tip_bias_px=50.0)
 
 
+def test_floating_features_apply_to_floating_targets_only():
+    plain = _perception(masks="truth", checkpoint="-")
+    # an override no component passes: nothing is visible, but only while the target floats
+    blind = _perception(masks="truth", checkpoint="-", floating_features={"min_line_area": 1e9})
+    seen = set()
+    for k in range(40):
+        rng = episode_rng(9, k)
+        scene = sample_scene(rng, SceneConfig())
+        if scene.target.kind in seen:
+            continue
+        plain.reset(scene, rng)
+        a = plain.observe(scene, np.random.default_rng(0))
+        if a.tip is None:
+            continue
+        seen.add(scene.target.kind)
+        blind.reset(scene, rng)
+        b = blind.observe(scene, np.random.default_rng(0))
+        if scene.target.kind == "floating":
+            assert b.tip is None and b.shadow_tip is None
+        else:
+            np.testing.assert_allclose(a.tip, b.tip)
+            assert (a.shadow_tip is None) == (b.shadow_tip is None)
+    assert seen == {"floating", "retinal"}
+    with pytest.raises(LearnedPerceptionError, match="floating_features"):
+        LearnedPerception(masks="truth", floating_features={"nope": 1})
+    with pytest.raises(ValueError, match="light_line_min_deg"):
+        LearnedPerception(masks="truth", floating_features={"light_line_min_deg": 0.0})
+
+
 def test_errors(tiny_ckpt, tmp_path):
     with pytest.raises(SegmenterError, match="not found"):
         LearnedPerception(checkpoint=str(tmp_path / "missing.pt"))

@@ -65,17 +65,21 @@ class LearnedPerception:
     mode=eval`` reports it as ``shadow_tip_px.along_median`` (px of the evaluated frames). Retinal targets keep
     the raw tip: their retina is extrapolated from the shadow, and the raw tip's bias puts it too high, on
     the safe side, where an over-correction puts it too low (a contact in servo's benchmark episode 58).
+    ``floating_features``: overrides of ``features`` used while the target is a floating one (its marks apart),
+    e.g. a shadow cap accepted from less of its arc where the floating target hides part of it; a retinal
+    target's tips keep ``features`` (their retina is extrapolated from them).
     """
 
     def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 1,
                  onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
                  probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None,
                  masks: str = "net", static_target_shadow: bool = False, shadow_tip_bias_px: float = 0.0,
-                 refine: dict | None = None, fast: bool = True, **_ignored):
+                 refine: dict | None = None, fast: bool = True, floating_features: dict | None = None, **_ignored):
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
                                          "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
-                                         "features, masks, static_target_shadow, shadow_tip_bias_px, refine, fast")
+                                         "features, floating_features, masks, static_target_shadow, shadow_tip_bias_px, refine, "
+                                         "fast")
         if masks not in MASK_SOURCES:
             raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
         if trocar not in TROCAR_MODES:
@@ -89,6 +93,8 @@ class LearnedPerception:
                                          "at 1024 (the segmenter's along_median from train/seg.py mode=eval)")
         d, _ = known_fields(FeatureConfig, features, "perception.features", LearnedPerceptionError)
         self.fcfg = FeatureConfig(**d).validate()
+        fd, _ = known_fields(FeatureConfig, floating_features, "perception.floating_features", LearnedPerceptionError)
+        self.fcfg_floating = replace(self.fcfg, **fd).validate()
         from eyels.render import Renderer, render_config_from
 
         self.renderer = Renderer(render_config_from(render_cfg))
@@ -137,11 +143,11 @@ class LearnedPerception:
         occ = None
         if self.static_target_shadow:
             labels, occ = self._static_target_shadow(labels, marks, scene.camera.size)
-        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=self.fcfg, blobs=False,
-                                 shadow_occluder=occ, light_tip=marks.light_tip)
+        retinal = marks_retinal(marks.target, marks.target_shadow, scene.camera.size)
+        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=self.fcfg if retinal else self.fcfg_floating,
+                                 blobs=False, shadow_occluder=occ, light_tip=marks.light_tip)
         gap = shadow_gap_px(labels, feats)
-        if (self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub
-                and not marks_retinal(marks.target, marks.target_shadow, scene.camera.size)):
+        if self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub and not retinal:
             b = self.shadow_tip_bias_px * scene.camera.size / 1024.0
             feats = replace(feats, shadow=replace(feats.shadow, tip=feats.shadow.tip - b * feats.shadow.direction))
         t3 = time.perf_counter()
