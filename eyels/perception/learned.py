@@ -78,8 +78,8 @@ class LearnedPerception:
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
                                          "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
-                                         "features, floating_features, masks, static_target_shadow, shadow_tip_bias_px, refine, "
-                                         "fast")
+                                         "features, floating_features, masks, static_target_shadow, "
+                                         "shadow_tip_bias_px, refine, fast")
         if masks not in MASK_SOURCES:
             raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
         if trocar not in TROCAR_MODES:
@@ -144,8 +144,9 @@ class LearnedPerception:
         if self.static_target_shadow:
             labels, occ = self._static_target_shadow(labels, marks, scene.camera.size)
         retinal = marks_retinal(marks.target, marks.target_shadow, scene.camera.size)
-        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=self.fcfg if retinal else self.fcfg_floating,
-                                 blobs=False, shadow_occluder=occ, light_tip=marks.light_tip)
+        fcfg = self.fcfg if retinal else self.fcfg_floating
+        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=fcfg, blobs=False,
+                                 shadow_occluder=occ, light_tip=marks.light_tip)
         gap = shadow_gap_px(labels, feats)
         if self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub and not retinal:
             b = self.shadow_tip_bias_px * scene.camera.size / 1024.0
