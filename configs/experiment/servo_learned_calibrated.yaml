@@ -13,7 +13,7 @@
 # - shadow probes that keep the moves which showed the shadow and probe the axes they miss
 #   (controller.probe_missing_axes),
 # - a floating target's rim-stub shadow tip counted as seen (controller.floating_stub_shadow; retinal: never),
-# - for a floating target, a shadow cap accepted from 30° of visible arc (perception.floating_features; the target
+# - for a floating target, a shadow cap accepted from 20° of visible arc (perception.floating_features; the target
 #   in front of the cap hides the rest of it; retinal targets keep 45°: their retina is extrapolated from the tips).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
@@ -29,7 +29,7 @@ perception:
     shadow_dir_edges: false  # the bias is subtracted along the shadow's direction: as in the measured 500-target run
     shaft_cap_fit: true
   floating_features:
-    min_partial_arc_deg: 30.0
+    min_partial_arc_deg: 20.0
 controller:
   two_fits_max_alt_unc_mm: 1.0
   along_line_samples: true

@@ -27,7 +27,7 @@ refine:                   # edge-aware refinement of the net's class probabiliti
   eps: 1.0e-4             # regulariser (brightness in [0, 1], squared)
   target_guide: grey      # the target plane's guide: value | grey (the other planes: the value channel)
 floating_features: {}     # overrides of `features` while the target is a floating one (its marks apart); retinal
-                          # targets keep `features`. experiment=servo_learned_calibrated: min_partial_arc_deg 30
+                          # targets keep `features`. experiment=servo_learned_calibrated: min_partial_arc_deg 20
 features:                 # overrides of eyels.perception.features.FeatureConfig (px at 1024)
   # accept a shadow cap seen on one side only (under the cannula, at the rim) from 45° of arc (library
   # default 100°): less accurate (GT masks: shadow-tip p95 2.5 px instead of 1.3) but the shadow is lost
