@@ -375,6 +375,63 @@ def test_floating_stub_shadow_counts_for_floating_targets_only(on):
     assert seen == [on]
 
 
+@pytest.mark.parametrize("px", [0.0, 16.0])
+def test_floating_across_px_widens_the_across_line_bound_for_floating_targets_only(px):
+    # a segmenter's keypoints: the tip on the target, its shadow on the light line's depth but 7 px (at 512)
+    # across it, beyond on_ray_px (6 px) and within 16 px at 1024
+    cfg = dataclasses.replace(CFG, along_line_samples=True, tight_samples=True, floating_across_px=px)
+    mem = _probed_memory()
+    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
+    mem = dataclasses.replace(mem, B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True)
+    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
+    u = (target - light) / np.linalg.norm(target - light)
+    across, ts = np.array([-u[1], u[0]]), np.array([300.0, 330.0])
+    cmd, _ = decide(cfg, _obs(tip=tuple(target), shadow=tuple(ts + 7.0 * across)), mem)
+    assert cmd.arrive is (px > 0)
+    # a retinal target (it lies on its shadow) keeps on_ray_px across the line: the same decision either way
+    ts_r = target + np.array([0.0, 0.3])
+    obs = _obs(tip=tuple(target + 0.3 * (light - target)), shadow=tuple(ts_r + 7.0 * across), ts=tuple(ts_r))
+    cmd, m1 = decide(cfg, obs, mem)
+    cmd0, m0 = decide(dataclasses.replace(cfg, floating_across_px=0.0), obs, mem)
+    assert cmd == cmd0 and m1 == m0
+    with pytest.raises(ValueError, match="floating_across_px"):
+        dataclasses.replace(cfg, floating_across_px=-1.0).validate()
+
+
+@pytest.mark.parametrize("patience", [0, 2])
+def test_floating_guard_patience_sets_aside_a_floor_the_shadow_keeps_asking_to_pass(patience):
+    # a floating target whose light-ray fit ends 0.3 mm above the tip (its floor 0.2 mm above it), while the
+    # shadow lies beyond the target shadow along the light line: the image asks for descent, the floor holds
+    cfg = dataclasses.replace(CFG, floating_guard_patience=patience)
+    v = rcm.tip_offset(JOINTS)
+    end, w1 = v + np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
+    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02) for d in (-60.0, -45.0, -32.0, -24.0, -18.0))
+    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
+    mem = dataclasses.replace(_probed_memory(), B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True,
+                              samples=samples, phase="slide", latency=0)  # (a robot without latency: no waits)
+    mem0 = mem
+    light, target, ts = np.array([297.0, 25.0]), np.array([260.0, 280.0]), np.array([300.0, 330.0])
+    u_t = (target - light) / np.linalg.norm(target - light)
+    obs = _obs(tip=(255.0, 250.0), shadow=tuple(ts + 20.0 * u_t))
+    phases = []
+    for _ in range(4):
+        cmd, mem = decide(cfg, obs, mem)
+        phases.append(cmd.phase)
+    assert phases[:2] == ["guard", "guard"]
+    assert phases[2:] == (["slide", "slide"] if patience else ["guard", "guard"])
+    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) - v
+    assert (dv[2] < 0.0) if patience else (dv[2] > 0.0)  # set aside: down, as the shadow asks; held: up to the floor
+    # a retinal target's floor is never set aside
+    ts_r = target + np.array([0.0, 0.3])
+    mem_r = mem0
+    obs_r = _obs(tip=(255.0, 250.0), shadow=tuple(ts_r + 20.0 * u_t), ts=tuple(ts_r))
+    phases = []
+    for _ in range(4):
+        cmd, mem_r = decide(cfg, obs_r, mem_r)
+        phases.append(cmd.phase)
+    assert phases == ["guard"] * 4 and not mem_r.guard_off
+
+
 # --------------------------------------------------------------------------- closed loop on benchmark scenes
 
 

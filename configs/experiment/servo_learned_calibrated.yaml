@@ -14,7 +14,11 @@
 #   (controller.probe_missing_axes),
 # - a floating target's rim-stub shadow tip counted as seen (controller.floating_stub_shadow; retinal: never),
 # - for a floating target, a shadow cap accepted from 20° of visible arc (perception.floating_features; the target
-#   in front of the cap hides the rest of it; retinal targets keep 45°: their retina is extrapolated from the tips).
+#   in front of the cap hides the rest of it; retinal targets keep 45°: their retina is extrapolated from the tips),
+# - for a floating target, a light-ray sample's shadow up to 16 px (at 1024) across the light line
+#   (controller.floating_across_px; the keypoints' inconsistency there reached 14 px, beyond on_ray_px's 12),
+# - for a floating target, the slide's floor (the light-ray fit's end less the standoff) set aside after 20 guarded
+#   frames without a new sample (controller.floating_guard_patience: the shadow asks to pass it, the fit is wrong).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -36,3 +40,5 @@ controller:
   floating_endgame: true
   probe_missing_axes: true
   floating_stub_shadow: true
+  floating_across_px: 16.0
+  floating_guard_patience: 20

@@ -65,6 +65,13 @@ Imperfect perception and robots (measured, not configured):
   ``floating_stub_shadow`` — for a floating target a rim stub's shadow tip counts as seen (for a retinal
   one never: its 1–4 px bias puts the extrapolated retina too low). The floating target's shadow near the
   view's rim is where the slide must hold the shadow, and there only a stub is seen.
+  ``floating_across_px`` — for a floating target, with ``along_line_samples``, the across-line bound (px at 1024)
+  instead of ``on_ray_px`` (and the near-end test's radius, if larger): with the tip on the light line, a
+  segmenter's shadow 7 px (at 512) across it left every frame unsampled and the slide still (benchmark episodes
+  139, 414). Retinal targets keep ``on_ray_px``.
+  ``floating_guard_patience`` — for a floating target, the slide's floor (the light-ray fit's end less the standoff)
+  is set aside after this many guarded frames without a new light-ray sample, until the next one: the shadow kept
+  asking to descend past a fit whose end lay 0.5 mm too high (episode 69). A retinal target's floor always holds.
 """
 
 from __future__ import annotations
@@ -157,6 +164,8 @@ class ServoConfig:
     along_line_samples: bool = False  # the tight sample threshold on the shadow's along-line error only (across: on_ray_px)
     probe_missing_axes: bool = False  # shadow probes: keep the moves that showed it, probe the axes they miss
     floating_stub_shadow: bool = False  # floating targets: a rim stub's shadow tip counts as seen (retinal: never)
+    floating_across_px: float = 0.0  # floating: along_line_samples' across-line bound, near-end radius (px at 1024)
+    floating_guard_patience: int = 0  # floating: the floor set aside after this many guarded frames, no sample
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -174,6 +183,10 @@ class ServoConfig:
             v = getattr(self, k)
             check(0.0 < v <= 200.0, f"controller.{k}", v, "(0, 200] px at 1024 px")
         check(0.0 < self.tol_mm <= 0.5, "controller.tol_mm", self.tol_mm, "(0, 0.5] mm")
+        check(0 <= self.floating_guard_patience <= 10_000, "controller.floating_guard_patience",
+              self.floating_guard_patience, "[0, 10000] frames (0: never)")
+        check(0.0 <= self.floating_across_px <= 200.0, "controller.floating_across_px", self.floating_across_px,
+              "[0, 200] px at 1024 (0: on_ray_px)")
         check(0.0 <= self.min_clearance_mm <= self.standoff_mm or self.min_clearance_mm == 0.0,
               "controller.min_clearance_mm", self.min_clearance_mm, "[0, standoff_mm]")
         check(0.0 < self.low_mm <= 10.0, "controller.low_mm", self.low_mm, "(0, 10] mm")
@@ -270,6 +283,9 @@ class ServoMemory:
     act_sq: float = 0.0  # Σ (relative deviation of an executed joint step)² ...
     act_n: int = 0  # ... over this many steps
     settle: int = 0  # still frames held in a row to average the noise
+    guarded: int = 0  # slide frames the floor held since the last light-ray sample (floating_guard_patience)
+    guard_ref: tuple | None = None  # ... that sample
+    guard_off: bool = False  # a floating target's floor set aside until the next sample
     phase: str = "probe"
 
 
@@ -571,6 +587,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     if u is None:
         return Command(abort="the light tip coincides with the cannula tip in the image", phase="lost"), mem
     retinal = marks_retinal(target, ts, obs.size, cfg.retinal_px)
+    # the across-line bound of a sample: the keypoints' inconsistency a floating target's shadow may show
+    across = scale_px(cfg.floating_across_px, obs.size) if cfg.floating_across_px and not retinal else on_ray_loose
     u_t = _unit(target - light)
     if u_t is None:
         return Command(abort="the light tip coincides with the target in the image", phase="lost"), mem
@@ -589,11 +607,11 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         c, m, p, k_z, k_d = frame
         f3 = float((sh - ts) @ u_t)
         f1 = float(e_tip @ _perp(u_t))
-        if (noisy and _on_ray(sh - ts, u_t, settle_px, on_ray_loose, along) and se_sh > cfg.settle_mm * k_z
+        if (noisy and _on_ray(sh - ts, u_t, settle_px, across, along) and se_sh > cfg.settle_mm * k_z
                 and mem.settle < cfg.settle_max_frames):
             # a light-ray sample is only as good as its shadow: hold still and average a few frames first
             return _hold_still(mem, joints, tip_raw, sh_raw, v)
-        if _on_ray(sh - ts, u_t, th.on_ray, on_ray_loose, along):
+        if _on_ray(sh - ts, u_t, th.on_ray, across, along):
             # the light-ray point seen at the same d lies ≈ −f3/k_z along the camera ray c; k_z is refitted
             # with the ray (β), since B's estimate of it lags. With noise, the sample's std (mm) from the
             # shadow's and the tip's standard errors, and the std of d (px)
@@ -681,15 +699,15 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         # for exact keypoints, and for measured ones it is their inconsistency (a segmenter's bias), which no
         # motion removes — required within ``on_ray_px`` only
         if (not retinal and float(np.hypot(*e_tip)) <= th.tol and abs(f3) <= th.tol
-                and abs(float(e_sh @ _perp(u_t))) <= (on_ray_loose if along else th.on_ray)):
+                and abs(float(e_sh @ _perp(u_t))) <= (across if along else th.on_ray)):
             return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
         f1 = float(e_tip @ _perp(u_t))  # tip off the light line (px)
         d = float(e_tip @ u_t)  # tip short of (−) the target along the light line (px)
-        on_ray = _on_ray(e_sh, u_t, th.on_ray, on_ray_loose, along)
+        on_ray = _on_ray(e_sh, u_t, th.on_ray, across, along)
         # (near the end: on the ray within the loose threshold; the tight one only decides the samples)
         # (a floating target's shadow stays far from the tip: with ``floating_endgame`` on the ray is near enough)
         close = gap <= 3.0 * th.occ or (cfg.floating_endgame and not retinal)
-        mem = replace(mem, near_end=float(np.hypot(*e_sh)) <= on_ray_loose and close, last_gap=gap)
+        mem = replace(mem, near_end=float(np.hypot(*e_sh)) <= max(on_ray_loose, across) and close, last_gap=gap)
         # progress along the line only once the shadow is on the target shadow (the tip on the light ray)
         # (at most ``slide_frac`` of the remaining image distance per frame, so the ray is sampled densely near its end)
         # before that (acquiring the ray), hold the tip's image at the waypoint's distance along the line
@@ -707,6 +725,16 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             # the slide reached the floor before its shadow hid (a large standoff): finish on the joints
             return _endgame(cfg, th, replace(mem, phase="endgame"), joints, tip_raw, sh_raw, v, e_tip, goal, floor,
                             retinal)
+        if not retinal and cfg.floating_guard_patience and floor > -math.inf:
+            # a floating target's floor (the fit's end less the standoff) that the shadow keeps asking to pass:
+            # the fit is wrong, not the image (the retina lies far below). Set aside until the next sample
+            last = mem.samples[-1] if mem.samples else None
+            if last != mem.guard_ref:
+                mem = replace(mem, guarded=0, guard_ref=last, guard_off=False)
+            if mem.guarded >= cfg.floating_guard_patience:
+                mem = replace(mem, guard_off=True)
+            if mem.guard_off:
+                floor = -math.inf
         if floor > -math.inf:
             max_down = cfg.descent_frac * max(v[2] - floor, 0.0)
         elif fit is not None and fit.n >= 3 and not unc_bad:  # (too uncertain to guard: the gap's certificate)
@@ -714,6 +742,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         else:
             max_down = cfg.descent_frac * h_cert
         dv, guarded = _slide_step(cfg, frame, f1, f3, dd, max_down, floor, v)
+        if guarded and cfg.floating_guard_patience and not retinal:
+            mem = replace(mem, guarded=mem.guarded + 1)
         if guarded:
             return _move(mem, joints, tip_raw, sh_raw, v, dv, "guard")
         return _move(mem, joints, tip_raw, sh_raw, v, dv, "widen" if widening else "slide")
