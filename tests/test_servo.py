@@ -429,7 +429,7 @@ def test_floating_guard_patience_sets_aside_a_floor_the_shadow_keeps_asking_to_p
     for _ in range(4):
         cmd, mem_r = decide(cfg, obs_r, mem_r)
         phases.append(cmd.phase)
-    assert phases == ["guard"] * 4 and not mem_r.guard_off
+    assert phases == ["guard"] * 4 and mem_r.guarded == 0  # (never counted: never set aside)
 
 
 # --------------------------------------------------------------------------- closed loop on benchmark scenes

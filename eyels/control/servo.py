@@ -283,9 +283,8 @@ class ServoMemory:
     act_sq: float = 0.0  # Σ (relative deviation of an executed joint step)² ...
     act_n: int = 0  # ... over this many steps
     settle: int = 0  # still frames held in a row to average the noise
-    guarded: int = 0  # slide frames the floor held since the last light-ray sample (floating_guard_patience)
-    guard_ref: tuple | None = None  # ... that sample
-    guard_off: bool = False  # a floating target's floor set aside until the next sample
+    guarded: int = 0  # slide frames the floor held since the last light-ray sample (floating_guard_patience:
+    guard_ref: tuple | None = None  # ... that sample; a floating target's floor is set aside while the count is up)
     phase: str = "probe"
 
 
@@ -730,10 +729,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             # the fit is wrong, not the image (the retina lies far below). Set aside until the next sample
             last = mem.samples[-1] if mem.samples else None
             if last != mem.guard_ref:
-                mem = replace(mem, guarded=0, guard_ref=last, guard_off=False)
-            if mem.guarded >= cfg.floating_guard_patience:
-                mem = replace(mem, guard_off=True)
-            if mem.guard_off:
+                mem = replace(mem, guarded=0, guard_ref=last)
+            if mem.guarded >= cfg.floating_guard_patience:  # (no guard fires then: the count stays until a sample)
                 floor = -math.inf
         if floor > -math.inf:
             max_down = cfg.descent_frac * max(v[2] - floor, 0.0)
