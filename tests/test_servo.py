@@ -165,6 +165,12 @@ def _probed_memory() -> ServoMemory:
     return ServoMemory(A=tuple(A.ravel()), probes_a=((0,) * 3,) * 3)
 
 
+def _shadow_probed_memory(**kw) -> ServoMemory:
+    """``_probed_memory`` with the shadow's Jacobian known too and the shadow seen (``kw``: more fields)."""
+    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
+    return dataclasses.replace(_probed_memory(), B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True, **kw)
+
+
 def test_enabling_shadow_descends_only_as_far_as_certified():
     # tip in the middle of the field of view, shadow not visible: it must lie beyond the rim along the
     # light line (or hide under the cannula), so a bounded descent is certified
@@ -255,9 +261,7 @@ def test_a_light_ray_fit_too_uncertain_to_guard_licenses_no_descent():
     samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02) for d in (-40.0, -30.0, -20.0))
     fit, unc = _ray_fit(cfg, _thresholds(cfg, 512), samples, noisy=True)
     assert fit is not None and fit.n == 3 and unc > cfg.noisy_max_unc_mm
-    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
-    mem = dataclasses.replace(_probed_memory(), B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True,
-                              samples=samples, phase="slide")
+    mem = _shadow_probed_memory(samples=samples, phase="slide")
     target = np.array([260.0, 280.0])  # retinal: the target shadow on the target
     u_t = (target - np.array([297.0, 25.0])) / np.linalg.norm(target - np.array([297.0, 25.0]))
     shadow = target + 20.0 * u_t  # beyond the target shadow along the light line: the servo wants to descend
@@ -271,9 +275,7 @@ def test_a_light_ray_fit_too_uncertain_to_guard_licenses_no_descent():
 
 
 def test_floating_arrival_when_both_errors_vanish():
-    mem = _probed_memory()
-    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
-    mem = dataclasses.replace(mem, B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True)
+    mem = _shadow_probed_memory()
     cmd, _ = decide(CFG, _obs(tip=(260.0, 280.0), shadow=(300.0, 330.0)), mem)
     assert cmd.arrive
     cmd, _ = decide(CFG, _obs(tip=(262.0, 280.0), shadow=(300.0, 330.0)), mem)
@@ -282,9 +284,7 @@ def test_floating_arrival_when_both_errors_vanish():
 
 def test_floating_arrival_ignores_a_shadow_bias_across_the_light_line_only():
     # measured keypoints may be inconsistent (a segmenter's bias): across the light line no motion removes it
-    mem = _probed_memory()
-    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
-    mem = dataclasses.replace(mem, B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True)
+    mem = _shadow_probed_memory()
     u = np.array([260.0 - 297.0, 280.0 - 25.0])
     u /= np.linalg.norm(u)
     across, ts = np.array([-u[1], u[0]]), np.array([300.0, 330.0])
@@ -315,9 +315,7 @@ def test_floating_endgame_counts_the_whole_light_ray_as_near_its_end(on):
     # a floating target: the tip on the light line far above the target, its shadow on the target shadow,
     # with a tip-shadow gap far beyond 3 × the occlusion radius
     cfg = dataclasses.replace(CFG, floating_endgame=on)
-    mem = _probed_memory()
-    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
-    mem = dataclasses.replace(mem, B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True)
+    mem = _shadow_probed_memory()
     light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
     tip = target + 0.5 * (light - target)
     _, mem = decide(cfg, _obs(tip=tuple(tip), shadow=(300.0, 330.0)), mem)
@@ -380,9 +378,7 @@ def test_floating_across_px_widens_the_across_line_bound_for_floating_targets_on
     # a segmenter's keypoints: the tip on the target, its shadow on the light line's depth but 7 px (at 512)
     # across it, beyond on_ray_px (6 px) and within 16 px at 1024
     cfg = dataclasses.replace(CFG, along_line_samples=True, tight_samples=True, floating_across_px=px)
-    mem = _probed_memory()
-    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
-    mem = dataclasses.replace(mem, B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True)
+    mem = _shadow_probed_memory()
     light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
     u = (target - light) / np.linalg.norm(target - light)
     across, ts = np.array([-u[1], u[0]]), np.array([300.0, 330.0])
@@ -406,9 +402,7 @@ def test_floating_guard_patience_sets_aside_a_floor_the_shadow_keeps_asking_to_p
     v = rcm.tip_offset(JOINTS)
     end, w1 = v + np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
     samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02) for d in (-60.0, -45.0, -32.0, -24.0, -18.0))
-    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
-    mem = dataclasses.replace(_probed_memory(), B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True,
-                              samples=samples, phase="slide", latency=0)  # (a robot without latency: no waits)
+    mem = _shadow_probed_memory(samples=samples, phase="slide", latency=0)  # (a robot without latency: no waits)
     mem0 = mem
     light, target, ts = np.array([297.0, 25.0]), np.array([260.0, 280.0]), np.array([300.0, 330.0])
     u_t = (target - light) / np.linalg.norm(target - light)
