@@ -21,6 +21,10 @@ below the cannula tip (visible too: a controller descending until the shadow sho
 (where visible) the cannula tip's own, all inside the light cone (``lit_margin_deg`` in). The caller then re-takes the hand marks on the new scene
 (:func:`eyels.perception.marks.hand_marks`, through ``perception.reset``) and goes on.
 
+:func:`make_room` (``start_room_px`` > 0, asked for by the wrapper on the first frame, before the cannula moves):
+the same walks scored on ``start_room_px`` of approach room, when the light tip's image leaves less than that
+beyond the target (at the view's rim, the cannula tip acquiring the light ray there meets the light's glow).
+
 :func:`degenerate_scene` builds the test cases: the light moved into the vertical plane of the
 cannula's approach (trocar → target), ``ahead`` of the target (its shadow falls back under the
 shaft) or ``behind`` it over the shaft (the shadow falls along the shaft's line: p_esp ill-defined).
@@ -62,6 +66,7 @@ class LightControlConfig:
     fov_margin_px: float = 20.0  # the target shadow this far inside the field-of-view circle (px at 1024)
     fov_radius_frac: float = 0.95  # field-of-view circle radius / half frame
     approach_room_px: float = 100.0  # ... and from the target towards the light tip's image, this much view (px at 1024)
+    start_room_px: float = 0.0  # auto: at the first frame, move the light for this much approach room if short (px at 1024; 0: never)
     lit_margin_deg: float = 5.0  # the target's and the tip's shadows this far inside the light cone
     approach_mm: float = 1.0  # shadows of the points this far above the target / below the tip: visible and lit
     retract_mm: float = 2.0  # before a repositioning mid-approach, back the cannula out this far (ΔR out)
@@ -84,6 +89,7 @@ class LightControlConfig:
         chk(0.0 <= self.fov_margin_px <= 200.0, "fov_margin_px", "[0, 200] px at 1024")
         chk(0.1 <= self.fov_radius_frac <= 1.5, "fov_radius_frac", "[0.1, 1.5]")
         chk(0.0 <= self.approach_room_px <= 500.0, "approach_room_px", "[0, 500] px at 1024")
+        chk(0.0 <= self.start_room_px <= 500.0, "start_room_px", "[0, 500] px at 1024")
         chk(0.0 <= self.lit_margin_deg <= 45.0, "lit_margin_deg", "[0, 45] deg")
         chk(0.0 <= self.approach_mm <= 10.0, "approach_mm", "[0, 10] mm")
         chk(0.0 <= self.retract_mm <= 5.0, "retract_mm", "[0, 5] mm")
@@ -256,6 +262,15 @@ def reposition(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) ->
         if move is not None:
             move = replace(move, steps=steps + move.steps)
     return move
+
+
+def make_room(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) -> LightMove | None:
+    """Move the light probe until the approach room at the target reaches ``start_room_px`` (with the
+    shadows still separable): :func:`reposition`'s walks scored on that room, without their fallback on
+    separability alone. None when no walk gets there within ``max_steps`` frames (the light then stays)."""
+    if cfg.start_room_px <= 0.0:
+        return None
+    return _walk(scene, tip_px, replace(cfg, approach_room_px=cfg.start_room_px), trocar_px)[0]
 
 
 def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px) -> tuple[LightMove | None, int]:

@@ -190,6 +190,8 @@ def test_every_config_composes():
     assert c.perception.features.shaft_cap_fit and c.controller.probe_missing_axes and c.controller.floating_stub_shadow
     assert c.perception.floating_features.min_partial_arc_deg < c.perception.features.min_partial_arc_deg
     assert c.controller.floating_across_px > c.controller.on_ray_px and c.controller.floating_guard_patience > 0
+    assert c.controller.waypoint_max_frac < compose_config(["controller=servo"]).controller.waypoint_max_frac
+    assert c.controller.robust.light_control.start_room_px > 0 and c.controller.robust.light_control.mode == "auto"
     from eyels.closed_loop import make_payload
 
     make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)

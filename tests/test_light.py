@@ -7,7 +7,8 @@ from eyels import geometry as g
 from eyels.closed_loop import EpisodeConfig, build_perception, compose_config, make_payload, run_episode, run_rng
 from eyels.control import make_controller
 from eyels.light import (LightControlConfig, LightControlConfigError, aim_point, degenerate_scene, degenerate_set,
-                         light_control_config_from, light_joints, light_sine, reposition, separability, approach_room)
+                         light_control_config_from, light_joints, light_sine, make_room, reposition, separability,
+                         approach_room)
 from eyels.perception.marks import hand_marks
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
@@ -76,6 +77,25 @@ def test_reposition_leaves_room_towards_the_light():
     assert room(reposition(scene, tip, AUTO)) >= need
 
 
+def test_make_room_walks_the_light_for_start_room_px():
+    # benchmark target 95: retinal, the light tip's image on the view's top rim 45 px (at 1024) from it
+    scene = sample_scene(episode_rng(1926, 95), SceneConfig())
+    tip = g.project(scene.camera, scene.tip)
+    size = scene.camera.size
+    m = hand_marks(scene)
+    cfg = LightControlConfig(mode="auto", start_room_px=100.0)
+    assert approach_room(m.target, m.light_tip, size, cfg) < 100.0 * g.px_scale(size)
+    move = make_room(scene, tip, cfg)
+    assert move is not None and move.steps >= 1
+    m2 = hand_marks(move.scene)
+    assert approach_room(m2.target, m2.light_tip, size, cfg) >= 100.0 * g.px_scale(size)
+    assert separability(tip, m2.target, m2.light_tip, m2.trocar, cfg.separable_tip_sin, cfg.separable_sin) >= 1.0
+    assert make_room(scene, tip, LightControlConfig(mode="auto")) is None  # start_room_px = 0: never
+    assert make_room(scene, tip, LightControlConfig(mode="auto", start_room_px=100.0, max_steps=1)) is None
+    with pytest.raises(LightControlConfigError, match="start_room_px"):
+        light_control_config_from({"start_room_px": -1.0})
+
+
 def _episode(overrides, scene, k):
     payload, _ = make_payload(compose_config(["controller=servo"] + overrides))
     ctl = make_controller(payload["controller"])
@@ -95,6 +115,31 @@ def test_light_control_recovers_degenerate_episodes():
         assert res.scene.light.position != scene.light.position
         ok += res.outcome == "success"
     assert ok >= 2
+
+
+def test_light_control_makes_room_before_the_first_move():
+    # benchmark target 95 (above): with start_room_px the first frame asks for a light move and the episode goes on
+    from eyels.control.robust import CRAMPED
+
+    scene = sample_scene(episode_rng(1926, 95), SceneConfig())
+
+    def first(overrides):
+        payload, _ = make_payload(compose_config(["controller=servo", "light_control=auto", *overrides]))
+        ctl = make_controller(payload["controller"])
+        per = build_perception(payload["perception"], payload["render"])
+        res = run_episode(scene, ctl, per, EpisodeConfig(3, record=True), run_rng(1926, 95), episode=95)
+        return res, res.trajectory[0].command
+
+    res, cmd = first(["controller.robust.light_control.start_room_px=100"])
+    assert cmd.abort.startswith(CRAMPED) and cmd.phase == "light_move"
+    assert res.extra["light_moves"] == 1 and res.scene.light != scene.light and CRAMPED not in res.reason
+    assert res.trajectory[1].command.phase == "probe"  # the restarted controller's first move
+    res, cmd = first([])  # off by default: the light stays
+    assert not cmd.abort and res.extra["light_moves"] == 0 and res.scene.light == scene.light
+    # no walk gets there (one light frame): the light stays, and the episode goes on where it was
+    res, cmd = first(["controller.robust.light_control.start_room_px=100", "controller.robust.light_control.max_steps=1"])
+    assert cmd.abort.startswith(CRAMPED) and res.scene.light == scene.light and res.extra["light_moves"] == 0
+    assert res.trajectory[1].command.phase == "probe" and CRAMPED not in res.reason
 
 
 def test_degenerate_scene_and_config_validation():

@@ -118,6 +118,20 @@ def test_config_is_validated_by_name():
         make_controller({"name": "servo", "stand_off": 0.1})
     with pytest.raises(ControlConfigError, match="max_step_mm"):
         ServoConfig(max_step_mm=5.0).validate()
+    with pytest.raises(ControlConfigError, match="waypoint_max_frac"):
+        ServoConfig(waypoint_max_frac=0.2).validate()  # below waypoint_frac
+
+
+def test_waypoint_reach_bounds():
+    from eyels.control.servo import _waypoint_reach
+
+    t = np.array([255.5, 200.0])
+    far, near = t + np.array([0.0, -200.0]), t + np.array([0.0, -80.0])  # the light tip's image, px at 512
+    assert _waypoint_reach(CFG, 512, t, far) == pytest.approx(0.3 * 200.0)  # waypoint_frac
+    assert _waypoint_reach(CFG, 512, t, near) == pytest.approx(50.0)  # waypoint_min_px (100 at 1024)
+    half = dataclasses.replace(CFG, waypoint_max_frac=0.5)
+    assert _waypoint_reach(half, 512, t, near) == pytest.approx(40.0)  # at most half-way to the light
+    assert _waypoint_reach(half, 512, t, far) == pytest.approx(0.3 * 200.0)
 
 
 # --------------------------------------------------------------------------- branches on constructed frames

@@ -10,6 +10,7 @@ gain: 1.0                  # fraction of the feature error corrected per frame
 slide_frac: 0.4            # along the light ray, close this fraction of the remaining image distance per frame
 waypoint_frac: 0.3         # before the shadow shows, aim this image fraction from the target towards the light ...
 waypoint_min_px: 100.0     # ... but at least this far (px at 1024)
+waypoint_max_frac: 0.8     # ... and at most this fraction of the way to the light tip
 descent_frac: 0.5          # descend at most this fraction of the (certified or fitted) height margin per frame
 k_max_px_per_mm: 120.0     # safety prior: upper bound on the tip–shadow gap per mm of height (px at 1024)
 fov_radius_frac: 0.95      # the image's field-of-view circle, radius / half frame

@@ -19,6 +19,10 @@
 #   (controller.floating_across_px; the keypoints' inconsistency there reached 14 px, beyond on_ray_px's 12),
 # - for a floating target, the slide's floor (the light-ray fit's end less the standoff) set aside after 20 guarded
 #   frames without a new sample (controller.floating_guard_patience: the shadow asks to pass it, the fit is wrong).
+# - with the light tip's image at the view's rim next to the target, the light moved before the first move until 100 px
+#   (at 1024) of view lie from the target towards it (controller.robust.light_control.start_room_px), and the ray
+#   acquired at most half-way to the light tip (controller.waypoint_max_frac: nearer, the cannula tip sits by the
+#   light's glow at the rim, where the net loses it).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -42,3 +46,7 @@ controller:
   floating_stub_shadow: true
   floating_across_px: 16.0
   floating_guard_patience: 20
+  waypoint_max_frac: 0.5
+  robust:
+    light_control:
+      start_room_px: 100.0

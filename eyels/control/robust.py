@@ -15,6 +15,10 @@
    ``light_control.mode = auto`` the cannula first backs out ``retract_mm`` (mid-approach only), then
    the closed loop calls :meth:`RobustController.recover`, which moves the light probe
    (:func:`eyels.light.reposition`), re-takes the hand marks and restarts the inner controller.
+   With ``light_control.start_room_px`` > 0 the first frame also asks for a light move (``light with no
+   approach room: ...``, never final) when the image room from the target towards the light tip is shorter:
+   :meth:`RobustController.recover` walks the light for ``approach_room_px`` (:func:`eyels.light.make_room`),
+   or, when no walk gets there, keeps it, and the episode goes on.
 4. Otherwise the inner controller decides on the filtered Observation.
 
 ``needs_shadow``: an inner controller may answer itself with a method ``needs_shadow(memory) -> bool``;
@@ -34,12 +38,13 @@ import numpy as np
 
 from eyels.control.base import ControlConfigError, scale_px
 from eyels.control.command import HOLD, Command
-from eyels.light import LightControlConfig, light_control_config_from, light_sine
+from eyels.light import LightControlConfig, approach_room, light_control_config_from, light_sine
 from eyels.perception.observation import Observation, without_stub_shadow
 from eyels.perception.temporal import (FilterState, TemporalConfig, filter_observation, record_command,
                                        temporal_config_from)
 
 DEGENERATE = "degenerate light"
+CRAMPED = "light with no approach room"  # light_control.start_room_px: a request to move the light, never final
 
 
 @dataclass(frozen=True)
@@ -299,6 +304,7 @@ class RobustMemory:
     light_moves: int = 0
     light_steps: int = 0
     guard_latched: bool = False  # shadow_guard_latch: the guard fired and no shadow tip was measured since
+    room_tried: bool = False  # light_control.start_room_px: the light's walk for approach room was tried
 
     def __getattr__(self, name):
         # the closed loop reads esp, h_flips, safety_steps, ... from the memory: the inner controller's
@@ -352,6 +358,10 @@ class RobustController:
             if mem.last_shadow is not None and mem.shadow_frame == mem.frames - 1:
                 step = math.hypot(sh[0] - mem.last_shadow[0], sh[1] - mem.last_shadow[1])
             mem = replace(mem, last_shadow=sh, shadow_step=step, shadow_frame=mem.frames)
+        if mem.frames == 1:
+            why = self._cramped(obs, mem)
+            if why:  # (recover() moves the light, or keeps it if no walk makes room, and the episode goes on)
+                return self._emit(mem, Command(abort=why, phase="light_move"))
         need = (needs_shadow(self.inner, mem.inner, obs, mem.shadow_seen) and not obs.shadow_visible
                 and not self._may_have_left(obs, mem))
         dcfg = cfg.degenerate
@@ -380,6 +390,24 @@ class RobustController:
         if guarded is not cmd and self.cfg.shadow_guard_latch:
             mem = replace(mem, guard_latched=True)
         return self._emit(mem, guarded)
+
+    def _moves_light(self) -> bool:
+        """May light control move the light probe for this inner controller (not one calibrated to it)?"""
+        return (self.cfg.light.mode == "auto"
+                and not getattr(self.inner, "uses_light_position", getattr(self.inner, "name", "") == "metric"))
+
+    def _cramped(self, obs: Observation, mem: RobustMemory) -> str | None:
+        """``light_control.start_room_px``: before the first move, is the image room from the target towards
+        the light tip (:func:`eyels.light.approach_room`) too short to acquire a light ray in? Why, or None."""
+        lc = self.cfg.light
+        if lc.start_room_px <= 0.0 or mem.room_tried or mem.light_moves or not self._moves_light():
+            return None
+        room = approach_room(obs.target, obs.light_tip, obs.size, lc)
+        want = scale_px(lc.start_room_px, obs.size)
+        if room >= want:
+            return None
+        return (f"{CRAMPED}: from the target towards the light tip {room:.0f} px of view (< {want:.0f} px); "
+                "move the light")
 
     def _shadow_guard(self, obs: Observation, cmd: Command, latched: bool = False) -> Command:
         """No descent while shadow pixels touch the tip and the shadow's tip is not measured.
@@ -457,20 +485,23 @@ class RobustController:
         an inner controller that would descend blindly until a shadow shows while none is visible yet).
         """
         lc = self.cfg.light
-        if lc.mode != "auto" or not cmd.abort or DEGENERATE not in cmd.abort or mem.light_moves >= lc.max_moves:
+        cramped = bool(cmd.abort) and cmd.abort.startswith(CRAMPED)
+        if not cramped and (lc.mode != "auto" or not cmd.abort or DEGENERATE not in cmd.abort
+                            or mem.light_moves >= lc.max_moves):
             return None
-        if getattr(self.inner, "uses_light_position", getattr(self.inner, "name", "") == "metric"):
+        if not self._moves_light():
             return None  # a controller calibrated to the light's position (metric) must not have it moved
         from eyels import geometry as g
-        from eyels.light import reposition
+        from eyels.light import make_room, reposition
 
         r, az, polar = robot.joints()
         here = scene.with_pose(g.Pose(r, az, polar))
         trocar_est = getattr(perception, "trocar_override", None)
         tip = mem.last_tip if mem.last_tip is not None else g.project(here.camera, here.tip)
-        move = reposition(here, tip, lc, trocar_px=trocar_est)
+        move = (make_room if cramped else reposition)(here, tip, lc, trocar_px=trocar_est)
         if move is None:
-            return None
+            # no walk makes room: the light stays and the episode goes on as it was (a degenerate light: it stops)
+            return (scene, replace(mem, room_tried=True)) if cramped else None
         new_scene = replace(scene, light=move.scene.light)
         perception.reset(new_scene, rng)
         if trocar_est is not None:
@@ -490,6 +521,6 @@ class RobustController:
                                   rejections=mem.rejections)
 
 
-__all__ = ["DEGENERATE", "DegenerateConfig", "RobustConfig", "RobustController", "RobustMemory",
+__all__ = ["CRAMPED", "DEGENERATE", "DegenerateConfig", "RobustConfig", "RobustController", "RobustMemory",
            "degenerate_reason", "needs_shadow", "waits_for_shadow", "resolve_auto", "robust_config_from", "target_degenerate",
            "uses_esp"]

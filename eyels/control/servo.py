@@ -100,6 +100,7 @@ class ServoConfig:
     slide_frac: float = 0.4  # along the light ray, close this fraction of the remaining image distance per frame
     waypoint_frac: float = 0.3  # before the shadow shows, aim this image fraction from the target towards the light
     waypoint_min_px: float = 100.0  # ... but at least this far (px at 1024), so steep light rays are sampled too
+    waypoint_max_frac: float = 0.8  # ... and at most this fraction of the way to the light tip's image
     descent_frac: float = 0.5  # descend at most this fraction of the height margin per frame
     k_max_px_per_mm: float = 120.0  # upper bound on the gap's px per mm of height, at 1024 px (safety prior)
     fov_radius_frac: float = 0.95  # image field-of-view circle radius / half frame
@@ -175,6 +176,8 @@ class ServoConfig:
         check(0.05 <= self.gain <= 1.0, "controller.gain", self.gain, "[0.05, 1]")
         check(0.05 <= self.slide_frac <= 1.0, "controller.slide_frac", self.slide_frac, "[0.05, 1]")
         check(0.0 <= self.waypoint_frac <= 0.8, "controller.waypoint_frac", self.waypoint_frac, "[0, 0.8]")
+        check(self.waypoint_frac <= self.waypoint_max_frac <= 0.9, "controller.waypoint_max_frac",
+              self.waypoint_max_frac, f"[waypoint_frac = {self.waypoint_frac}, 0.9]")
         check(0.05 <= self.descent_frac <= 0.95, "controller.descent_frac", self.descent_frac, "[0.05, 0.95]")
         check(1.0 <= self.k_max_px_per_mm <= 2000.0, "controller.k_max_px_per_mm", self.k_max_px_per_mm,
               "[1, 2000] px/mm at 1024 px")
@@ -819,7 +822,7 @@ def _slide_step(cfg: ServoConfig, frame, f1: float, f3: float, dd: float, max_do
 def _waypoint_reach(cfg: ServoConfig, size: int, target: np.ndarray, light: np.ndarray) -> float:
     """Image distance (px) from the target, towards the light, at which the light ray is acquired."""
     dist = float(np.hypot(*(light - target)))
-    return min(max(cfg.waypoint_frac * dist, scale_px(cfg.waypoint_min_px, size)), 0.8 * dist)
+    return min(max(cfg.waypoint_frac * dist, scale_px(cfg.waypoint_min_px, size)), cfg.waypoint_max_frac * dist)
 
 
 def _probe_axis(moves: tuple, k: int, probe_mm: float) -> int:
