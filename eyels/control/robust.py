@@ -17,7 +17,7 @@
    (:func:`eyels.light.reposition`), re-takes the hand marks and restarts the inner controller.
    With ``light_control.start_room_px`` > 0 the first frame also asks for a light move (``light with no
    approach room: ...``, never final) when the image room from the target towards the light tip is shorter:
-   :meth:`RobustController.recover` walks the light for ``approach_room_px`` (:func:`eyels.light.make_room`),
+   :meth:`RobustController.recover` walks the light for ``start_room_px`` of it (:func:`eyels.light.make_room`),
    or, when no walk gets there, keeps it, and the episode goes on.
 4. Otherwise the inner controller decides on the filtered Observation.
 
