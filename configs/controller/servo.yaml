@@ -77,7 +77,7 @@ second_opinion: true       # retinal floor also above the light ray × camera ra
 floor_two_fits: true       # measured keypoint noise (learned perception): retinal floor above both the careful and the plain light-ray fit
 two_fits_sigma_px: 0.3     # ... when the measured σ is above this (px at 1024; oracle keypoints ≈ 0: unchanged)
 two_fits_max_sigma_px: 20.0 # ... and not above this (px at 1024; 20, the largest allowed: no cap in practice)
-two_fits_max_alt_unc_mm: 0.0 # ... and only if the other fit is that certain (mm; 0: no bound). 1.0 in experiment=servo_learned_calibrated
+two_fits_max_alt_unc_mm: 0.0 # ... and only if the other fit is that certain (mm; 0: no bound). 0.5 in experiment=servo_learned_calibrated
 parallel_sin: 0.1          # light ray this close to the view direction (sine): degenerate light (abort reason)
 near_light_px: 100.0       # enabling shadow: no blind descent while the tip's image is this close to the light's (px at 1024)
 shadow_gap_px: 40.0        # no shadow tip, but shadow pixels this close to the tip (learned perception): low, back up (px at 1024)

@@ -4,7 +4,8 @@
 #   shadow_tip_px.along_median, 0.82 px at 512 on the frames of its own servo approaches to non-benchmark
 #   scenes, is 1.6 px at 1024; the measuring command is in docs/RESULTS.md), for floating targets only,
 # - the static target shadow (perception.static_target_shadow),
-# - a retinal floor that ignores a second light-ray fit less certain than 1 mm (controller.two_fits_max_alt_unc_mm),
+# - a retinal floor that ignores a second light-ray fit less certain than 0.5 mm (controller.two_fits_max_alt_unc_mm;
+#   1 mm until 2026-12-19),
 # - light-ray samples judged by the shadow's along-line error (controller.along_line_samples: across the line the
 #   keypoints' inconsistency, up to on_ray_px, is no depth error),
 # - a floating target's shadow lost on the light ray ends on the joints (controller.floating_endgame),
@@ -39,7 +40,7 @@ perception:
   floating_features:
     min_partial_arc_deg: 20.0
 controller:
-  two_fits_max_alt_unc_mm: 1.0
+  two_fits_max_alt_unc_mm: 0.5
   along_line_samples: true
   floating_endgame: true
   probe_missing_axes: true
