@@ -41,6 +41,10 @@ def test_config_validation_names_the_key():
     assert make_controller({"name": "metric", "light_xyz": [1, 5.5, -1]}).cfg.light_xyz == (1.0, 5.5, -1.0)
     with pytest.raises(ControlConfigError, match="light_error_mm"):
         make_controller({"name": "metric", "light_error_mm": -0.1})
+    with pytest.raises(ControlConfigError, match="offset_gate_mm"):
+        make_controller({"name": "metric", "offset_gate_mm": -1})
+    with pytest.raises(ControlConfigError, match="offset_reacquire"):
+        make_controller({"name": "metric", "offset_reacquire": 0})
     with pytest.raises(ControlConfigError, match="tip_source"):
         make_controller({"name": "metric", "tip_source": "magic"})
     with pytest.raises(ControlConfigError, match="light_xyz"):
@@ -69,7 +73,7 @@ def test_triangulated_tip_matches_the_truth_and_moves_with_the_light_error():
     P, mem2, fresh = tip_estimate(cfg, obs, mem)
     assert fresh and mem2.triangulated == 1
     np.testing.assert_allclose(P, truth, atol=1e-6)
-    # a 1 mm light calibration error moves the triangulated tip; kinematics does not care
+    # a 1 mm light calibration error moves the triangulated tip (the first one passes the gate); kinematics does not care
     bad = dataclasses.replace(cfg, light_error_mm=1.0, light_error_dir=(0.0, 1.0, 0.0))
     P_bad, _, _ = tip_estimate(bad, obs, episode_constants(bad, obs))
     assert 0.05 < float(np.linalg.norm(P_bad - truth)) < 2.0
@@ -127,13 +131,67 @@ def test_converges_with_exact_calibration(kind):
             assert res.metrics["clearance"] == pytest.approx(0.10, abs=0.005)
 
 
-def test_light_error_degrades_retinal_standoff():
+@pytest.mark.parametrize("tip_source", ["triangulate", "auto"])
+def test_light_error_degrades_retinal_standoff_of_a_triangulated_tip_only(tip_source):
     k = _kind("retinal", 1)[0]
     out = []
     for err in (0.0, 1.0):
-        res = run_episode(_scene(k), make_controller({"name": "metric", "light_error_mm": err,
+        res = run_episode(_scene(k), make_controller({"name": "metric", "light_error_mm": err, "tip_source": tip_source,
                                                       "light_error_dir": [0.0, 1.0, 0.0]}),
                           OraclePerception(), EpisodeConfig(max_steps=200, robot=RobotConfig(r_max_mm=24.0)),
                           np.random.default_rng(0))
         out.append(abs(res.metrics["clearance"] - 0.10) if res.outcome == "success" else np.inf)
-    assert out[0] < 0.005 < out[1]
+    if tip_source == "triangulate":
+        assert out[0] < 0.005 < out[1]
+    else:  # auto: a retinal target's tip from the joints, its position from its pixel: no light in either
+        assert out[0] < 0.005 and out[1] < 0.005
+
+
+def _shifted_shadow(obs, px: float):
+    """The observation with its shadow tip moved ``px`` pixels along the shadow's direction."""
+    d = np.asarray(obs.shadow_dir, dtype=float)
+    return dataclasses.replace(obs, shadow_tip=tuple(np.asarray(obs.shadow_tip, float) + px * d / np.linalg.norm(d)))
+
+
+def test_offset_gate_rejects_a_jump_then_reacquires_when_it_persists():
+    scene = _scene(_kind("floating", 1)[0])
+    cfg = MetricConfig()
+    obs = _obs_at(scene, _pose_above_target(scene, 2.0))
+    truth = g.tip_position(np.asarray(scene.rcm), _pose_above_target(scene, 2.0))
+    mem = episode_constants(cfg, obs)
+    _, mem, fresh = tip_estimate(cfg, obs, mem)
+    assert fresh and np.linalg.norm(mem.offset) < 1e-6
+    bad = _shifted_shadow(obs, 15.0)
+    jump = g.triangulate(mem.camera, bad.tip, bad.shadow_tip, cfg.light, cfg.eye_radius_mm, cfg.min_sin).point - truth
+    assert float(np.linalg.norm(jump)) > cfg.offset_gate_mm  # the shifted shadow tip is an outlier
+    for i in range(cfg.offset_reacquire - 1):  # rejected: the tip stays where the joints and the old offset put it
+        P, mem, fresh = tip_estimate(cfg, bad, mem)
+        assert not fresh and len(mem.rejected) == i + 1
+        np.testing.assert_allclose(P, truth, atol=1e-6)
+    P, mem, fresh = tip_estimate(cfg, bad, mem)  # the same jump every frame: it becomes the estimate
+    assert fresh and mem.rejected == ()
+    np.testing.assert_allclose(P, truth + jump, atol=1e-6)
+    off = dataclasses.replace(cfg, offset_gate_mm=0.0)  # gate off: the old behaviour, every triangulation taken
+    P, _, fresh = tip_estimate(off, bad, episode_constants(off, obs))
+    assert fresh
+    np.testing.assert_allclose(P, truth + jump, atol=1e-6)
+
+
+def test_auto_tip_source_uses_the_joints_for_retinal_targets_and_the_light_for_floating_ones():
+    for kind, kinematic in (("retinal", True), ("floating", False)):
+        scene = _scene(_kind(kind, 1)[0])
+        pose = _pose_above_target(scene, 1.5)
+        obs = _obs_at(scene, pose)
+        assert obs.shadow_visible
+        truth = g.tip_position(np.asarray(scene.rcm), pose)
+        ctrl = make_controller({"name": "metric", "tip_source": "auto"})
+        mem = episode_constants(ctrl.cfg, obs)
+        P, mem, fresh = tip_estimate(ctrl.cfg, _shifted_shadow(obs, 6.0), mem)
+        assert fresh is not kinematic
+        assert (float(np.linalg.norm(P - truth)) < 1e-6) is kinematic  # a misplaced shadow moves only a triangulation
+        # the robust wrapper holds on a missing shadow only for a retinal target's triangulated tip
+        assert ctrl.needs_shadow(mem) is False
+        tri = make_controller({"name": "metric", "tip_source": "triangulate"})
+        _, mem_t, _ = tip_estimate(tri.cfg, obs, episode_constants(tri.cfg, obs))
+        assert tri.needs_shadow(mem_t) is kinematic
+        assert tri.needs_shadow(episode_constants(tri.cfg, obs)) is False  # no shadow seen yet

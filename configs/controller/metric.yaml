@@ -8,13 +8,18 @@ light_error_dir: [1.0, 0.0, 0.0]  # ... along this direction
 camera_z_mm: 100.0
 fov_fill: 0.95
 eye_radius_mm: 12.0
-tip_source: triangulate       # triangulate (the theorem; kinematics while the shadow hides) | kinematics
+tip_source: triangulate       # triangulate (the theorem; kinematics while the shadow hides) | kinematics |
+                              # auto (floating targets: triangulate, retinal ones: kinematics)
 standoff_mm: 0.10
 max_step_mm: 0.5
 descent_frac: 0.5
 min_clearance_mm: 0.05
 tol_mm: 0.004
 offset_gain: 1.0
+offset_window: 1              # the offset: median of the last this many accepted triangulations
+offset_gate_mm: 0.15          # a triangulated tip's offset from the kinematics jumping more than this from the
+                              # estimate (after the first): rejected (0: off)
+offset_reacquire: 3           # ... unless this many rejected ones in a row agree within the gate
 retinal_px: 1.0
 min_sin: 0.02
 lost_patience: 5

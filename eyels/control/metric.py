@@ -11,7 +11,18 @@ sphere's near side; the target is triangulated from its pixel and its shadow's p
 Per frame: the tip is triangulated from the tip and shadow-tip pixels while the shadow shows
 (``tip_source: triangulate``); while it does not, the last triangulation is carried forward with the
 joint readings (forward kinematics about the estimated trocar plus the last triangulation's offset).
-``tip_source: kinematics`` uses forward kinematics alone (no light needed for the tip). The step
+The offset (triangulated tip − forward kinematics) is constant for a rigid robot and a right calibration,
+so a triangulation whose offset jumps by more than ``offset_gate_mm`` from the estimate is a perception
+outlier (a shadow tip misplaced by the segmenter) and is rejected, unless ``offset_reacquire`` rejected
+ones in a row agree. The first triangulation is always taken: the gate checks consistency along the
+approach, not the calibration (a light error biases every triangulation alike, and the sweep shows it).
+Because the tip is always known from the joints, a floating target's approach never needs the shadow in a
+given frame (:meth:`MetricController.needs_shadow`): the robust wrapper does not hold it while the shadow hides.
+``tip_source: kinematics`` uses forward kinematics alone (no light needed for the tip); ``auto``
+triangulates for floating targets, whose own position comes from the light too (so a light
+calibration error cancels, and the tip is triangulated with the same light), and uses kinematics for
+retinal ones, whose position needs no light (the standoff then depends neither on the light calibration
+nor on the shadow tip's pixel, which is least reliable where the shadow meets the tip). The step
 dv = goal − tip (bounded) becomes joint steps through the analytic RCM Jacobian at the joint readings.
 Retinal goals sit ``standoff_mm`` above the target along +z. The retina guard uses the known sphere.
 """
@@ -29,7 +40,7 @@ from eyels.control.base import ControlConfigError, check, config_from_mapping
 from eyels.control.command import Command
 from eyels.perception.observation import Observation, marks_retinal, without_stub_shadow
 
-TIP_SOURCES = ("triangulate", "kinematics")
+TIP_SOURCES = ("triangulate", "kinematics", "auto")
 
 
 @dataclass(frozen=True)
@@ -42,13 +53,16 @@ class MetricConfig:
     camera_z_mm: float = 100.0  # camera intrinsics: Camera.fitting(obs.size, camera_z_mm, fov_fill)
     fov_fill: float = 0.95
     eye_radius_mm: float = g.EYE_RADIUS_MM
-    tip_source: str = "triangulate"  # triangulate | kinematics
+    tip_source: str = "triangulate"  # triangulate | kinematics | auto (retinal: kinematics, floating: triangulate)
     standoff_mm: float = 0.10
     max_step_mm: float = 0.5
     descent_frac: float = 0.5  # descend at most this fraction of the estimated clearance margin per frame
     min_clearance_mm: float = 0.05
     tol_mm: float = 0.004  # arrival: |goal − tip estimate|
     offset_gain: float = 1.0  # weight of a new triangulation in the kinematics-offset estimate
+    offset_window: int = 1  # ... which is the median of the last this many accepted triangulations' offsets
+    offset_gate_mm: float = 0.15  # a triangulation whose offset jumps more than this from the estimate is rejected (0: off)
+    offset_reacquire: int = 3  # ... unless this many rejected ones in a row agree within the gate: they become the estimate
     retinal_px: float = 1.0  # target and its shadow marked closer than this (px at 1024): retinal
     min_sin: float = 0.02  # triangulation conditioning threshold (sine of the ray angle)
     lost_patience: int = 5
@@ -74,6 +88,11 @@ class MetricConfig:
               self.min_clearance_mm, "[0, standoff_mm]")
         check(0.0 < self.tol_mm <= 0.5, "controller.tol_mm", self.tol_mm, "(0, 0.5] mm")
         check(0.0 < self.offset_gain <= 1.0, "controller.offset_gain", self.offset_gain, "(0, 1]")
+        check(isinstance(self.offset_window, int) and 1 <= self.offset_window <= 100, "controller.offset_window",
+              self.offset_window, "an integer in [1, 100] frames")
+        check(0.0 <= self.offset_gate_mm <= 5.0, "controller.offset_gate_mm", self.offset_gate_mm, "[0, 5] mm (0: off)")
+        check(isinstance(self.offset_reacquire, int) and 1 <= self.offset_reacquire <= 100,
+              "controller.offset_reacquire", self.offset_reacquire, "an integer in [1, 100] frames")
         check(0.0 < self.retinal_px <= 200.0, "controller.retinal_px", self.retinal_px, "(0, 200] px at 1024")
         check(0.0 < self.min_sin < 1.0, "controller.min_sin", self.min_sin, "(0, 1)")
         check(1 <= self.lost_patience <= 10_000, "controller.lost_patience", self.lost_patience, "[1, 10000] frames")
@@ -95,6 +114,8 @@ class MetricMemory:
     retinal: bool = False
     offset: tuple = (0.0, 0.0, 0.0)  # triangulated tip − forward kinematics (mm)
     triangulated: int = 0  # frames with a usable triangulation so far
+    rejected: tuple = ()  # the offsets (mm) of the triangulations rejected by the gate since the last accepted one
+    accepted: tuple = ()  # the offsets (mm) of the last ``offset_window`` accepted triangulations
     lost_frames: int = 0
     phase: str = "start"
     last_tip: tuple | None = field(default=None, compare=False)  # the tip estimate (mm) for overlays/tests
@@ -122,16 +143,38 @@ def episode_constants(cfg: MetricConfig, obs: Observation) -> MetricMemory:
     return MetricMemory(camera=cam, trocar=tuple(trocar), target=tuple(target), retinal=retinal)
 
 
+def uses_kinematics(cfg: MetricConfig, mem: MetricMemory) -> bool:
+    """Is the tip forward kinematics alone this episode (``kinematics``, or ``auto`` on a retinal target)?"""
+    return cfg.tip_source == "kinematics" or (cfg.tip_source == "auto" and mem.retinal)
+
+
+def offsets_agree(offsets, gate_mm: float, n: int) -> bool:
+    """Are there ``n`` offsets (mm), all within ``gate_mm`` of their median? (The gate's re-acquisition.)"""
+    if len(offsets) < n:
+        return False
+    a = np.asarray(offsets, dtype=float)
+    return bool(np.all(np.linalg.norm(a - np.median(a, axis=0), axis=1) <= gate_mm))
+
+
 def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[np.ndarray, MetricMemory, bool]:
-    """The tip (mm, world): triangulated when the shadow shows, else kinematics + the last offset."""
+    """The tip (mm, world): triangulated when the shadow shows and its offset passes the gate, else
+    kinematics + the last offset. The flag: a fresh triangulation was used."""
     fk = np.asarray(mem.trocar) + rcm.tip_offset(tuple(obs.joints))
-    if cfg.tip_source == "kinematics":
+    if uses_kinematics(cfg, mem):
         return fk, mem, False
     if obs.cannula_visible and obs.shadow_visible:
         tri = g.triangulate(mem.camera, obs.tip, obs.shadow_tip, cfg.light, cfg.eye_radius_mm, cfg.min_sin)
         if tri.well_conditioned:
-            off = np.asarray(mem.offset) + cfg.offset_gain * (tri.point - fk - np.asarray(mem.offset))
-            mem = replace(mem, offset=tuple(off), triangulated=mem.triangulated + 1)
+            new = tri.point - fk
+            jump = float(np.linalg.norm(new - np.asarray(mem.offset)))
+            if cfg.offset_gate_mm > 0.0 and mem.triangulated > 0 and jump > cfg.offset_gate_mm:
+                rej = mem.rejected + (tuple(new),)
+                if not offsets_agree(rej[-cfg.offset_reacquire:], cfg.offset_gate_mm, cfg.offset_reacquire):
+                    return fk + np.asarray(mem.offset), replace(mem, rejected=rej[-cfg.offset_reacquire:]), False
+                new = np.median(np.asarray(rej[-cfg.offset_reacquire:]), axis=0)
+            acc = (mem.accepted + (tuple(new),))[-cfg.offset_window:]
+            off = np.asarray(mem.offset) + cfg.offset_gain * (np.median(np.asarray(acc), axis=0) - np.asarray(mem.offset))
+            mem = replace(mem, offset=tuple(off), triangulated=mem.triangulated + 1, rejected=(), accepted=acc)
             return fk + off, mem, True
     return fk + np.asarray(mem.offset), mem, False
 
@@ -162,7 +205,7 @@ def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[Comm
     # retina guard on the known sphere: never descend more than a fraction of the estimated margin
     clear = float(P[2] - g.retina_z(P[0], P[1], cfg.eye_radius_mm))
     margin = clear - cfg.min_clearance_mm
-    phase = "servo" if fresh or cfg.tip_source == "kinematics" else "dead_reckon"
+    phase = "servo" if fresh or uses_kinematics(cfg, mem) else "dead_reckon"
     if dv[2] < -cfg.descent_frac * max(margin, 0.0):
         dv = dv * (cfg.descent_frac * max(margin, 0.0) / -dv[2])
         phase = "guard"
@@ -193,6 +236,13 @@ class MetricController:
         vec = {k: d.pop(k) for k in ("light_xyz", "light_error_dir") if k in d}
         cfg = config_from_mapping(MetricConfig, d)
         return cls(replace(cfg, **vec))
+
+    def needs_shadow(self, memory: MetricMemory) -> bool:
+        """Does a missing shadow stop it (the robust wrapper's hold, then ``lost``)? Only once a retinal target's
+        tip was triangulated: a floating target's tip is dead-reckoned from the joints while the shadow hides,
+        but a retinal one's last triangulation is too uncertain to descend on (3 contacts in the first 40 benchmark episodes
+        with the learned segmenter, docs/RESULTS.md)."""
+        return bool(memory.retinal) and memory.triangulated > 0 and not uses_kinematics(self.cfg, memory)
 
     def init_memory(self, obs: Observation) -> MetricMemory:
         return MetricMemory()
