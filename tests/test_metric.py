@@ -73,7 +73,8 @@ def test_triangulated_tip_matches_the_truth_and_moves_with_the_light_error():
     P, mem2, fresh = tip_estimate(cfg, obs, mem)
     assert fresh and mem2.triangulated == 1
     np.testing.assert_allclose(P, truth, atol=1e-6)
-    # a 1 mm light calibration error moves the triangulated tip (the first one passes the gate); kinematics does not care
+    # a 1 mm light calibration error moves the triangulated tip (the first one passes the gate);
+    # kinematics does not care
     bad = dataclasses.replace(cfg, light_error_mm=1.0, light_error_dir=(0.0, 1.0, 0.0))
     P_bad, _, _ = tip_estimate(bad, obs, episode_constants(bad, obs))
     assert 0.05 < float(np.linalg.norm(P_bad - truth)) < 2.0

@@ -61,8 +61,8 @@ class MetricConfig:
     tol_mm: float = 0.004  # arrival: |goal − tip estimate|
     offset_gain: float = 1.0  # weight of a new triangulation in the kinematics-offset estimate
     offset_window: int = 1  # ... which is the median of the last this many accepted triangulations' offsets
-    offset_gate_mm: float = 0.15  # a triangulation whose offset jumps more than this from the estimate is rejected (0: off)
-    offset_reacquire: int = 3  # ... unless this many rejected ones in a row agree within the gate: they become the estimate
+    offset_gate_mm: float = 0.15  # an offset jumping more than this from the estimate: rejected (0: off)
+    offset_reacquire: int = 3  # ... unless this many rejected ones in a row agree within the gate
     retinal_px: float = 1.0  # target and its shadow marked closer than this (px at 1024): retinal
     min_sin: float = 0.02  # triangulation conditioning threshold (sine of the ray angle)
     lost_patience: int = 5
@@ -173,7 +173,8 @@ def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tupl
                     return fk + np.asarray(mem.offset), replace(mem, rejected=rej[-cfg.offset_reacquire:]), False
                 new = np.median(np.asarray(rej[-cfg.offset_reacquire:]), axis=0)
             acc = (mem.accepted + (tuple(new),))[-cfg.offset_window:]
-            off = np.asarray(mem.offset) + cfg.offset_gain * (np.median(np.asarray(acc), axis=0) - np.asarray(mem.offset))
+            old = np.asarray(mem.offset)
+            off = old + cfg.offset_gain * (np.median(np.asarray(acc), axis=0) - old)
             mem = replace(mem, offset=tuple(off), triangulated=mem.triangulated + 1, rejected=(), accepted=acc)
             return fk + off, mem, True
     return fk + np.asarray(mem.offset), mem, False
@@ -240,8 +241,8 @@ class MetricController:
     def needs_shadow(self, memory: MetricMemory) -> bool:
         """Does a missing shadow stop it (the robust wrapper's hold, then ``lost``)? Only once a retinal target's
         tip was triangulated: a floating target's tip is dead-reckoned from the joints while the shadow hides,
-        but a retinal one's last triangulation is too uncertain to descend on (3 contacts in the first 40 benchmark episodes
-        with the learned segmenter, docs/RESULTS.md)."""
+        but a retinal one's last triangulation is too uncertain to descend on (3 contacts in the first 40
+        benchmark episodes with the learned segmenter, docs/RESULTS.md)."""
         return bool(memory.retinal) and memory.triangulated > 0 and not uses_kinematics(self.cfg, memory)
 
     def init_memory(self, obs: Observation) -> MetricMemory:
