@@ -171,7 +171,7 @@ def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tupl
                 rej = mem.rejected + (tuple(new),)
                 if not offsets_agree(rej[-cfg.offset_reacquire:], cfg.offset_gate_mm, cfg.offset_reacquire):
                     return fk + np.asarray(mem.offset), replace(mem, rejected=rej[-cfg.offset_reacquire:]), False
-                new = np.median(np.asarray(rej[-cfg.offset_reacquire:]), axis=0)
+                mem = replace(mem, accepted=tuple(rej[-cfg.offset_reacquire:-1]))  # the new track, not the old
             acc = (mem.accepted + (tuple(new),))[-cfg.offset_window:]
             old = np.asarray(mem.offset)
             off = old + cfg.offset_gain * (np.median(np.asarray(acc), axis=0) - old)
