@@ -168,6 +168,20 @@ def test_wrapper_stops_a_degenerate_light_on_the_first_frame():
     assert cmd.abort and cmd.abort.startswith("degenerate light") and m.inner.calls == 0
 
 
+def test_first_frame_degenerate_check_spares_a_controller_that_never_needs_the_shadow():
+    frame = obs(light=(450.0, 258.0), target=(300.0, 256.0))  # degenerate at the target, as above
+    frame = replace(frame, target_shadow=frame.target.copy())  # marked on the target itself: a retinal target
+    cfg = RobustConfig(temporal=TemporalConfig(smooth=False))
+    for source, spared in (("auto", True), ("kinematics", True), ("triangulate", False)):
+        ctl = RobustController(make_controller({"name": "metric", "tip_source": source}), cfg)
+        cmd, _ = ctl.decide(frame, ctl.init_memory(frame))
+        assert (cmd.abort is None or not cmd.abort.startswith("degenerate light")) is spared, (source, cmd)
+    floating = replace(frame, target_shadow=frame.target + [10.0, 20.0])  # auto triangulates a floating target
+    ctl = RobustController(make_controller({"name": "metric", "tip_source": "auto"}), cfg)
+    cmd, _ = ctl.decide(floating, ctl.init_memory(floating))
+    assert cmd.abort and cmd.abort.startswith("degenerate light")
+
+
 def test_memory_forwards_to_the_inner_memory():
     ctl = wrapped()
     m = ctl.init_memory(obs())

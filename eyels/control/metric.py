@@ -245,6 +245,12 @@ class MetricController:
         benchmark episodes with the learned segmenter, docs/RESULTS.md)."""
         return bool(memory.retinal) and memory.triangulated > 0 and not uses_kinematics(self.cfg, memory)
 
+    def never_needs_shadow(self, obs: Observation) -> bool:
+        """Does this episode's tip come from the joints alone (``kinematics``, or ``auto`` on a target marked
+        retinal)? Then the robust wrapper's at-target degenerate-light check does not stop it."""
+        retinal = marks_retinal(obs.target, obs.target_shadow, obs.size, self.cfg.retinal_px)
+        return uses_kinematics(self.cfg, MetricMemory(retinal=retinal))
+
     def init_memory(self, obs: Observation) -> MetricMemory:
         return MetricMemory()
 

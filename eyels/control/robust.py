@@ -220,6 +220,14 @@ def needs_shadow(inner, memory, obs: Observation, seen: bool) -> bool:
     return bool(getattr(memory, "shadow_seen", seen))
 
 
+def never_needs_shadow(inner, obs: Observation) -> bool:
+    """Will the inner controller do this episode without the cannula shadow (its own
+    ``never_needs_shadow(obs)``, from the first frame's hand marks; else no)? Then a light that hides the
+    shadow at the target is no reason to stop."""
+    own = getattr(inner, "never_needs_shadow", None)
+    return bool(own(obs)) if callable(own) else False
+
+
 def waits_for_shadow(inner, memory) -> bool:
     """Is the inner controller moving blindly until a shadow shows (the paper's enabling shadow)? Then a
     shadow that *cannot* show (it hides under the cannula) must stop it. Its own ``waits_for_shadow``
@@ -367,7 +375,7 @@ class RobustController:
         dcfg = cfg.degenerate
         if dcfg.enabled:
             esp = uses_esp(self.inner)
-            if mem.frames == 1 and dcfg.at_target:
+            if mem.frames == 1 and dcfg.at_target and not never_needs_shadow(self.inner, obs):
                 why = target_degenerate(obs, dcfg, esp)
                 if why:
                     return self._degenerate(mem, why, moved=False)
@@ -523,4 +531,4 @@ class RobustController:
 
 __all__ = ["CRAMPED", "DEGENERATE", "DegenerateConfig", "RobustConfig", "RobustController", "RobustMemory",
            "degenerate_reason", "needs_shadow", "waits_for_shadow", "resolve_auto", "robust_config_from", "target_degenerate",
-           "uses_esp"]
+           "uses_esp", "never_needs_shadow"]
