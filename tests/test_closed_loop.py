@@ -195,6 +195,12 @@ def test_every_config_composes():
     from eyels.closed_loop import make_payload
 
     make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)
+    m = compose_config(["experiment=metric_learned"])
+    assert m.controller.name == "metric" and m.perception._target_.endswith("LearnedPerception") and m.eval.benchmark
+    assert m.controller.tip_source == "auto" and m.controller.offset_window > 1 and m.controller.offset_arm > 1
+    assert m.controller.offset_freeze_px > 0 and m.controller.offset_rim_px > 0
+    assert compose_config(["controller=metric"]).controller.offset_freeze_px == 0  # off by default
+    make_payload(m)
 
 
 def test_bad_eval_config_fails_early(tmp_path):

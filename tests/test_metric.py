@@ -45,6 +45,12 @@ def test_config_validation_names_the_key():
         make_controller({"name": "metric", "offset_gate_mm": -1})
     with pytest.raises(ControlConfigError, match="offset_reacquire"):
         make_controller({"name": "metric", "offset_reacquire": 0})
+    with pytest.raises(ControlConfigError, match="offset_freeze_px"):
+        make_controller({"name": "metric", "offset_freeze_px": -5})
+    with pytest.raises(ControlConfigError, match="offset_rim_px"):
+        make_controller({"name": "metric", "offset_rim_px": 600})
+    with pytest.raises(ControlConfigError, match="offset_arm"):
+        make_controller({"name": "metric", "offset_arm": 0})
     with pytest.raises(ControlConfigError, match="tip_source"):
         make_controller({"name": "metric", "tip_source": "magic"})
     with pytest.raises(ControlConfigError, match="light_xyz"):
@@ -178,6 +184,43 @@ def test_offset_gate_rejects_a_jump_then_reacquires_when_it_persists():
     np.testing.assert_allclose(P, truth + jump, atol=1e-6)
 
 
+def test_offset_gate_armed_late_lets_good_triangulations_replace_a_bad_first_one():
+    scene = _scene(_kind("floating", 1)[0])
+    pose = _pose_above_target(scene, 2.0)
+    obs = _obs_at(scene, pose)
+    truth = g.tip_position(np.asarray(scene.rcm), pose)
+    bad = _shifted_shadow(obs, 15.0)  # the first triangulation off by more than the gate
+    for arm, recovered in ((1, False), (2, True)):
+        cfg = dataclasses.replace(MetricConfig(), offset_arm=arm)
+        mem = episode_constants(cfg, obs)
+        _, mem, fresh = tip_estimate(cfg, bad, mem)
+        assert fresh and float(np.linalg.norm(mem.offset)) > cfg.offset_gate_mm
+        P, mem, fresh = tip_estimate(cfg, obs, mem)  # a good one: rejected by an armed gate, taken by one not armed
+        assert fresh is recovered
+        assert (float(np.linalg.norm(P - truth)) < 1e-6) is recovered
+
+
+def test_offset_freeze_holds_the_offset_while_the_shadow_tip_is_near_the_target_shadow():
+    scene = _scene(_kind("floating", 1)[0])
+    pose = _pose_above_target(scene, 2.0)
+    obs = _obs_at(scene, pose)
+    truth = g.tip_position(np.asarray(scene.rcm), pose)
+    cfg = dataclasses.replace(MetricConfig(), offset_freeze_px=60.0, offset_gate_mm=0.0)
+    scale = obs.size / 1024.0
+    bad = _shifted_shadow(obs, 3.0)
+    near = dataclasses.replace(bad, target_shadow=tuple(np.asarray(bad.shadow_tip) + [40.0 * scale, 0.0]))
+    far = dataclasses.replace(bad, target_shadow=tuple(np.asarray(bad.shadow_tip) + [80.0 * scale, 0.0]))
+    mem = episode_constants(cfg, near)
+    _, mem, fresh = tip_estimate(cfg, near, mem)
+    assert fresh  # the first triangulation is taken even near the target shadow
+    _, mem, _ = tip_estimate(cfg, obs, episode_constants(cfg, obs))  # a good first one, then:
+    P, mem2, fresh = tip_estimate(cfg, near, mem)
+    assert not fresh and mem2.offset == mem.offset  # frozen: the joints carry the good offset
+    np.testing.assert_allclose(P, truth, atol=1e-6)
+    P, _, fresh = tip_estimate(cfg, far, mem)
+    assert fresh and float(np.linalg.norm(P - truth)) > 1e-3  # beyond 60 px the (shifted) shadow is triangulated
+
+
 def test_auto_tip_source_uses_the_joints_for_retinal_targets_and_the_light_for_floating_ones():
     for kind, kinematic in (("retinal", True), ("floating", False)):
         scene = _scene(_kind(kind, 1)[0])
@@ -196,3 +239,19 @@ def test_auto_tip_source_uses_the_joints_for_retinal_targets_and_the_light_for_f
         _, mem_t, _ = tip_estimate(tri.cfg, obs, episode_constants(tri.cfg, obs))
         assert tri.needs_shadow(mem_t) is kinematic
         assert tri.needs_shadow(episode_constants(tri.cfg, obs)) is False  # no shadow seen yet
+
+
+def test_offset_rim_skips_triangulations_of_a_shadow_tip_at_the_view_rim():
+    scene = _scene(_kind("floating", 1)[0])
+    pose = _pose_above_target(scene, 2.0)
+    obs = _obs_at(scene, pose)
+    cfg = dataclasses.replace(MetricConfig(), offset_rim_px=40.0)
+    mem = episode_constants(cfg, obs)
+    c, r = mem.camera.center, g.fov_radius_px(mem.camera)
+    scale = obs.size / 1024.0
+    for inset, taken in ((20.0, False), (60.0, True)):  # px at 1024 inside the rim
+        at = dataclasses.replace(obs, shadow_tip=(c + r - inset * scale, c))
+        _, m, fresh = tip_estimate(cfg, at, mem)
+        assert fresh is taken and (m.triangulated == 1) is taken
+    _, m, fresh = tip_estimate(MetricConfig(), dataclasses.replace(obs, shadow_tip=(c + r - 20.0 * scale, c)), mem)
+    assert fresh  # off by default

@@ -15,7 +15,11 @@ The offset (triangulated tip − forward kinematics) is constant for a rigid rob
 so a triangulation whose offset jumps by more than ``offset_gate_mm`` from the estimate is a perception
 outlier (a shadow tip misplaced by the segmenter) and is rejected, unless ``offset_reacquire`` rejected
 ones in a row agree. The first triangulation is always taken: the gate checks consistency along the
-approach, not the calibration (a light error biases every triangulation alike, and the sweep shows it).
+approach, not the calibration (a light error biases every triangulation alike, and the sweep shows it);
+``offset_arm`` > 1 checks only after that many were taken, so a bad first one does not shut out good ones.
+``offset_freeze_px`` > 0 takes no new triangulation while the shadow tip lies that close to the target shadow
+(once ``offset_arm`` were taken), ``offset_rim_px`` > 0 none while it lies that close to the view's rim: where the
+shadows merge, or the rim cuts the shadow's cap, a segmenter's shadow tip is biased (``experiment=metric_learned``).
 Because the tip is always known from the joints, a floating target's approach never needs the shadow in a
 given frame (:meth:`MetricController.needs_shadow`): the robust wrapper does not hold it while the shadow hides.
 ``tip_source: kinematics`` uses forward kinematics alone (no light needed for the tip); ``auto``
@@ -63,6 +67,9 @@ class MetricConfig:
     offset_window: int = 1  # ... which is the median of the last this many accepted triangulations' offsets
     offset_gate_mm: float = 0.15  # an offset jumping more than this from the estimate: rejected (0: off)
     offset_reacquire: int = 3  # ... unless this many rejected ones in a row agree within the gate
+    offset_rim_px: float = 0.0  # shadow tip closer than this to the view's rim (px at 1024): no triangulation (0: off)
+    offset_arm: int = 1  # the gate checks a triangulation only after this many were taken
+    offset_freeze_px: float = 0.0  # shadow tip closer than this to the target shadow (px at 1024): no new triangulation (0: off)
     retinal_px: float = 1.0  # target and its shadow marked closer than this (px at 1024): retinal
     min_sin: float = 0.02  # triangulation conditioning threshold (sine of the ray angle)
     lost_patience: int = 5
@@ -93,6 +100,12 @@ class MetricConfig:
         check(0.0 <= self.offset_gate_mm <= 5.0, "controller.offset_gate_mm", self.offset_gate_mm, "[0, 5] mm (0: off)")
         check(isinstance(self.offset_reacquire, int) and 1 <= self.offset_reacquire <= 100,
               "controller.offset_reacquire", self.offset_reacquire, "an integer in [1, 100] frames")
+        check(0.0 <= self.offset_rim_px <= 512.0, "controller.offset_rim_px", self.offset_rim_px,
+              "[0, 512] px at 1024 (0: off)")
+        check(isinstance(self.offset_arm, int) and 1 <= self.offset_arm <= 100, "controller.offset_arm",
+              self.offset_arm, "an integer in [1, 100] triangulations")
+        check(0.0 <= self.offset_freeze_px <= 1024.0, "controller.offset_freeze_px", self.offset_freeze_px,
+              "[0, 1024] px at 1024 (0: off)")
         check(0.0 < self.retinal_px <= 200.0, "controller.retinal_px", self.retinal_px, "(0, 200] px at 1024")
         check(0.0 < self.min_sin < 1.0, "controller.min_sin", self.min_sin, "(0, 1)")
         check(1 <= self.lost_patience <= 10_000, "controller.lost_patience", self.lost_patience, "[1, 10000] frames")
@@ -156,18 +169,35 @@ def offsets_agree(offsets, gate_mm: float, n: int) -> bool:
     return bool(np.all(np.linalg.norm(a - np.median(a, axis=0), axis=1) <= gate_mm))
 
 
+def skips_triangulation(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> bool:
+    """Is the offset held (no new triangulation) this frame? While the shadow tip lies within ``offset_rim_px`` of the
+    view's rim (the rim cuts the shadow's cap), and, once ``offset_arm`` triangulations were taken, within
+    ``offset_freeze_px`` of the target shadow (the two shadows merge): a segmenter's shadow tip is biased there, and
+    the triangulated depth with it (docs/RESULTS.md, "Metric, 500 targets"). Both distances in px at 1024."""
+    scale = 1024.0 / float(obs.size)
+    if cfg.offset_rim_px > 0.0:
+        c = mem.camera.center
+        r = float(np.hypot(obs.shadow_tip[0] - c, obs.shadow_tip[1] - c))
+        if (g.fov_radius_px(mem.camera, radius=cfg.eye_radius_mm) - r) * scale < cfg.offset_rim_px:
+            return True
+    if cfg.offset_freeze_px <= 0.0 or mem.triangulated < cfg.offset_arm or obs.target_shadow is None:
+        return False
+    d = float(np.linalg.norm(np.asarray(obs.shadow_tip, dtype=float) - np.asarray(obs.target_shadow, dtype=float)))
+    return d * scale < cfg.offset_freeze_px
+
+
 def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[np.ndarray, MetricMemory, bool]:
     """The tip (mm, world): triangulated when the shadow shows and its offset passes the gate, else
     kinematics + the last offset. The flag: a fresh triangulation was used."""
     fk = np.asarray(mem.trocar) + rcm.tip_offset(tuple(obs.joints))
     if uses_kinematics(cfg, mem):
         return fk, mem, False
-    if obs.cannula_visible and obs.shadow_visible:
+    if obs.cannula_visible and obs.shadow_visible and not skips_triangulation(cfg, obs, mem):
         tri = g.triangulate(mem.camera, obs.tip, obs.shadow_tip, cfg.light, cfg.eye_radius_mm, cfg.min_sin)
         if tri.well_conditioned:
             new = tri.point - fk
             jump = float(np.linalg.norm(new - np.asarray(mem.offset)))
-            if cfg.offset_gate_mm > 0.0 and mem.triangulated > 0 and jump > cfg.offset_gate_mm:
+            if cfg.offset_gate_mm > 0.0 and mem.triangulated >= cfg.offset_arm and jump > cfg.offset_gate_mm:
                 rej = mem.rejected + (tuple(new),)
                 if not offsets_agree(rej[-cfg.offset_reacquire:], cfg.offset_gate_mm, cfg.offset_reacquire):
                     return fk + np.asarray(mem.offset), replace(mem, rejected=rej[-cfg.offset_reacquire:]), False

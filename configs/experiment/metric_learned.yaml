@@ -1,0 +1,25 @@
+# @package _global_
+# The most accurate learned metric controller so far (issue 5): metric x learned perception on the benchmark targets
+# - a retinal target's tip from the joint readings (controller.tip_source: auto; a floating one's stays triangulated),
+# - no new triangulation while the shadow tip is within 60 px (at 1024) of the target shadow
+#   (controller.offset_freeze_px): where the two shadows merge, the segmenter's shadow tip is biased and the
+#   triangulated depth with it (0.1-0.17 mm in benchmark episode 9; 0.01-0.04 mm farther out),
+# - no triangulation while the shadow tip is within 40 px (at 1024) of the view's rim (controller.offset_rim_px): the rim
+#   cuts the shadow's cap and the net's tip sits behind the true one (0.18-0.29 mm low in episodes 176 and 274),
+# - the offset the median of the last 5 accepted triangulations (controller.offset_window),
+# - the offset gate armed after 3 triangulations (controller.offset_arm): the first, often on a shadow just entering
+#   the view, is 0.2 mm off in depth in episodes 29 and 37, and a gate armed on it rejected every good one after it;
+#   the freeze, too, acts only after 3.
+# Each is off in the defaults: with a light calibration error the held offset no longer cancels for floating targets
+# (docs/RESULTS.md, "Metric with learned perception").
+#   python -m eyels.closed_loop experiment=metric_learned eval.num_targets=500
+defaults:
+  - override /eval: benchmark
+  - override /perception: learned
+  - override /controller: metric
+controller:
+  tip_source: auto
+  offset_rim_px: 40.0
+  offset_freeze_px: 60.0
+  offset_window: 5
+  offset_arm: 3
