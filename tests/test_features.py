@@ -350,3 +350,31 @@ def test_the_shaft_fit_leaves_a_clean_cap_alone_and_ignores_a_lobe(ang):
     assert np.linalg.norm(extract_line(m, _trocar(tip, ang)).tip - tip) > 5.0  # the plain cap fit takes the lobe
     f = extract_line(m, _trocar(tip, ang), cfg=on)
     assert f is not None and np.linalg.norm(f.tip - tip) < 1.0 and abs(f.half_width - hw) < 0.6
+
+
+def test_cannula_neck_is_trimmed_from_the_cap():
+    tip, ang, hw = np.array([300.0, 250.0]), 15.0, 13.0
+    clean = capsule(512, tip, ang, hw, 220)
+    d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
+    n = np.array([-d[1], d[0]])
+    neck = capsule(512, tip + 24.0 * d + 6.0 * n, ang, 3.0, 24.0)  # a thin neck from the cap's side, 11 px past its front
+    m = clean | neck
+    trocar = _trocar(tip, ang)
+    on = FeatureConfig(cannula_neck_frac=0.5)
+    off = extract_line(m, trocar)
+    assert off is None or np.linalg.norm(off.tip - tip) > 10.0  # the neck spoils the cap: no tip, or one on the neck
+    f = extract_line(m, trocar, cfg=on)  # the neck's base by the cap's side stays: a tip within a few px
+    assert f is not None and np.linalg.norm(f.tip - tip) < 3.0
+    g0, g1 = extract_line(clean, trocar), extract_line(clean, trocar, cfg=on)  # no neck: nothing changes
+    np.testing.assert_allclose(g1.tip, g0.tip, atol=1e-9)
+    with pytest.raises(ValueError, match="cannula_neck_frac"):
+        FeatureConfig(cannula_neck_frac=1.5).validate()
+
+
+def test_gt_masks_within_1px_with_the_neck_trim(rendered):
+    fs, cfg = rendered, FeatureConfig(cannula_neck_frac=0.5)
+    err = [np.linalg.norm(f.tip.tip - fs.keypoints[k][0, :2]) for k in range(len(fs))
+           if fs.keypoints[k][0, 2] > 0.5
+           and (f := extract_features(fs.masks[k], fs.keypoints[k][5, :2], fov=tuple(float(v) for v in fs.fov[k]),
+                                      cfg=cfg)).tip is not None]
+    assert len(err) >= 30 and max(err) < 1.0

@@ -10,8 +10,11 @@
 # - the offset gate armed after 3 triangulations (controller.offset_arm): the first, often on a shadow just entering
 #   the view, is 0.2 mm off in depth in episodes 29 and 37, and a gate armed on it rejected every good one after it;
 #   the freeze, too, acts only after 3.
-# Each is off in the defaults: with a light calibration error the held offset no longer cancels for floating targets
-# (docs/RESULTS.md, "Metric with learned perception").
+# - the cannula's tip found where the net grows a thin neck from its cap into the target's shadow
+#   (perception.features.cannula_neck_frac: pixels beyond the last slice half the shaft's width wide, plus the cap's
+#   taper, are dropped; without it episodes 97, 324 and 357 lose the cannula by the target and end lost).
+# Each is off in the defaults: with a light calibration error the held offset no longer cancels for floating
+# targets, and the neck trim was measured on metric only (docs/RESULTS.md, "Metric, 500 targets").
 #   python -m eyels.closed_loop experiment=metric_learned eval.num_targets=500
 defaults:
   - override /eval: benchmark
@@ -23,3 +26,6 @@ controller:
   offset_freeze_px: 60.0
   offset_window: 5
   offset_arm: 3
+perception:
+  features:
+    cannula_neck_frac: 0.5

@@ -44,3 +44,5 @@ features:                 # overrides of eyels.perception.features.FeatureConfig
   # a shadow whose cap the rim cuts near its centre: its tip on the line from the hand-marked light tip through
   # the cannula tip (where the oracle still sees it). A "stub" tip: presence for paper, no depth for servo
   light_line: true
+  # (cannula_neck_frac, library default 0: off; 0.5 in experiment=metric_learned drops a thin neck the net grows from
+  # the cannula's cap into the target's shadow, measured with the metric controller only: docs/RESULTS.md)

@@ -92,6 +92,7 @@ class FeatureConfig:
     shaft_cap_fit: bool = False  # the cannula (a line fitted without elliptic_cap): a failed or too-wide cap fit is retried on the shaft's centre line and width (a tip merged with its shadow)
     shaft_cap_min_arc_deg: float = 90.0  # ... the cap's agreeing boundary points must span this much arc
     shaft_width_tol: float = 0.2  # ... also retried when the cap's radius and the shaft's half-width differ by this fraction
+    cannula_neck_frac: float = 0.0  # the cannula's pixels beyond its last cross-section this fraction of the shaft's width wide (plus the cap's taper) are dropped: a thin neck the net grows from the cap into the target's shadow (0: off)
 
     def validate(self) -> "FeatureConfig":
         for name in ("min_line_area", "min_blob_area", "band_to_hw", "cannula_band_to_hw", "cap_half_angle_deg", "rim_margin",
@@ -105,6 +106,8 @@ class FeatureConfig:
             raise ValueError(f"features.light_line_min_deg = {self.light_line_min_deg}; allowed: [1, 90] deg")
         if not 0.0 < float(self.shaft_width_tol) <= 1.0:
             raise ValueError(f"features.shaft_width_tol = {self.shaft_width_tol}; allowed: (0, 1] (a fraction of the shaft's half-width)")
+        if not 0.0 <= float(self.cannula_neck_frac) < 1.0:
+            raise ValueError(f"features.cannula_neck_frac = {self.cannula_neck_frac}; allowed: [0, 1) (0: off)")
         if not 10.0 <= float(self.shaft_cap_min_arc_deg) <= 180.0:
             raise ValueError(f"features.shaft_cap_min_arc_deg = {self.shaft_cap_min_arc_deg}; allowed: [10, 180] deg")
         return self
@@ -319,6 +322,13 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     comp, rows, cols = found
     xy = np.stack([cols, rows], 1).astype(float)
     axis = _axis_from_trocar(xy, trocar)
+    if cfg.cannula_neck_frac > 0.0 and not elliptic_cap:
+        keep = _without_neck(axis[2], cfg.cannula_neck_frac, 3.0 * scale)
+        if not keep.all():
+            comp = comp.copy()
+            comp[rows[~keep], cols[~keep]] = False
+            rows, cols, xy = rows[keep], cols[keep], xy[keep]
+            axis = _axis_from_trocar(xy, trocar)
     out = _line_from_band(comp, xy, axis, occluder, elliptic_cap, fov, cfg, scale, score)
     if not elliptic_cap and cfg.shaft_cap_fit:
         shaft = _shaft_line(xy, axis)
@@ -327,6 +337,19 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     if out is None and cfg.rim_stubs and fov is not None:
         out = _line_from_stub(comp, rows, cols, occluder, fov, cfg, scale)
     return out
+
+
+def _without_neck(s: np.ndarray, frac: float, margin_px: float) -> np.ndarray:
+    """Which pixels (their coordinates ``s`` along the axis, px) to keep: up to the last 1-px slice at least ``frac``
+    of the shaft's width wide (the median slice), plus the cap's taper from there to its front and ``margin_px``."""
+    b = np.floor(s - s.min()).astype(int)
+    w = np.bincount(b)
+    wref = float(np.median(w[w > 0]))
+    wide = np.nonzero(w >= frac * wref)[0]
+    if len(wide) == 0:
+        return np.ones(len(s), bool)
+    taper = 0.5 * wref * (1.0 - math.sqrt(1.0 - frac * frac))
+    return b <= wide.max() + taper + margin_px
 
 
 def _line_from_band(comp, xy, axis, occluder, elliptic_cap, fov, cfg, scale, score) -> LineFeature | None:
