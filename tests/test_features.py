@@ -360,13 +360,15 @@ def test_cannula_neck_is_trimmed_from_the_cap():
     neck = capsule(512, tip + 24.0 * d + 6.0 * n, ang, 3.0, 24.0)  # a thin neck from the cap's side, 11 px past its front
     m = clean | neck
     trocar = _trocar(tip, ang)
-    on = FeatureConfig(cannula_neck_frac=0.5)
     off = extract_line(m, trocar)
     assert off is None or np.linalg.norm(off.tip - tip) > 10.0  # the neck spoils the cap: no tip, or one on the neck
-    f = extract_line(m, trocar, cfg=on)  # the neck's base by the cap's side stays: a tip within a few px
+    f = extract_line(m, trocar, neck_frac=0.5)  # the neck's base by the cap's side stays: a tip within a few px
     assert f is not None and np.linalg.norm(f.tip - tip) < 3.0
-    g0, g1 = extract_line(clean, trocar), extract_line(clean, trocar, cfg=on)  # no neck: nothing changes
+    g0, g1 = extract_line(clean, trocar), extract_line(clean, trocar, neck_frac=0.5)  # no neck: nothing changes
     np.testing.assert_allclose(g1.tip, g0.tip, atol=1e-9)
+    labels = np.where(m, 1, 0)  # extract_features trims the cannula with cfg.cannula_neck_frac
+    on = extract_features(labels, trocar, cfg=FeatureConfig(cannula_neck_frac=0.5), blobs=False)
+    np.testing.assert_allclose(on.tip.tip, f.tip, atol=1e-9)
     with pytest.raises(ValueError, match="cannula_neck_frac"):
         FeatureConfig(cannula_neck_frac=1.5).validate()
 

@@ -20,7 +20,7 @@ offset_window: 1              # the offset: median of the last this many accepte
 offset_gate_mm: 0.15          # a triangulated tip's offset from the kinematics jumping more than this from the
                               # estimate (after the first): rejected (0: off)
 offset_reacquire: 3           # ... unless this many rejected ones in a row agree within the gate
-offset_arm: 1                 # the gate checks a triangulation only after this many were taken
+offset_arm: 1                 # the gate (and offset_freeze_px) act only after this many triangulations were taken
 offset_rim_px: 0.0            # no triangulation while the shadow tip is this close to the view's rim (px at 1024; 0: off)
 offset_freeze_px: 0.0         # no new triangulation while the shadow tip is this close to the target shadow (px at 1024; 0: off)
 retinal_px: 1.0

@@ -68,7 +68,7 @@ class MetricConfig:
     offset_gate_mm: float = 0.15  # an offset jumping more than this from the estimate: rejected (0: off)
     offset_reacquire: int = 3  # ... unless this many rejected ones in a row agree within the gate
     offset_rim_px: float = 0.0  # shadow tip closer than this to the view's rim (px at 1024): no triangulation (0: off)
-    offset_arm: int = 1  # the gate checks a triangulation only after this many were taken
+    offset_arm: int = 1  # the gate (and offset_freeze_px) act only after this many triangulations were taken
     offset_freeze_px: float = 0.0  # shadow tip closer than this to the target shadow (px at 1024): no new triangulation (0: off)
     retinal_px: float = 1.0  # target and its shadow marked closer than this (px at 1024): retinal
     min_sin: float = 0.02  # triangulation conditioning threshold (sine of the ray angle)

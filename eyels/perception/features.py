@@ -308,13 +308,15 @@ def fit_circle_fixed(pts: np.ndarray, r: float, c0: np.ndarray) -> tuple[np.ndar
 def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray | None = None,
                  elliptic_cap: bool = False, fov: tuple[float, float, float] | None = None,
                  cfg: FeatureConfig = FeatureConfig(), scale: float = 0.5,
-                 score=None) -> LineFeature | None:
+                 score=None, neck_frac: float = 0.0) -> LineFeature | None:
     """Tip and direction of the line object in boolean ``mask`` (see the module docstring).
 
     ``trocar``: image point (col, row) the object comes from. ``occluder``: pixels that may hide the
     object (their edges are not used). ``fov``: (col, row, radius) px of the field-of-view circle.
     ``scale``: frame size / 1024 (the thresholds in ``cfg`` are given at 1024 px). ``score``: optional
     ``score(y0, y1, x0, x1) -> (h, w)`` soft margin of the class (> 0 inside) for sub-pixel edges.
+    ``neck_frac`` > 0: first drop the pixels beyond the last 1-px slice across the axis that is at least this fraction
+    of the object's (median) width, plus the cap's taper (the cannula: ``cfg.cannula_neck_frac``).
     """
     found = _largest_component_px(mask, cfg.min_line_area * scale * scale)
     if found is None:
@@ -322,8 +324,8 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     comp, rows, cols = found
     xy = np.stack([cols, rows], 1).astype(float)
     axis = _axis_from_trocar(xy, trocar)
-    if cfg.cannula_neck_frac > 0.0 and not elliptic_cap:
-        keep = _without_neck(axis[2], cfg.cannula_neck_frac, 3.0 * scale)
+    if neck_frac > 0.0:
+        keep = _without_neck(axis[2], neck_frac, 3.0 * scale)
         if not keep.all():
             comp = comp.copy()
             comp[rows[~keep], cols[~keep]] = False
@@ -742,7 +744,7 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
             return None
         return lambda y0, y1, x0, x1: class_margin(logits[y0:y1, x0:x1], c)
 
-    tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale, score=score(CANNULA))
+    tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale, score=score(CANNULA), neck_frac=cfg.cannula_neck_frac)
     occ = can if shadow_occluder is None else can | shadow_occluder
     shadow = labels == CANNULA_SHADOW
     sh = extract_line(shadow, trocar, occluder=occ, elliptic_cap=cfg.shadow_ellipse, fov=fov,
