@@ -37,6 +37,14 @@ def _pose_above_target(scene: S.Scene, h: float) -> g.Pose:
     return g.pose_from_tip(np.asarray(scene.rcm), t)
 
 
+def _floating_above(h: float = 2.0):
+    """The first floating benchmark scene, its oracle observation with the tip ``h`` mm above the target, and that
+    tip's true position (mm)."""
+    scene = _scene(_kind("floating", 1)[0])
+    pose = _pose_above_target(scene, h)
+    return scene, _obs_at(scene, pose), g.tip_position(np.asarray(scene.rcm), pose)
+
+
 def test_config_validation_names_the_key():
     assert make_controller({"name": "metric", "light_xyz": [1, 5.5, -1]}).cfg.light_xyz == (1.0, 5.5, -1.0)
     with pytest.raises(ControlConfigError, match="light_error_mm"):
@@ -69,11 +77,8 @@ def test_episode_constants_recover_trocar_and_targets():
 
 
 def test_triangulated_tip_matches_the_truth_and_moves_with_the_light_error():
-    scene = _scene(_kind("floating", 1)[0])
-    pose = _pose_above_target(scene, 2.0)
-    obs = _obs_at(scene, pose)
+    _, obs, truth = _floating_above()
     assert obs.shadow_visible
-    truth = g.tip_position(np.asarray(scene.rcm), pose)
     cfg = MetricConfig()
     mem = episode_constants(cfg, obs)
     P, mem2, fresh = tip_estimate(cfg, obs, mem)
@@ -161,10 +166,8 @@ def _shifted_shadow(obs, px: float):
 
 
 def test_offset_gate_rejects_a_jump_then_reacquires_when_it_persists():
-    scene = _scene(_kind("floating", 1)[0])
+    _, obs, truth = _floating_above()
     cfg = MetricConfig()
-    obs = _obs_at(scene, _pose_above_target(scene, 2.0))
-    truth = g.tip_position(np.asarray(scene.rcm), _pose_above_target(scene, 2.0))
     mem = episode_constants(cfg, obs)
     _, mem, fresh = tip_estimate(cfg, obs, mem)
     assert fresh and np.linalg.norm(mem.offset) < 1e-6
@@ -185,10 +188,7 @@ def test_offset_gate_rejects_a_jump_then_reacquires_when_it_persists():
 
 
 def test_offset_gate_armed_late_lets_good_triangulations_replace_a_bad_first_one():
-    scene = _scene(_kind("floating", 1)[0])
-    pose = _pose_above_target(scene, 2.0)
-    obs = _obs_at(scene, pose)
-    truth = g.tip_position(np.asarray(scene.rcm), pose)
+    _, obs, truth = _floating_above()
     bad = _shifted_shadow(obs, 15.0)  # the first triangulation off by more than the gate
     for arm, recovered in ((1, False), (2, True)):
         cfg = dataclasses.replace(MetricConfig(), offset_arm=arm)
@@ -201,10 +201,7 @@ def test_offset_gate_armed_late_lets_good_triangulations_replace_a_bad_first_one
 
 
 def test_offset_freeze_holds_the_offset_while_the_shadow_tip_is_near_the_target_shadow():
-    scene = _scene(_kind("floating", 1)[0])
-    pose = _pose_above_target(scene, 2.0)
-    obs = _obs_at(scene, pose)
-    truth = g.tip_position(np.asarray(scene.rcm), pose)
+    _, obs, truth = _floating_above()
     cfg = dataclasses.replace(MetricConfig(), offset_freeze_px=60.0, offset_gate_mm=0.0)
     scale = obs.size / 1024.0
     bad = _shifted_shadow(obs, 3.0)
@@ -242,9 +239,7 @@ def test_auto_tip_source_uses_the_joints_for_retinal_targets_and_the_light_for_f
 
 
 def test_offset_rim_skips_triangulations_of_a_shadow_tip_at_the_view_rim():
-    scene = _scene(_kind("floating", 1)[0])
-    pose = _pose_above_target(scene, 2.0)
-    obs = _obs_at(scene, pose)
+    _, obs, _ = _floating_above()
     cfg = dataclasses.replace(MetricConfig(), offset_rim_px=40.0)
     mem = episode_constants(cfg, obs)
     c, r = mem.camera.center, g.fov_radius_px(mem.camera)

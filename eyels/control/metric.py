@@ -156,9 +156,9 @@ def episode_constants(cfg: MetricConfig, obs: Observation) -> MetricMemory:
     return MetricMemory(camera=cam, trocar=tuple(trocar), target=tuple(target), retinal=retinal)
 
 
-def uses_kinematics(cfg: MetricConfig, mem: MetricMemory) -> bool:
-    """Is the tip forward kinematics alone this episode (``kinematics``, or ``auto`` on a retinal target)?"""
-    return cfg.tip_source == "kinematics" or (cfg.tip_source == "auto" and mem.retinal)
+def uses_kinematics(cfg: MetricConfig, retinal: bool) -> bool:
+    """Is the tip forward kinematics alone this episode (``kinematics``, or ``auto`` on a ``retinal`` target)?"""
+    return cfg.tip_source == "kinematics" or (cfg.tip_source == "auto" and bool(retinal))
 
 
 def offsets_agree(offsets, gate_mm: float, n: int) -> bool:
@@ -190,7 +190,7 @@ def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tupl
     """The tip (mm, world): triangulated when the shadow shows and its offset passes the gate, else
     kinematics + the last offset. The flag: a fresh triangulation was used."""
     fk = np.asarray(mem.trocar) + rcm.tip_offset(tuple(obs.joints))
-    if uses_kinematics(cfg, mem):
+    if uses_kinematics(cfg, mem.retinal):
         return fk, mem, False
     if obs.cannula_visible and obs.shadow_visible and not skips_triangulation(cfg, obs, mem):
         tri = g.triangulate(mem.camera, obs.tip, obs.shadow_tip, cfg.light, cfg.eye_radius_mm, cfg.min_sin)
@@ -236,7 +236,7 @@ def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[Comm
     # retina guard on the known sphere: never descend more than a fraction of the estimated margin
     clear = float(P[2] - g.retina_z(P[0], P[1], cfg.eye_radius_mm))
     margin = clear - cfg.min_clearance_mm
-    phase = "servo" if fresh or uses_kinematics(cfg, mem) else "dead_reckon"
+    phase = "servo" if fresh or uses_kinematics(cfg, mem.retinal) else "dead_reckon"
     if dv[2] < -cfg.descent_frac * max(margin, 0.0):
         dv = dv * (cfg.descent_frac * max(margin, 0.0) / -dv[2])
         phase = "guard"
@@ -273,13 +273,12 @@ class MetricController:
         tip was triangulated: a floating target's tip is dead-reckoned from the joints while the shadow hides,
         but a retinal one's last triangulation is too uncertain to descend on (3 contacts in the first 40
         benchmark episodes with the learned segmenter, docs/RESULTS.md)."""
-        return bool(memory.retinal) and memory.triangulated > 0 and not uses_kinematics(self.cfg, memory)
+        return bool(memory.retinal) and memory.triangulated > 0 and not uses_kinematics(self.cfg, memory.retinal)
 
     def never_needs_shadow(self, obs: Observation) -> bool:
         """Does this episode's tip come from the joints alone (``kinematics``, or ``auto`` on a target marked
         retinal)? Then the robust wrapper's at-target degenerate-light check does not stop it."""
-        retinal = marks_retinal(obs.target, obs.target_shadow, obs.size, self.cfg.retinal_px)
-        return uses_kinematics(self.cfg, MetricMemory(retinal=retinal))
+        return uses_kinematics(self.cfg, marks_retinal(obs.target, obs.target_shadow, obs.size, self.cfg.retinal_px))
 
     def init_memory(self, obs: Observation) -> MetricMemory:
         return MetricMemory()

@@ -23,7 +23,9 @@
 
 ``needs_shadow``: an inner controller may answer itself with a method ``needs_shadow(memory) -> bool``;
 for ``paper`` and ``servo`` (which have none yet) the answer is read from their memory here (see
-:func:`needs_shadow`); any other controller needs it once a shadow has been seen. The wrapper's memory
+:func:`needs_shadow`); any other controller needs it once a shadow has been seen. An inner controller's
+``never_needs_shadow(obs) -> bool`` (``metric`` with a kinematic tip) spares it the first frame's degenerate-light
+check at the target (:func:`never_needs_shadow`). The wrapper's memory
 forwards unknown attributes to the inner memory (``esp``, ``h_flips``, ... for the closed loop's logs).
 """
 
