@@ -250,3 +250,32 @@ def test_offset_rim_skips_triangulations_of_a_shadow_tip_at_the_view_rim():
         assert fresh is taken and (m.triangulated == 1) is taken
     _, m, fresh = tip_estimate(MetricConfig(), dataclasses.replace(obs, shadow_tip=(c + r - 20.0 * scale, c)), mem)
     assert fresh  # off by default
+
+
+def _across_shadow(obs, px: float):
+    """The observation with its shadow tip moved ``px`` pixels across the light line through the cannula tip."""
+    u = np.asarray(obs.tip, float) - np.asarray(obs.light_tip, float)
+    n = np.array([-u[1], u[0]]) / np.linalg.norm(u)
+    return dataclasses.replace(obs, shadow_tip=tuple(np.asarray(obs.shadow_tip, float) + px * n))
+
+
+def test_max_ray_gap_refuses_a_shadow_pixel_off_the_tips_light_line():
+    _, obs, truth = _floating_above()
+    cfg = dataclasses.replace(MetricConfig(), max_ray_gap_mm=0.5, offset_gate_mm=0.0)
+    mem = episode_constants(cfg, obs)
+    tri = g.triangulate(mem.camera, obs.tip, obs.shadow_tip, cfg.light, cfg.eye_radius_mm, cfg.min_sin)
+    assert tri.gap_mm < 1e-6  # exact keypoints: the camera ray and the light ray meet at the tip
+    _, mem, fresh = tip_estimate(cfg, obs, mem)
+    assert fresh
+    far = _across_shadow(obs, 60.0)  # a dark blob beside the light line (benchmark episode 646: 115 px at 512)
+    tri = g.triangulate(mem.camera, far.tip, far.shadow_tip, cfg.light, cfg.eye_radius_mm, cfg.min_sin)
+    assert tri.well_conditioned and tri.gap_mm > cfg.max_ray_gap_mm
+    assert float(np.linalg.norm(tri.point - truth)) > 0.5  # its midpoint is no tip
+    P, mem2, fresh = tip_estimate(cfg, far, mem)
+    assert not fresh and mem2.offset == mem.offset  # refused: the joints carry the last offset
+    np.testing.assert_allclose(P, truth, atol=1e-6)
+    near = _across_shadow(obs, 1.0)  # a keypoint's inconsistency of a pixel is still taken
+    assert tip_estimate(cfg, near, mem)[2]
+    assert tip_estimate(dataclasses.replace(cfg, max_ray_gap_mm=0.0), far, mem)[2]  # off (the default): taken
+    with pytest.raises(ControlConfigError, match="max_ray_gap_mm"):
+        make_controller({"name": "metric", "max_ray_gap_mm": -1})

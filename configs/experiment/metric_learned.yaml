@@ -13,6 +13,10 @@
 # - the cannula's tip found where the net grows a thin neck from its cap into the target's shadow
 #   (perception.features.cannula_neck_frac: pixels beyond the last slice half the shaft's width wide, plus the cap's
 #   taper, are dropped; without it episodes 97, 324 and 357 lose the cannula by the target and end lost).
+# - no triangulation whose camera ray (through the tip) and light ray (through the shadow tip) miss each other by more
+#   than 0.5 mm (controller.max_ray_gap_mm): the "shadow" is then a dark blob off the tip's light line, not its shadow
+#   (benchmark episode 646 landed 3.05 mm off in depth on such triangulations, 115 px at 512 off the line; with the
+#   check 0.021 mm; the segmenter's real shadow tips give gaps below 0.3 mm).
 # Each is off in the defaults: with a light calibration error the held offset no longer cancels for floating
 # targets, and the neck trim was measured on metric only (docs/RESULTS.md, "Metric, 500 targets").
 #   python -m eyels.closed_loop experiment=metric_learned eval.num_targets=500
@@ -26,6 +30,7 @@ controller:
   offset_freeze_px: 60.0
   offset_window: 5
   offset_arm: 3
+  max_ray_gap_mm: 0.5
 perception:
   features:
     cannula_neck_frac: 0.5

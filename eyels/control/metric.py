@@ -20,6 +20,9 @@ approach, not the calibration (a light error biases every triangulation alike, a
 ``offset_freeze_px`` > 0 takes no new triangulation while the shadow tip lies that close to the target shadow
 (once ``offset_arm`` were taken), ``offset_rim_px`` > 0 none while it lies that close to the view's rim: where the
 shadows merge, or the rim cuts the shadow's cap, a segmenter's shadow tip is biased (``experiment=metric_learned``).
+``max_ray_gap_mm`` > 0 takes none whose two rays (the camera's through the tip, the light's through the shadow) miss
+each other by more: the shadow pixel is then not this tip's shadow (a segmenter's dark blob elsewhere; exact
+keypoints give 0), and their midpoint is no tip (benchmark episode 646 landed 3 mm off on such triangulations).
 Because the tip is always known from the joints, a floating target's approach never needs the shadow in a
 given frame (:meth:`MetricController.needs_shadow`): the robust wrapper does not hold it while the shadow hides.
 ``tip_source: kinematics`` uses forward kinematics alone (no light needed for the tip); ``auto``
@@ -70,6 +73,7 @@ class MetricConfig:
     offset_rim_px: float = 0.0  # shadow tip closer than this to the view's rim (px at 1024): no triangulation (0: off)
     offset_arm: int = 1  # the gate (and offset_freeze_px) act only after this many triangulations were taken
     offset_freeze_px: float = 0.0  # shadow tip closer than this to the target shadow (px at 1024): no new triangulation (0: off)
+    max_ray_gap_mm: float = 0.0  # a triangulation whose camera and light rays miss each other by more: not taken (0: off)
     retinal_px: float = 1.0  # target and its shadow marked closer than this (px at 1024): retinal
     min_sin: float = 0.02  # triangulation conditioning threshold (sine of the ray angle)
     lost_patience: int = 5
@@ -106,6 +110,8 @@ class MetricConfig:
               self.offset_arm, "an integer in [1, 100] triangulations")
         check(0.0 <= self.offset_freeze_px <= 1024.0, "controller.offset_freeze_px", self.offset_freeze_px,
               "[0, 1024] px at 1024 (0: off)")
+        check(0.0 <= self.max_ray_gap_mm <= 10.0, "controller.max_ray_gap_mm", self.max_ray_gap_mm,
+              "[0, 10] mm (0: off)")
         check(0.0 < self.retinal_px <= 200.0, "controller.retinal_px", self.retinal_px, "(0, 200] px at 1024")
         check(0.0 < self.min_sin < 1.0, "controller.min_sin", self.min_sin, "(0, 1)")
         check(1 <= self.lost_patience <= 10_000, "controller.lost_patience", self.lost_patience, "[1, 10000] frames")
@@ -194,7 +200,7 @@ def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tupl
         return fk, mem, False
     if obs.cannula_visible and obs.shadow_visible and not skips_triangulation(cfg, obs, mem):
         tri = g.triangulate(mem.camera, obs.tip, obs.shadow_tip, cfg.light, cfg.eye_radius_mm, cfg.min_sin)
-        if tri.well_conditioned:
+        if tri.well_conditioned and (cfg.max_ray_gap_mm <= 0.0 or tri.gap_mm <= cfg.max_ray_gap_mm):
             new = tri.point - fk
             jump = float(np.linalg.norm(new - np.asarray(mem.offset)))
             if cfg.offset_gate_mm > 0.0 and mem.triangulated >= cfg.offset_arm and jump > cfg.offset_gate_mm:
