@@ -279,3 +279,19 @@ def test_max_ray_gap_refuses_a_shadow_pixel_off_the_tips_light_line():
     assert tip_estimate(dataclasses.replace(cfg, max_ray_gap_mm=0.0), far, mem)[2]  # off (the default): taken
     with pytest.raises(ControlConfigError, match="max_ray_gap_mm"):
         make_controller({"name": "metric", "max_ray_gap_mm": -1})
+
+
+def test_arrive_check_refuses_an_arrival_the_tips_image_contradicts():
+    _, obs, _ = _floating_above(0.0)  # the tip at the target: an arrival
+    base = dataclasses.replace(MetricConfig(), tip_source="kinematics")
+    cmd, _ = decide(base, obs, MetricMemory())
+    assert cmd.arrive
+    chk = dataclasses.replace(base, arrive_check_px=40.0)
+    assert decide(chk, obs, MetricMemory())[0].arrive  # the image agrees (the oracle's tip is on the goal's pixel)
+    shift = 30.0 * obs.size / 512.0  # 60 px at 1024: the estimate says "arrived", the camera sees the tip elsewhere
+    off = dataclasses.replace(obs, tip=(obs.tip[0] + shift, obs.tip[1]))
+    assert decide(base, off, MetricMemory())[0].arrive  # off (the default): the estimate alone decides
+    cmd, mem = decide(chk, off, MetricMemory())
+    assert not cmd.arrive and "arrival refused" in cmd.abort and mem.phase == "lost"
+    with pytest.raises(ControlConfigError, match="arrive_check_px"):
+        make_controller({"name": "metric", "arrive_check_px": -1})

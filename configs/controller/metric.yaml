@@ -24,6 +24,7 @@ offset_arm: 1                 # the gate (and offset_freeze_px) act only after t
 offset_rim_px: 0.0            # no triangulation while the shadow tip is this close to the view's rim (px at 1024; 0: off)
 offset_freeze_px: 0.0         # no new triangulation while the shadow tip is this close to the target shadow (px at 1024; 0: off)
 max_ray_gap_mm: 0.0           # no triangulation whose camera and light rays miss each other by more (mm; 0: off): not this tip's shadow
+arrive_check_px: 0.0          # arrival refused (lost) while the tip's image is farther than this from the goal's projection (px at 1024; 0: off)
 retinal_px: 1.0
 min_sin: 0.02
 lost_patience: 5

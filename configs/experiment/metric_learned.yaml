@@ -16,7 +16,10 @@
 # - no triangulation whose camera ray (through the tip) and light ray (through the shadow tip) miss each other by more
 #   than 0.5 mm (controller.max_ray_gap_mm): the "shadow" is then a dark blob off the tip's light line, not its shadow
 #   (benchmark episode 646 landed 3.05 mm off in depth on such triangulations, 115 px at 512 off the line; with the
-#   check 0.021 mm; the segmenter's real shadow tips give gaps below 0.3 mm).
+#   check 0.021 mm; the segmenter's real shadow tips give gaps below 0.3 mm),
+# - an arrival refused (outcome lost) while the measured tip's image lies more than 40 px (at 1024) from the goal's
+#   projection (controller.arrive_check_px): a tip estimate the camera contradicts is no landing (646 without the gap
+#   check: 70 px at 512, lost instead of a 3 mm "landing"; a 1 mm light error moves normal arrivals up to 21 px).
 # Each is off in the defaults: with a light calibration error the held offset no longer cancels for floating
 # targets, and the neck trim was measured on metric only (docs/RESULTS.md, "Metric, 500 targets").
 #   python -m eyels.closed_loop experiment=metric_learned eval.num_targets=500
@@ -31,6 +34,7 @@ controller:
   offset_window: 5
   offset_arm: 3
   max_ray_gap_mm: 0.5
+  arrive_check_px: 40.0
 perception:
   features:
     cannula_neck_frac: 0.5

@@ -23,6 +23,8 @@ shadows merge, or the rim cuts the shadow's cap, a segmenter's shadow tip is bia
 ``max_ray_gap_mm`` > 0 takes none whose two rays (the camera's through the tip, the light's through the shadow) miss
 each other by more: the shadow pixel is then not this tip's shadow (a segmenter's dark blob elsewhere; exact
 keypoints give 0), and their midpoint is no tip (benchmark episode 646 landed 3 mm off on such triangulations).
+``arrive_check_px`` > 0 refuses an arrival (outcome ``lost``, with the reason) while the measured tip's image lies
+farther than that from the goal's projection: a tip estimate the camera contradicts is no landing.
 Because the tip is always known from the joints, a floating target's approach never needs the shadow in a
 given frame (:meth:`MetricController.needs_shadow`): the robust wrapper does not hold it while the shadow hides.
 ``tip_source: kinematics`` uses forward kinematics alone (no light needed for the tip); ``auto``
@@ -74,6 +76,7 @@ class MetricConfig:
     offset_arm: int = 1  # the gate (and offset_freeze_px) act only after this many triangulations were taken
     offset_freeze_px: float = 0.0  # shadow tip closer than this to the target shadow (px at 1024): no new triangulation (0: off)
     max_ray_gap_mm: float = 0.0  # a triangulation whose camera and light rays miss each other by more: not taken (0: off)
+    arrive_check_px: float = 0.0  # arrival refused (lost) with the tip's image farther than this from the goal's (px at 1024; 0: off)
     retinal_px: float = 1.0  # target and its shadow marked closer than this (px at 1024): retinal
     min_sin: float = 0.02  # triangulation conditioning threshold (sine of the ray angle)
     lost_patience: int = 5
@@ -112,6 +115,8 @@ class MetricConfig:
               "[0, 1024] px at 1024 (0: off)")
         check(0.0 <= self.max_ray_gap_mm <= 10.0, "controller.max_ray_gap_mm", self.max_ray_gap_mm,
               "[0, 10] mm (0: off)")
+        check(0.0 <= self.arrive_check_px <= 1024.0, "controller.arrive_check_px", self.arrive_check_px,
+              "[0, 1024] px at 1024 (0: off)")
         check(0.0 < self.retinal_px <= 200.0, "controller.retinal_px", self.retinal_px, "(0, 200] px at 1024")
         check(0.0 < self.min_sin < 1.0, "controller.min_sin", self.min_sin, "(0, 1)")
         check(1 <= self.lost_patience <= 10_000, "controller.lost_patience", self.lost_patience, "[1, 10000] frames")
@@ -216,6 +221,13 @@ def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tupl
     return fk + np.asarray(mem.offset), mem, False
 
 
+def arrival_image_error_px(obs: Observation, camera: g.Camera, goal) -> float:
+    """Image distance (px of the frame) from the measured tip to the goal's projection: ≈ 0 when the tip estimate
+    that says "arrived" is right (``arrive_check_px``)."""
+    q = g.project(camera, np.asarray(goal, dtype=float))
+    return float(np.hypot(obs.tip[0] - q[0], obs.tip[1] - q[1]))
+
+
 def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[Command, MetricMemory]:
     """One frame of the metric controller (the pure function behind :class:`MetricController`)."""
     obs = without_stub_shadow(obs)  # a rim stub's shadow tip is no depth measurement
@@ -235,6 +247,10 @@ def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[Comm
     goal = np.asarray(mem.target) + (np.array([0.0, 0.0, cfg.standoff_mm]) if mem.retinal else 0.0)
     dv = goal - P
     if float(np.linalg.norm(dv)) <= cfg.tol_mm:
+        off = arrival_image_error_px(obs, mem.camera, goal) if cfg.arrive_check_px > 0.0 else 0.0
+        if off * 1024.0 / float(obs.size) > cfg.arrive_check_px > 0.0:
+            return Command(abort=f"arrival refused: the tip's image is {off:.1f} px from the goal's (the tip estimate "
+                                 "disagrees with the camera)", phase="lost"), replace(mem, phase="lost")
         return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
     n = float(np.linalg.norm(dv))
     if n > cfg.max_step_mm:
