@@ -45,7 +45,7 @@ import numpy as np
 
 from eyels import geometry as g
 from eyels.control import rcm
-from eyels.control.base import ControlConfigError, check, config_from_mapping
+from eyels.control.base import ControlConfigError, check, config_from_mapping, scale_px
 from eyels.control.command import Command
 from eyels.perception.observation import Observation, marks_retinal, without_stub_shadow
 
@@ -185,16 +185,15 @@ def skips_triangulation(cfg: MetricConfig, obs: Observation, mem: MetricMemory) 
     view's rim (the rim cuts the shadow's cap), and, once ``offset_arm`` triangulations were taken, within
     ``offset_freeze_px`` of the target shadow (the two shadows merge): a segmenter's shadow tip is biased there, and
     the triangulated depth with it (docs/RESULTS.md, "Metric, 500 targets"). Both distances in px at 1024."""
-    scale = 1024.0 / float(obs.size)
     if cfg.offset_rim_px > 0.0:
         c = mem.camera.center
         r = float(np.hypot(obs.shadow_tip[0] - c, obs.shadow_tip[1] - c))
-        if (g.fov_radius_px(mem.camera, radius=cfg.eye_radius_mm) - r) * scale < cfg.offset_rim_px:
+        if g.fov_radius_px(mem.camera, radius=cfg.eye_radius_mm) - r < scale_px(cfg.offset_rim_px, obs.size):
             return True
     if cfg.offset_freeze_px <= 0.0 or mem.triangulated < cfg.offset_arm or obs.target_shadow is None:
         return False
     d = float(np.linalg.norm(np.asarray(obs.shadow_tip, dtype=float) - np.asarray(obs.target_shadow, dtype=float)))
-    return d * scale < cfg.offset_freeze_px
+    return d < scale_px(cfg.offset_freeze_px, obs.size)
 
 
 def tip_estimate(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[np.ndarray, MetricMemory, bool]:
@@ -246,13 +245,14 @@ def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[Comm
     mem = replace(mem, last_tip=tuple(P))
     goal = np.asarray(mem.target) + (np.array([0.0, 0.0, cfg.standoff_mm]) if mem.retinal else 0.0)
     dv = goal - P
-    if float(np.linalg.norm(dv)) <= cfg.tol_mm:
-        off = arrival_image_error_px(obs, mem.camera, goal) if cfg.arrive_check_px > 0.0 else 0.0
-        if off * 1024.0 / float(obs.size) > cfg.arrive_check_px > 0.0:
-            return Command(abort=f"arrival refused: the tip's image is {off:.1f} px from the goal's (the tip estimate "
-                                 "disagrees with the camera)", phase="lost"), replace(mem, phase="lost")
-        return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
     n = float(np.linalg.norm(dv))
+    if n <= cfg.tol_mm:
+        if cfg.arrive_check_px > 0.0:
+            off = arrival_image_error_px(obs, mem.camera, goal)
+            if off > scale_px(cfg.arrive_check_px, obs.size):
+                return Command(abort=f"arrival refused: the tip's image is {off:.1f} px from the goal's (the tip "
+                                     "estimate disagrees with the camera)", phase="lost"), replace(mem, phase="lost")
+        return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
     if n > cfg.max_step_mm:
         dv = dv * (cfg.max_step_mm / n)
     # retina guard on the known sphere: never descend more than a fraction of the estimated margin
