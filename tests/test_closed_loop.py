@@ -200,9 +200,8 @@ def test_every_config_composes():
     assert m.controller.tip_source == "auto" and m.controller.offset_window > 1 and m.controller.offset_arm > 1
     assert m.controller.offset_freeze_px > 0 and m.controller.offset_rim_px > 0
     assert m.controller.max_ray_gap_mm > 0 and m.controller.arrive_check_px > 0
-    assert compose_config(["controller=metric"]).controller.offset_freeze_px == 0  # off by default
-    assert compose_config(["controller=metric"]).controller.max_ray_gap_mm == 0
-    assert compose_config(["controller=metric"]).controller.arrive_check_px == 0
+    d = compose_config(["controller=metric"]).controller  # each off by default
+    assert d.offset_freeze_px == 0 and d.max_ray_gap_mm == 0 and d.arrive_check_px == 0
     make_payload(m)
 
 
