@@ -26,6 +26,11 @@ refine:                   # edge-aware refinement of the net's class probabiliti
   radius_px: 8.0          # window radius (px at 1024)
   eps: 1.0e-4             # regulariser (brightness in [0, 1], squared)
   target_guide: grey      # the target plane's guide: value | grey (the other planes: the value channel)
+shadow_dir_sector_rho: 0.95  # the shadow's direction where its band cannot give it (a rim stub, or a band
+                          # direction outside the sector between the cannula's and the light tip's directions):
+                          # t + rho w, rho from the episode's last band, this prior before one
+                          # (eyels.perception.shadow_dir; 0: off). Only the paper's p_esp reads it: paper x
+                          # learned on benchmark targets 0-39 13 -> 16 landings (docs/RESULTS.md)
 floating_features: {}     # overrides of `features` while the target is a floating one (its marks apart); retinal
                           # targets keep `features`. experiment=servo_learned_calibrated: min_partial_arc_deg 20
 features:                 # overrides of eyels.perception.features.FeatureConfig (px at 1024)

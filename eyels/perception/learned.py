@@ -22,6 +22,7 @@ from eyels.perception.features import (CANNULA_SHADOW, TARGET, FeatureConfig, cl
 from eyels.perception.marks import hand_marks
 from eyels.perception.observation import Observation, marks_retinal
 from eyels.perception.segmenter import Segmenter, SegmenterError
+from eyels.perception.shadow_dir import RHO_RANGE, SectorMemory
 from eyels.scene import Scene
 
 TROCAR_MODES = ("given", "estimated")
@@ -65,6 +66,10 @@ class LearnedPerception:
     mode=eval`` reports it as ``shadow_tip_px.along_median`` (px of the evaluated frames). Retinal targets keep
     the raw tip: their retina is extrapolated from the shadow, and the raw tip's bias puts it too high, on
     the safe side, where an over-correction puts it too low (a contact in servo's benchmark episode 58).
+    ``shadow_dir_sector_rho``: > 0 turns on the sector model of the shadow's direction
+    (:mod:`eyels.perception.shadow_dir`): a rim stub's direction, or a band's outside the sector between the
+    cannula's direction and the light tip's, becomes t + ρ·w, ρ from the episode's last band (this prior
+    before one); only the paper's p_esp reads the direction. 0: off.
     ``floating_features``: overrides of ``features`` used while the target is a floating one (its marks apart),
     e.g. a shadow cap accepted from less of its arc where the floating target hides part of it; a retinal
     target's tips keep ``features`` (their retina is extrapolated from them).
@@ -74,12 +79,13 @@ class LearnedPerception:
                  onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
                  probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None,
                  masks: str = "net", static_target_shadow: bool = False, shadow_tip_bias_px: float = 0.0,
-                 refine: dict | None = None, fast: bool = True, floating_features: dict | None = None, **_ignored):
+                 refine: dict | None = None, fast: bool = True, floating_features: dict | None = None,
+                 shadow_dir_sector_rho: float = 0.0, **_ignored):
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
                                          "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
                                          "features, floating_features, masks, static_target_shadow, "
-                                         "shadow_tip_bias_px, refine, fast")
+                                         "shadow_tip_bias_px, refine, fast, shadow_dir_sector_rho")
         if masks not in MASK_SOURCES:
             raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
         if trocar not in TROCAR_MODES:
@@ -91,6 +97,9 @@ class LearnedPerception:
         if not -20.0 <= float(shadow_tip_bias_px) <= 20.0:
             raise LearnedPerceptionError(f"perception.shadow_tip_bias_px = {shadow_tip_bias_px}: allowed [-20, 20] px "
                                          "at 1024 (the segmenter's along_median from train/seg.py mode=eval)")
+        if not 0.0 <= float(shadow_dir_sector_rho) <= RHO_RANGE[1]:
+            raise LearnedPerceptionError(f"perception.shadow_dir_sector_rho = {shadow_dir_sector_rho}: allowed "
+                                         f"[0, {RHO_RANGE[1]}] (0: off; the prior ratio ρ, eyels.perception.shadow_dir)")
         d, _ = known_fields(FeatureConfig, features, "perception.features", LearnedPerceptionError)
         self.fcfg = FeatureConfig(**d).validate()
         fd, _ = known_fields(FeatureConfig, floating_features, "perception.floating_features", LearnedPerceptionError)
@@ -110,6 +119,8 @@ class LearnedPerception:
         self.shadow_tip_bias_px = float(shadow_tip_bias_px)
         self._ts_region: np.ndarray | None = None  # static_target_shadow: dilated region, once taken
         self._ts_taken = False
+        self.shadow_dir_sector_rho = float(shadow_dir_sector_rho)
+        self._sector: SectorMemory | None = None
         self._marks = None
         self._key = None
         self.timings = {"render": 0.0, "segment": 0.0, "features": 0.0, "frames": 0}
@@ -123,6 +134,7 @@ class LearnedPerception:
                                                                                   scene.eye_radius)))
         self._key = (scene.camera, scene.light, scene.rcm, scene.target)
         self._ts_region, self._ts_taken = None, False
+        self._sector = SectorMemory(self.shadow_dir_sector_rho) if self.shadow_dir_sector_rho > 0 else None
 
     def set_trocar(self, trocar_px) -> None:
         """Use ``trocar_px`` (e.g. a least-squares estimate) as the trocar from now on."""
@@ -151,6 +163,10 @@ class LearnedPerception:
         if self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub and not retinal:
             b = self.shadow_tip_bias_px * scene.camera.size / 1024.0
             feats = replace(feats, shadow=replace(feats.shadow, tip=feats.shadow.tip - b * feats.shadow.direction))
+        if self._sector is not None and feats.shadow is not None and feats.tip is not None:
+            sh, tip = feats.shadow, feats.tip
+            d = self._sector.direction(tip.direction, tip.tip, marks.light_tip, sh.direction, sh.stub)
+            feats = replace(feats, shadow=replace(sh, direction=d))
         t3 = time.perf_counter()
         tm = self.timings
         tm["render"] += t1 - t0
