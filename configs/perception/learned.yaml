@@ -30,7 +30,7 @@ shadow_dir_sector_rho: 0.95  # the shadow's direction where its band cannot give
                           # direction outside the sector between the cannula's and the light tip's directions):
                           # t + rho w, rho from the episode's last band, this prior before one
                           # (eyels.perception.shadow_dir; 0: off). Only the paper's p_esp reads it: paper x
-                          # learned on benchmark targets 0-39 13 -> 16 landings (docs/RESULTS.md)
+                          # learned on benchmark targets 0-199 55 -> 75 landings (docs/RESULTS.md)
 floating_features: {}     # overrides of `features` while the target is a floating one (its marks apart); retinal
                           # targets keep `features`. experiment=servo_learned_calibrated: min_partial_arc_deg 20
 features:                 # overrides of eyels.perception.features.FeatureConfig (px at 1024)

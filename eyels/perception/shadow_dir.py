@@ -45,13 +45,8 @@ def sector_basis(tip_dir, tip, light_tip) -> tuple[np.ndarray, np.ndarray] | Non
     return t, w
 
 
-def sector_rho(tip_dir, tip, light_tip, shadow_dir) -> float | None:
-    """ρ with ``shadow_dir`` ∝ t + ρ·w, or None when the direction lies outside the sector (ρ outside
-    ``RHO_RANGE``, or pointing away from t) or the sector is undefined."""
-    basis = sector_basis(tip_dir, tip, light_tip)
-    if basis is None:
-        return None
-    t, w = basis
+def _rho_of(t: np.ndarray, w: np.ndarray, shadow_dir) -> float | None:
+    """:func:`sector_rho` on a sector's basis."""
     a, b = np.linalg.solve(np.stack([t, w], 1), np.asarray(shadow_dir, float))
     if a <= 0.0:
         return None
@@ -59,13 +54,17 @@ def sector_rho(tip_dir, tip, light_tip, shadow_dir) -> float | None:
     return rho if RHO_RANGE[0] < rho < RHO_RANGE[1] else None
 
 
+def sector_rho(tip_dir, tip, light_tip, shadow_dir) -> float | None:
+    """ρ with ``shadow_dir`` ∝ t + ρ·w, or None when the direction lies outside the sector (ρ outside
+    ``RHO_RANGE``, or pointing away from t) or the sector is undefined."""
+    basis = sector_basis(tip_dir, tip, light_tip)
+    return None if basis is None else _rho_of(*basis, shadow_dir)
+
+
 def sector_direction(tip_dir, tip, light_tip, rho: float) -> np.ndarray | None:
     """The unit direction t + ρ·w (None when the sector is undefined)."""
     basis = sector_basis(tip_dir, tip, light_tip)
-    if basis is None:
-        return None
-    t, w = basis
-    return _unit(t + float(rho) * w)
+    return None if basis is None else _unit(basis[0] + float(rho) * basis[1])
 
 
 @dataclass
@@ -78,13 +77,16 @@ class SectorMemory:
     def direction(self, tip_dir, tip, light_tip, shadow_dir, stub: bool) -> np.ndarray:
         """The shadow direction to report: a band's own when inside the sector (its ρ remembered), else
         t + ρ·w with the remembered ρ; ``shadow_dir`` unchanged when the sector is undefined."""
+        basis = sector_basis(tip_dir, tip, light_tip)  # once a frame: both branches share it
+        if basis is None:
+            return np.asarray(shadow_dir, float)
+        t, w = basis
         if not stub:
-            rho = sector_rho(tip_dir, tip, light_tip, shadow_dir)
+            rho = _rho_of(t, w, shadow_dir)
             if rho is not None:
                 self.rho = rho
                 return np.asarray(shadow_dir, float)
-        d = sector_direction(tip_dir, tip, light_tip, self.prior if self.rho is None else self.rho)
-        return np.asarray(shadow_dir, float) if d is None else d
+        return _unit(t + (self.prior if self.rho is None else self.rho) * w)
 
 
 __all__ = ["MIN_SECTOR_SINE", "RHO_RANGE", "SectorMemory", "sector_basis", "sector_direction", "sector_rho"]
