@@ -4,6 +4,7 @@ rendered frames → keypoints within 1 px."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 from eyels.perception.features import (CANNULA_SHADOW, TARGET_SHADOW, FeatureConfig, _line_from_stub,
                                        boundary_points, claim_for_cannula_shadow, extract_features, extract_line,
                                        fit_circle, largest_component, observation_from_features,
-                                       target_shadow_region)
+                                       shadow_behind_cover, target_shadow_region)
 from eyels.perception.marks import HandMarks
 
 
@@ -160,6 +161,50 @@ def test_a_cap_cut_at_its_centre_by_the_rim_is_placed_on_the_light_line(ang, ins
     assert extract_features(lab, trocar, fov=fov, cfg=on, blobs=False, light_tip=off_line).shadow is None
     lab, trocar, light, _ = scene(-6.0)  # the cap's centre 6 px beyond the rim: not in view
     assert extract_features(lab, trocar, fov=fov, cfg=on, blobs=False, light_tip=light).shadow is None
+
+
+@pytest.mark.parametrize("ang, rel, cover, fits_fail", [(0.0, 90.0, 10.0, True), (40.0, 120.0, 6.0, True),
+                                                          (-30.0, 60.0, 14.0, False), (120.0, 100.0, 8.0, True),
+                                                          (200.0, -90.0, 0.0, False)])
+def test_a_cap_hidden_in_the_target_shadow_is_placed_on_the_light_line(ang, rel, cover, fits_fail):
+    """The shadow's cap lies inside the target's shadow (labelled so: the two merge, dark on dark): with
+    ``hidden_cap`` and the target shadow's region as ``cover`` its tip is where the band meets the line from
+    the light tip through the cannula tip, within 1 px; the same when the segmenter calls the merged shadows
+    all cannula shadow and only the region tells that their front is hidden. A band bitten off against
+    background, or no light tip marked, gives no hidden cap. Known limit (``fits_fail`` False): where the cap
+    fits take the front against the target shadow for a partial cap, their wrong tip stands (taking the region's
+    pixels out of the cap fits lost more paper × learned landings than it won)."""
+    d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
+    w = np.array([math.cos(math.radians(ang + rel)), math.sin(math.radians(ang + rel))])
+    s = np.array([260.0, 250.0])
+    t = s - 70.0 * w  # light tip → cannula tip → shadow tip on one line
+    yy, xx = np.mgrid[0:512, 0:512]
+    blob = np.hypot(xx - (s[0] + cover * d[0]), yy - (s[1] + cover * d[1])) < 22.0
+    lab = np.zeros((512, 512), np.uint8)
+    lab[capsule(512, s, ang, 14.0, 200)] = CANNULA_SHADOW
+    lab[blob] = TARGET_SHADOW
+    lab[capsule(512, t, ang, 7.0, 150)] = 1
+    trocar, light, fov = _trocar(s, ang), s - 300.0 * w, (255.5, 255.5, 240.0)
+    on = FeatureConfig(rim_stubs=True, light_line=True, hidden_cap=True)
+    kw = dict(fov=fov, blobs=False, light_tip=light)
+    f = extract_features(lab, trocar, cfg=on, cover=blob, **kw)
+    if not fits_fail:  # a front against the target shadow that the cap fits take for a (wrong) cap: no fallback
+        assert f.shadow is not None and not f.shadow.stub and np.linalg.norm(f.shadow.tip - s) > 5.0
+    else:
+        assert f.shadow is not None and f.shadow.stub and np.linalg.norm(f.shadow.tip - s) < 1.0
+        assert extract_features(lab, trocar, cfg=replace(on, hidden_cap=False), cover=blob, **kw).shadow is None
+    # the segmenter calls the merged shadows all cannula shadow, whose front is then the target shadow's outline
+    # against background: the target shadow's region (taken earlier, dilated 2 px as LearnedPerception does)
+    # says that front is hidden
+    merged = (lab == CANNULA_SHADOW) | blob
+    region = cv2.dilate(blob.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    g = shadow_behind_cover(merged, f.tip, light, trocar, region, fov, on)  # the fallback itself, in every case
+    assert g is not None and g.stub and np.linalg.norm(g.tip - s) < 1.0
+    assert shadow_behind_cover(merged, f.tip, light, trocar, np.zeros_like(blob), fov, on) is None
+    bitten = extract_features(np.where(lab == TARGET_SHADOW, 0, lab), trocar, cfg=on, **kw).shadow
+    assert bitten is None or not bitten.stub  # whatever the cap fits make of the bite, no hidden cap
+    no_light = extract_features(lab, trocar, cfg=on, fov=fov, blobs=False, cover=blob).shadow
+    assert no_light is None or not no_light.stub  # no light tip marked: no hidden cap
 
 
 def test_occluded_edges_are_not_used():

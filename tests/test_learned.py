@@ -50,6 +50,7 @@ def test_instantiate_reset_observe(tiny_ckpt):
     np.testing.assert_allclose(obs.trocar, m.trocar)
     assert p.timings["frames"] == 1 and p.timings["render"] > 0
     assert p.fcfg.shadow_dir_edges and p.fcfg.light_line and p.fcfg.rim_stubs  # perception=learned's extraction
+    assert p.fcfg_floating.hidden_cap and not p.fcfg.hidden_cap  # ... and the hidden cap for floating targets only
     p.set_trocar([1.0, 2.0])
     assert np.allclose(p.observe(scene, rng).trocar, [1, 2])
 
@@ -77,12 +78,17 @@ def test_truth_masks_and_the_shadow_gap():
     assert shadow_gap_px(labels, feats) == pytest.approx(10.0)
     assert shadow_gap_px(labels, type("F", (), {"tip": tip, "shadow": tip})()) is None
     assert shadow_gap_px(np.zeros_like(labels), feats) is None
+    # a speck nearer the tip than the shadow (fewer than min_px pixels) is no shadow
+    labels[15, 33] = 2
+    assert shadow_gap_px(labels, feats) == pytest.approx(10.0)
+    assert shadow_gap_px(labels, feats, min_px=1) == pytest.approx(3.0)
     with pytest.raises(LearnedPerceptionError, match="perception.masks"):
         LearnedPerception(masks="magic")
 
 
-def test_static_target_shadow_region_is_taken_once_per_marks():
-    p = _perception(masks="truth", checkpoint="-", static_target_shadow=True)
+@pytest.mark.parametrize("opts", [{"static_target_shadow": True}, {"floating_features": {"hidden_cap": True}}])
+def test_static_target_shadow_region_is_taken_once_per_marks(opts):
+    p = _perception(masks="truth", checkpoint="-", **opts)
     for k in range(20):  # a floating target whose shadow is in view
         rng = episode_rng(5, k)
         scene = sample_scene(rng, SceneConfig())
@@ -97,6 +103,10 @@ def test_static_target_shadow_region_is_taken_once_per_marks():
     assert p._ts_region is region  # kept, not re-taken every frame
     p.reset(scene, rng)
     assert p._ts_region is None and not p._ts_taken  # new marks: taken again from the next frame
+    plain = _perception(masks="truth", checkpoint="-", floating_features={"hidden_cap": False})  # neither: no region
+    plain.reset(scene, rng)
+    plain.observe(scene, np.random.default_rng(0))
+    assert not plain._ts_taken and plain._ts_region is None
 
 
 def test_shadow_tip_bias_moves_floating_targets_band_tips_back_along_the_shadow():

@@ -39,6 +39,8 @@ perception:
     shaft_cap_fit: true
   floating_features:
     min_partial_arc_deg: 20.0
+    hidden_cap: false  # perception=learned's hidden-cap shadow tip (2026-12-22) was measured with the paper's controller
+                       # only; with it servo (which counts a floating target's stub as seen) changes benchmark episode 15
 controller:
   two_fits_max_alt_unc_mm: 0.5
   along_line_samples: true

@@ -46,6 +46,12 @@ on that line (a 1-D search along the line, then least squares), spanning ``light
 centre within one radius of the rim. Such a tip is a ``stub`` (presence for the paper's controller and the
 robust wrapper's guard; no depth measurement for servo and metric).
 
+A shadow whose cap is hidden — its front borders the target (in front of it), the target's shadow (merged with
+it, dark on dark: no edge between them) or the cannula rather than background — has no cap to fit either. With
+``hidden_cap`` (and the light tip) its tip is where the band's centre line crosses that same light line
+(:func:`shadow_behind_cover`), also a ``stub``. A ``cover`` region (the target shadow's, taken before the
+cannula's shadow reached it) hides the cap too, where a segmenter calls the merged shadows all cannula shadow.
+
 A class that is missing, too small, cut by the frame or the field-of-view rim at its tip end, or whose
 cap fit is implausible gives ``None`` ("not visible"), never a guess.
 """
@@ -89,6 +95,8 @@ class FeatureConfig:
     light_line: bool = False  # a rim-cut shadow cap: its tip where the band meets the line light tip → cannula tip
     light_line_min_deg: float = 15.0  # ... if the two lines cross at this angle or more
     light_line_min_arc_deg: float = 90.0  # ... or, a cap with no band: the circle on that line through this much arc
+    hidden_cap: bool = False  # a shadow whose cap is hidden (its front borders the target, the target's shadow or the cannula): its tip where its band meets the line light tip → cannula tip
+    hidden_cap_cover: float = 0.2  # ... if at least this fraction of the band front's outline borders those classes (not background)
     shaft_cap_fit: bool = False  # the cannula (a line fitted without elliptic_cap): a failed or too-wide cap fit is retried on the shaft's centre line and width (a tip merged with its shadow)
     shaft_cap_min_arc_deg: float = 90.0  # ... the cap's agreeing boundary points must span this much arc
     shaft_width_tol: float = 0.2  # ... also retried when the cap's radius and the shaft's half-width differ by this fraction
@@ -104,6 +112,8 @@ class FeatureConfig:
             raise ValueError(f"features.cap_half_angle_deg = {self.cap_half_angle_deg}; allowed: [10, 90]")
         if not 1.0 <= float(self.light_line_min_deg) <= 90.0:
             raise ValueError(f"features.light_line_min_deg = {self.light_line_min_deg}; allowed: [1, 90] deg")
+        if not 0.0 < float(self.hidden_cap_cover) <= 1.0:
+            raise ValueError(f"features.hidden_cap_cover = {self.hidden_cap_cover}; allowed: (0, 1] (a fraction of the front's outline)")
         if not 0.0 < float(self.shaft_width_tol) <= 1.0:
             raise ValueError(f"features.shaft_width_tol = {self.shaft_width_tol}; allowed: (0, 1] (a fraction of the shaft's half-width)")
         if not 0.0 <= float(self.cannula_neck_frac) < 1.0:
@@ -143,7 +153,7 @@ def largest_component(mask: np.ndarray, min_area: float = 1.0) -> np.ndarray | N
     return None if found is None else found[0]
 
 
-def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     """(y0, y1, x0, x1), the half-open bounding box of a boolean mask's pixels; None if it has none."""
     rows = np.flatnonzero(mask.any(axis=1))
     if rows.size == 0:
@@ -159,7 +169,7 @@ def _largest_component_px(mask: np.ndarray, min_area: float) -> tuple[np.ndarray
     order): on a 512-px frame this is several times cheaper than whole-frame passes.
     """
     mask = np.asarray(mask)
-    box = _bbox(mask)
+    box = mask_bbox(mask)
     if box is None:
         return None
     y0, y1, x0, x1 = box
@@ -622,17 +632,10 @@ def shadow_on_light_line(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarr
 def _band_crossing(xy: np.ndarray, t: np.ndarray, v: np.ndarray, trocar: np.ndarray, fov, cfg: FeatureConfig,
                    scale: float, rim_px: float) -> LineFeature | None:
     """:func:`shadow_on_light_line` for a band cut across by the rim: its centre line ∩ the line t + a·v."""
-    c, u, s = _axis_from_trocar(xy, trocar)
-    front = float(s.max())
-    # the band's last stretch: its half-width (area per unit length) and centre line
-    reach = min(front - float(s.min()), 120.0 * scale)
-    near = s > front - reach
-    hw = max(float(near.sum()) / max(reach, 1.0) / 2.0, 1.0)
-    near = s > front - min(reach, 8.0 * hw)
-    if near.sum() < 10 or reach < 3.0 * hw:
+    band = _band_front(xy, trocar, scale)
+    if band is None:
         return None  # no band to speak of
-    c, ub = _pca(xy[near])
-    u = ub if ub @ u > 0 else -ub
+    c, u, hw, near = band
     front = float(((xy[near] - c) @ u).max())
     p = intersect_lines_2d(t, v, c, u, min_sin=math.sin(math.radians(cfg.light_line_min_deg)))
     if p is None:
@@ -705,6 +708,75 @@ def _cap_on_line(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, t: np.nda
     return LineFeature(tip=c, direction=arc[0], half_width=rho, area=int(rows.size), residual=res, stub=True)
 
 
+def _band_front(xy: np.ndarray, trocar: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
+    """A band's last stretch (at most 8 of its half-widths, 120 px at 1024): a point on its centre line, the line's
+    unit direction towards the front, the half-width (area per unit length, px) and which of ``xy`` lie in that
+    stretch; None for a component with no band to speak of (shorter than 3 half-widths)."""
+    c, u, s = _axis_from_trocar(xy, trocar)
+    front = float(s.max())
+    reach = min(front - float(s.min()), 120.0 * scale)
+    near = s > front - reach
+    hw = max(float(near.sum()) / max(reach, 1.0) / 2.0, 1.0)
+    near = s > front - min(reach, 8.0 * hw)
+    if near.sum() < 10 or reach < 3.0 * hw:
+        return None
+    c, ub = _pca(xy[near])
+    return c, (ub if ub @ u > 0 else -ub), hw, near
+
+
+def shadow_behind_cover(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarray, trocar: np.ndarray,
+                        cover: np.ndarray, fov, cfg: FeatureConfig = FeatureConfig(),
+                        scale: float = 0.5) -> LineFeature | None:
+    """The tip of a shadow ``mask`` whose cap is hidden: its front borders ``cover`` (the other classes: the
+    target in front of the shadow, the target's shadow merged with it — dark on dark, no edge between them —,
+    the cannula lying on it) rather than background, so no cap fit is possible. The shadow of the tip lies on
+    the image line from ``light_tip`` through the cannula ``tip``, and on the band's centre line: the tip is
+    where they cross, accepted where they cross at ``light_line_min_deg`` or more, beyond the cannula tip
+    from the light, from 3 half-widths behind the band's visible front (a segmenter may grow the band into the
+    merged shadows) to 4 beyond it, on a shadow or cover pixel (a shadow tip is never on background) in the
+    field of view, and when ``hidden_cap_cover`` of the front's outline borders ``cover``. A ``stub`` tip
+    (presence and p_esp for the paper's controller, no depth for servo and metric)."""
+    found = _largest_component_px(mask, cfg.min_line_area * scale * scale)
+    if found is None:
+        return None
+    comp, rows, cols = found
+    xy = np.stack([cols, rows], 1).astype(float)
+    band = _band_front(xy, trocar, scale)
+    if band is None:
+        return None
+    c, u, hw, near = band
+    front = float(((xy[near] - c) @ u).max())
+    t = np.asarray(tip.tip, float)
+    v = t - np.asarray(light_tip, float)
+    if np.hypot(*v) < 1e-6:
+        return None
+    v = v / np.hypot(*v)
+    p = intersect_lines_2d(t, v, c, u, min_sin=math.sin(math.radians(cfg.light_line_min_deg)))
+    if p is None:
+        return None
+    a, b = float((p - t) @ v), float((p - c) @ u)
+    if a <= 0.0 or not front - 3.0 * hw <= b <= front + 4.0 * hw:
+        return None
+    H, W = mask.shape
+    q = np.round(p).astype(int)
+    if not (0 <= q[0] < W and 0 <= q[1] < H) or not (comp[q[1], q[0]] or cover[q[1], q[0]]):
+        return None
+    if fov is not None and math.hypot(p[0] - fov[0], p[1] - fov[1]) > fov[2] - cfg.rim_margin * scale:
+        return None
+    # the front's outline: the pixels just outside the component within a half-width of its visible front
+    y0, y1, x0, x1 = _box_around(c + front * u, int(3 * hw + 4), mask.shape)
+    inside = comp[y0:y1, x0:x1]
+    ring = cv2.dilate(inside.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~inside
+    gy, gx = np.nonzero(ring)
+    at_front = (np.stack([gx + x0, gy + y0], 1) - c) @ u > front - hw
+    if not at_front.any():
+        return None
+    covered = cover[y0:y1, x0:x1][gy[at_front], gx[at_front]]
+    if covered.mean() < cfg.hidden_cap_cover:
+        return None  # the front is seen against background: its cap fit's verdict stands
+    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub=True)
+
+
 def _arc_axis(points: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, float] | None:
     """An arc of ``points`` about ``centre``: its unit mid-direction and its angular span (deg) about it; None
     when the points surround the centre evenly (no mid-direction)."""
@@ -722,7 +794,7 @@ def _arc_axis(points: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, float
 def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, float, float] | None = None,
                      cfg: FeatureConfig = FeatureConfig(), blobs: bool = True,
                      logits: np.ndarray | None = None, shadow_occluder: np.ndarray | None = None,
-                     light_tip: np.ndarray | None = None) -> Features:
+                     light_tip: np.ndarray | None = None, cover: np.ndarray | None = None) -> Features:
     """All features of a (H, W) label mask (DESIGN §2 classes); ``trocar`` (col, row) px.
 
     ``blobs=False`` skips the target / target-shadow centroids (hand-marked in the closed loop).
@@ -730,7 +802,12 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
     at sub-pixel positions (without them an edge sits midway between its two pixels).
     ``shadow_occluder``: pixels besides the cannula whose edges with the cannula shadow are no shadow
     edges (the target in front of it, the target's own shadow under it: dark on dark). ``light_tip``: the
-    hand-marked light-probe tip (col, row) px, for ``cfg.light_line`` (:func:`shadow_on_light_line`).
+    hand-marked light-probe tip (col, row) px, for ``cfg.light_line`` (:func:`shadow_on_light_line`) and
+    ``cfg.hidden_cap`` (:func:`shadow_behind_cover`). ``cover``: the target shadow's region taken before the
+    cannula's shadow reached it, whose pixels hide the cannula shadow's cap as the other classes do, for
+    ``cfg.hidden_cap`` (a segmenter may call the merged shadows all cannula shadow). It changes neither the
+    shadow's mask nor the cap fits: taking its pixels out of them, paper × learned landed 44 of benchmark
+    targets 0–115 instead of 54.
     """
     labels = np.asarray(labels)
     if labels.ndim != 2:
@@ -751,6 +828,11 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
                       cfg=cfg, scale=scale, score=score(CANNULA_SHADOW))
     if sh is None and cfg.light_line and tip is not None and light_tip is not None and fov is not None:
         sh = shadow_on_light_line(shadow, tip, light_tip, trocar, fov, cfg, scale, occluder=occ)
+    if sh is None and cfg.hidden_cap and tip is not None and light_tip is not None:
+        hidden = (labels != 0) & ~shadow
+        if cover is not None:
+            hidden |= cover
+        sh = shadow_behind_cover(shadow, tip, light_tip, trocar, hidden, fov, cfg, scale)
     if not blobs:
         return Features(tip, sh, None, None)
     amin = cfg.min_blob_area * scale * scale
@@ -786,7 +868,7 @@ def claim_for_cannula_shadow(labels: np.ndarray, static: np.ndarray) -> np.ndarr
     if not extra.any() or not cs.any():
         return labels
     both = extra | cs
-    y0, y1, x0, x1 = _bbox(both)  # the components lie within it: labelled there only
+    y0, y1, x0, x1 = mask_bbox(both)  # the components lie within it: labelled there only
     extra, cs = extra[y0:y1, x0:x1], cs[y0:y1, x0:x1]
     _, lab = cv2.connectedComponents(np.ascontiguousarray(both[y0:y1, x0:x1], dtype=np.uint8), connectivity=8)
     touching = np.unique(lab[cs])

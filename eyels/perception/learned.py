@@ -18,7 +18,8 @@ import numpy as np
 from eyels import geometry as g
 from eyels.config_keys import known_fields
 from eyels.perception.features import (CANNULA_SHADOW, TARGET, FeatureConfig, claim_for_cannula_shadow,
-                                       extract_features, observation_from_features, target_shadow_region)
+                                       extract_features, mask_bbox, observation_from_features,
+                                       target_shadow_region)
 from eyels.perception.marks import hand_marks
 from eyels.perception.observation import Observation, marks_retinal
 from eyels.perception.segmenter import Segmenter, SegmenterError
@@ -72,7 +73,9 @@ class LearnedPerception:
     before one); only the paper's p_esp reads the direction. 0: off.
     ``floating_features``: overrides of ``features`` used while the target is a floating one (its marks apart),
     e.g. a shadow cap accepted from less of its arc where the floating target hides part of it; a retinal
-    target's tips keep ``features`` (their retina is extrapolated from them).
+    target's tips keep ``features`` (their retina is extrapolated from them). With ``hidden_cap`` in the
+    features in use, the target shadow's region is taken on the first frame after the marks (as for
+    ``static_target_shadow``) and passed to the extraction as ``cover``.
     """
 
     def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 1,
@@ -153,12 +156,14 @@ class LearnedPerception:
         if self.trocar_override is not None:
             marks = replace(marks, trocar=self.trocar_override)
         occ = None
-        if self.static_target_shadow:
-            labels, occ = self._static_target_shadow(labels, marks, scene.camera.size)
         retinal = marks_retinal(marks.target, marks.target_shadow, scene.camera.size)
         fcfg = self.fcfg if retinal else self.fcfg_floating
-        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=fcfg, blobs=False,
-                                 shadow_occluder=occ, light_tip=marks.light_tip)
+        if self.static_target_shadow:
+            labels, occ = self._static_target_shadow(labels, marks, scene.camera.size)
+        elif fcfg.hidden_cap:
+            self._take_target_shadow_region(labels, marks, scene.camera.size)
+        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=fcfg, blobs=False, shadow_occluder=occ,
+                                 light_tip=marks.light_tip, cover=self._ts_region if fcfg.hidden_cap else None)
         gap = shadow_gap_px(labels, feats)
         if self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub and not retinal:
             b = self.shadow_tip_bias_px * scene.camera.size / 1024.0
@@ -175,15 +180,21 @@ class LearnedPerception:
         tm["frames"] += 1
         return observation_from_features(feats, marks, scene.camera.size, shadow_gap_px=gap)
 
+    def _take_target_shadow_region(self, labels: np.ndarray, marks, size: int) -> None:
+        """On the first frame after the marks: the target shadow's region (its component at the marked point,
+        dilated by 4 px at 1024), which stays while the light and the target do; None if the frame shows none."""
+        if self._ts_taken:
+            return
+        self._ts_taken = True
+        s = size / 1024.0
+        region = target_shadow_region(labels, marks.target_shadow, 40.0 * s)
+        if region is not None:
+            k = max(int(round(4.0 * s)), 1)
+            self._ts_region = cv2.dilate(region.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)) > 0
+
     def _static_target_shadow(self, labels: np.ndarray, marks, size: int):
         """``static_target_shadow``: (labels with the cannula shadow's claimed pixels, its extra occluder)."""
-        if not self._ts_taken:  # the first frame after the marks: the target shadow's region
-            self._ts_taken = True
-            s = size / 1024.0
-            region = target_shadow_region(labels, marks.target_shadow, 40.0 * s)
-            if region is not None:
-                k = max(int(round(4.0 * s)), 1)
-                self._ts_region = cv2.dilate(region.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)) > 0
+        self._take_target_shadow_region(labels, marks, size)
         if self._ts_region is None:
             return labels, labels == TARGET
         labels = claim_for_cannula_shadow(labels, self._ts_region)
@@ -191,15 +202,24 @@ class LearnedPerception:
 
 
 def shadow_gap_px(labels: np.ndarray, feats, min_px: int = 20) -> float | None:
-    """Image distance (px) from the cannula tip to the nearest cannula-shadow pixel, when the masks show
-    the tip and at least ``min_px`` shadow pixels but no shadow tip (the robust wrapper's shadow guard);
-    else None."""
+    """Image distance (px) from the cannula tip to the nearest pixel of a cannula-shadow component of at
+    least ``min_px`` pixels, when the masks show the tip and such a component but no shadow tip (the robust
+    wrapper's shadow guard, servo's merged-shadow state); else None. Smaller specks are no shadow: one
+    mislabelled pixel beside the tip held the paper's guard backing out until the cannula left the view."""
     if feats.tip is None or feats.shadow is not None:
         return None
-    rows, cols = np.nonzero(labels == CANNULA_SHADOW)
-    if len(rows) < min_px:
+    m = labels == CANNULA_SHADOW
+    box = mask_bbox(m)
+    if box is None:
         return None
-    return float(np.sqrt(((cols - feats.tip.tip[0]) ** 2 + (rows - feats.tip.tip[1]) ** 2).min()))
+    y0, y1, x0, x1 = box
+    _, lab, stats, _ = cv2.connectedComponentsWithStats(np.ascontiguousarray(m[y0:y1, x0:x1], dtype=np.uint8),
+                                                        connectivity=8)
+    big = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_px) + 1
+    if big.size == 0:
+        return None
+    rows, cols = np.nonzero(np.isin(lab, big))
+    return float(np.sqrt(((cols + x0 - feats.tip.tip[0]) ** 2 + (rows + y0 - feats.tip.tip[1]) ** 2).min()))
 
 
 __all__ = ["LearnedPerception", "LearnedPerceptionError", "SegmenterError", "resolve_checkpoint", "shadow_gap_px"]
