@@ -171,7 +171,7 @@ def test_a_cap_hidden_in_the_target_shadow_is_placed_on_the_light_line(ang, rel,
     ``hidden_cap`` and the target shadow's region as ``cover`` its tip is where the band meets the line from
     the light tip through the cannula tip, within 1 px; the same when the segmenter calls the merged shadows
     all cannula shadow and only the region tells that their front is hidden. A band bitten off against
-    background, or no light tip marked, gives no hidden cap. Known limit (``fits_fail`` False): where the cap
+    background, no light tip marked, or a crossing under the cannula gives no hidden cap. Known limit (``fits_fail`` False): where the cap
     fits take the front against the target shadow for a partial cap, their wrong tip stands (taking the region's
     pixels out of the cap fits lost more paper × learned landings than it won)."""
     d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
@@ -201,6 +201,8 @@ def test_a_cap_hidden_in_the_target_shadow_is_placed_on_the_light_line(ang, rel,
     g = shadow_behind_cover(merged, f.tip, light, trocar, region, fov, on)  # the fallback itself, in every case
     assert g is not None and g.stub and np.linalg.norm(g.tip - s) < 1.0
     assert shadow_behind_cover(merged, f.tip, light, trocar, np.zeros_like(blob), fov, on) is None
+    # never under the cannula: a shadow tip hidden there is the tip meeting its shadow (left to the guard)
+    assert shadow_behind_cover(merged, f.tip, light, trocar, region, fov, on, cannula=region) is None
     bitten = extract_features(np.where(lab == TARGET_SHADOW, 0, lab), trocar, cfg=on, **kw).shadow
     assert bitten is None or not bitten.stub  # whatever the cap fits make of the bite, no hidden cap
     no_light = extract_features(lab, trocar, cfg=on, fov=fov, blobs=False, cover=blob).shadow

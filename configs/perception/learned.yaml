@@ -33,10 +33,10 @@ shadow_dir_sector_rho: 0.95  # the shadow's direction where its band cannot give
                           # learned on benchmark targets 0-199 55 -> 75 landings (docs/RESULTS.md)
 floating_features:        # overrides of `features` while the target is a floating one (its marks apart); retinal
                           # targets keep `features`. experiment=servo_learned_calibrated: min_partial_arc_deg 20
-  # a cannula shadow whose cap is hidden (its front against the target, the target's shadow or the cannula;
-  # the target shadow's region is taken on the first frame): its tip where its band meets the line from the
+  # a cannula shadow whose cap is hidden (its front against the target or the target's shadow, never under the
+  # cannula; the target shadow's region is taken on the first frame): its tip where its band meets the line from the
   # light tip through the cannula tip (eyels.perception.features.shadow_behind_cover). A "stub" tip. Paper x
-  # learned on benchmark targets 0-199: 75 -> 93 landings (the oracle: 92; docs/RESULTS.md); measured with paper only
+  # learned on benchmark targets 0-199: 75 -> 91 landings (the oracle: 92; docs/RESULTS.md); measured with paper only
   hidden_cap: true
 features:                 # overrides of eyels.perception.features.FeatureConfig (px at 1024)
   # accept a shadow cap seen on one side only (under the cannula, at the rim) from 45° of arc (library

@@ -46,8 +46,9 @@ on that line (a 1-D search along the line, then least squares), spanning ``light
 centre within one radius of the rim. Such a tip is a ``stub`` (presence for the paper's controller and the
 robust wrapper's guard; no depth measurement for servo and metric).
 
-A shadow whose cap is hidden — its front borders the target (in front of it), the target's shadow (merged with
-it, dark on dark: no edge between them) or the cannula rather than background — has no cap to fit either. With
+A shadow whose cap is hidden — its front borders the target (in front of it) or the target's shadow (merged
+with it, dark on dark: no edge between them) rather than background — has no cap to fit either (the cannula
+does not count: a shadow tip under it is the tip meeting its shadow, which the robust wrapper's guard handles). With
 ``hidden_cap`` (and the light tip) its tip is where the band's centre line crosses that same light line
 (:func:`shadow_behind_cover`), also a ``stub``. A ``cover`` region (the target shadow's, taken before the
 cannula's shadow reached it) hides the cap too, where a segmenter calls the merged shadows all cannula shadow.
@@ -95,7 +96,7 @@ class FeatureConfig:
     light_line: bool = False  # a rim-cut shadow cap: its tip where the band meets the line light tip → cannula tip
     light_line_min_deg: float = 15.0  # ... if the two lines cross at this angle or more
     light_line_min_arc_deg: float = 90.0  # ... or, a cap with no band: the circle on that line through this much arc
-    hidden_cap: bool = False  # a shadow whose cap is hidden (its front borders the target, the target's shadow or the cannula): its tip where its band meets the line light tip → cannula tip
+    hidden_cap: bool = False  # a shadow whose cap is hidden (its front borders the target or the target's shadow, not the cannula): its tip where its band meets the line light tip → cannula tip
     hidden_cap_cover: float = 0.2  # ... if at least this fraction of the band front's outline borders those classes (not background)
     shaft_cap_fit: bool = False  # the cannula (a line fitted without elliptic_cap): a failed or too-wide cap fit is retried on the shaft's centre line and width (a tip merged with its shadow)
     shaft_cap_min_arc_deg: float = 90.0  # ... the cap's agreeing boundary points must span this much arc
@@ -726,10 +727,11 @@ def _band_front(xy: np.ndarray, trocar: np.ndarray, scale: float) -> tuple[np.nd
 
 def shadow_behind_cover(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarray, trocar: np.ndarray,
                         cover: np.ndarray, fov, cfg: FeatureConfig = FeatureConfig(),
-                        scale: float = 0.5) -> LineFeature | None:
-    """The tip of a shadow ``mask`` whose cap is hidden: its front borders ``cover`` (the other classes: the
-    target in front of the shadow, the target's shadow merged with it — dark on dark, no edge between them —,
-    the cannula lying on it) rather than background, so no cap fit is possible. The shadow of the tip lies on
+                        scale: float = 0.5, cannula: np.ndarray | None = None) -> LineFeature | None:
+    """The tip of a shadow ``mask`` whose cap is hidden: its front borders ``cover`` (the target in front of the
+    shadow, the target's shadow merged with it — dark on dark, no edge between them) rather than background, so
+    no cap fit is possible. Never under the ``cannula``: a shadow tip hidden there is the tip meeting its shadow,
+    and a tip placed beside it would hide that (held-out seed 2027, episode 85: a contact). The shadow of the tip lies on
     the image line from ``light_tip`` through the cannula ``tip``, and on the band's centre line: the tip is
     where they cross, accepted where they cross at ``light_line_min_deg`` or more, beyond the cannula tip
     from the light, from 3 half-widths behind the band's visible front (a segmenter may grow the band into the
@@ -760,6 +762,8 @@ def shadow_behind_cover(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarra
     H, W = mask.shape
     q = np.round(p).astype(int)
     if not (0 <= q[0] < W and 0 <= q[1] < H) or not (comp[q[1], q[0]] or cover[q[1], q[0]]):
+        return None
+    if cannula is not None and cannula[q[1], q[0]]:
         return None
     if fov is not None and math.hypot(p[0] - fov[0], p[1] - fov[1]) > fov[2] - cfg.rim_margin * scale:
         return None
@@ -829,10 +833,11 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
     if sh is None and cfg.light_line and tip is not None and light_tip is not None and fov is not None:
         sh = shadow_on_light_line(shadow, tip, light_tip, trocar, fov, cfg, scale, occluder=occ)
     if sh is None and cfg.hidden_cap and tip is not None and light_tip is not None:
-        hidden = (labels != 0) & ~shadow
+        # not the cannula: a shadow tip hidden under it is the tip meeting its shadow (the guard's case)
+        hidden = (labels == TARGET) | (labels == TARGET_SHADOW)
         if cover is not None:
             hidden |= cover
-        sh = shadow_behind_cover(shadow, tip, light_tip, trocar, hidden, fov, cfg, scale)
+        sh = shadow_behind_cover(shadow, tip, light_tip, trocar, hidden, fov, cfg, scale, cannula=can)
     if not blobs:
         return Features(tip, sh, None, None)
     amin = cfg.min_blob_area * scale * scale
