@@ -636,8 +636,7 @@ def _band_crossing(xy: np.ndarray, t: np.ndarray, v: np.ndarray, trocar: np.ndar
     band = _band_front(xy, trocar, scale)
     if band is None:
         return None  # no band to speak of
-    c, u, hw, near = band
-    front = float(((xy[near] - c) @ u).max())
+    c, u, hw, near, front = band
     p = intersect_lines_2d(t, v, c, u, min_sin=math.sin(math.radians(cfg.light_line_min_deg)))
     if p is None:
         return None  # the two lines cross too flat
@@ -709,10 +708,12 @@ def _cap_on_line(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, t: np.nda
     return LineFeature(tip=c, direction=arc[0], half_width=rho, area=int(rows.size), residual=res, stub=True)
 
 
-def _band_front(xy: np.ndarray, trocar: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
-    """A band's last stretch (at most 8 of its half-widths, 120 px at 1024): a point on its centre line, the line's
-    unit direction towards the front, the half-width (area per unit length, px) and which of ``xy`` lie in that
-    stretch; None for a component with no band to speak of (shorter than 3 half-widths)."""
+def _band_front(xy: np.ndarray, trocar: np.ndarray, scale: float
+                ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, float] | None:
+    """A band's last stretch (at most 8 of its half-widths, 120 px at 1024): a point c on its centre line, the line's
+    unit direction u towards the front, the half-width (area per unit length, px), which of ``xy`` lie in that
+    stretch, and its front (the stretch's largest coordinate along u from c); None for a component with no band to
+    speak of (shorter than 3 half-widths)."""
     c, u, s = _axis_from_trocar(xy, trocar)
     front = float(s.max())
     reach = min(front - float(s.min()), 120.0 * scale)
@@ -722,7 +723,8 @@ def _band_front(xy: np.ndarray, trocar: np.ndarray, scale: float) -> tuple[np.nd
     if near.sum() < 10 or reach < 3.0 * hw:
         return None
     c, ub = _pca(xy[near])
-    return c, (ub if ub @ u > 0 else -ub), hw, near
+    u = ub if ub @ u > 0 else -ub
+    return c, u, hw, near, float(((xy[near] - c) @ u).max())
 
 
 def shadow_behind_cover(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarray, trocar: np.ndarray,
@@ -746,8 +748,7 @@ def shadow_behind_cover(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarra
     band = _band_front(xy, trocar, scale)
     if band is None:
         return None
-    c, u, hw, near = band
-    front = float(((xy[near] - c) @ u).max())
+    c, u, hw, near, front = band
     t = np.asarray(tip.tip, float)
     v = t - np.asarray(light_tip, float)
     if np.hypot(*v) < 1e-6:
