@@ -233,6 +233,13 @@ def shaft_clearance(rcm: np.ndarray, tip: np.ndarray, radius: float = EYE_RADIUS
     return float(min(radius - np.linalg.norm(e) for e in ends) - shaft_radius)
 
 
+def unit_2d(v) -> np.ndarray | None:
+    """The unit image vector along v (px); None when v is (nearly) zero."""
+    v = np.asarray(v, dtype=float)
+    n = math.hypot(v[0], v[1])
+    return v / n if n > 1e-9 else None
+
+
 def point_line_distance_2d(p: np.ndarray, a: np.ndarray, direction: np.ndarray) -> float:
     """Distance (px) from image point p to the infinite line through a along ``direction``."""
     d = np.asarray(direction, dtype=float)

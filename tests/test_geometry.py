@@ -205,3 +205,10 @@ def test_camera_fitting_any_size(size):
     cam = g.Camera.fitting(size)
     assert cam.center == (size - 1) / 2
     assert abs(g.fov_radius_px(cam) - 0.95 * size / 2) < 1e-9
+
+
+def test_unit_2d():
+    u = g.unit_2d([3.0, -4.0])
+    assert np.allclose(u, [0.6, -0.8])
+    assert g.unit_2d(np.zeros(2)) is None
+    assert g.unit_2d([1e-12, 0.0]) is None

@@ -84,7 +84,7 @@ import numpy as np
 from eyels.control import depth, jacobian, projective, rcm
 from eyels.control.base import check, config_from_mapping, scale_px
 from eyels.control.command import Command
-from eyels.geometry import ray_exit_distance
+from eyels.geometry import ray_exit_distance, unit_2d
 from eyels.perception.observation import Observation, marks_retinal, without_stub_shadow
 
 
@@ -310,18 +310,13 @@ def _thresholds(cfg: ServoConfig, size: int) -> _Px:
                cfg.fov_radius_frac * size / 2.0)
 
 
-def _unit(v: np.ndarray) -> np.ndarray | None:
-    n = float(np.hypot(v[0], v[1]))
-    return None if n < 1e-9 else v / n
-
-
 def hidden_below_px(tip: np.ndarray, u: np.ndarray, trocar: np.ndarray, occ: float) -> float:
     """Largest gap (px) at which a shadow along u from the tip may still hide under the cannula.
 
     The tip cap hides gaps < ``occ``; a u pointing along the shaft (towards the trocar) lets the shaft
     hide it up to occ / sin(angle) (infinite when exactly aligned).
     """
-    w = _unit(trocar - tip)
+    w = unit_2d(trocar - tip)
     if w is None:
         return occ
     cos = float(u @ w)
@@ -585,13 +580,13 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         mem = replace(mem, blind_descent_mm=mem.blind_descent_mm + max(0.0, -float(dv[2])))
         return _move(mem, joints, tip_raw, sh_raw, v, dv, "probe")
 
-    u = _unit(tip - light)  # the light line through the tip, pointing away from the light
+    u = unit_2d(tip - light)  # the light line through the tip, pointing away from the light
     if u is None:
         return Command(abort="the light tip coincides with the cannula tip in the image", phase="lost"), mem
     retinal = marks_retinal(target, ts, obs.size, cfg.retinal_px)
     # the across-line bound of a sample: the keypoints' inconsistency a floating target's shadow may show
     across = scale_px(cfg.floating_across_px, obs.size) if cfg.floating_across_px and not retinal else on_ray_loose
-    u_t = _unit(target - light)
+    u_t = unit_2d(target - light)
     if u_t is None:
         return Command(abort="the light tip coincides with the target in the image", phase="lost"), mem
     gap = None if sh is None else float((sh - tip) @ u)

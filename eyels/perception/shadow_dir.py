@@ -23,23 +23,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from eyels.geometry import unit_2d
+
 # a measured direction counts as inside the sector, and sets ρ, for ρ in this range (oracle: 0.57–1.32)
 RHO_RANGE = (0.3, 3.0)
 # t and w closer than this (sine of their angle) span no sector: the light is degenerate, nothing is changed
 MIN_SECTOR_SINE = 0.05
 
 
-def _unit(v) -> np.ndarray | None:
-    v = np.asarray(v, float)
-    n = float(np.hypot(v[0], v[1]))
-    return v / n if n > 1e-9 else None
-
-
 def sector_basis(tip_dir, tip, light_tip) -> tuple[np.ndarray, np.ndarray] | None:
     """(t, w): the cannula's unit image direction and the unit vector from its tip to the light tip; None
     when either is undefined or they are within ``MIN_SECTOR_SINE`` of parallel."""
-    t = _unit(tip_dir)
-    w = _unit(np.asarray(light_tip, float) - np.asarray(tip, float))
+    t = unit_2d(tip_dir)
+    w = unit_2d(np.asarray(light_tip, float) - np.asarray(tip, float))
     if t is None or w is None or abs(t[0] * w[1] - t[1] * w[0]) < MIN_SECTOR_SINE:
         return None
     return t, w
@@ -64,7 +60,7 @@ def sector_rho(tip_dir, tip, light_tip, shadow_dir) -> float | None:
 def sector_direction(tip_dir, tip, light_tip, rho: float) -> np.ndarray | None:
     """The unit direction t + ρ·w (None when the sector is undefined)."""
     basis = sector_basis(tip_dir, tip, light_tip)
-    return None if basis is None else _unit(basis[0] + float(rho) * basis[1])
+    return None if basis is None else unit_2d(basis[0] + float(rho) * basis[1])
 
 
 @dataclass
@@ -86,7 +82,7 @@ class SectorMemory:
             if rho is not None:
                 self.rho = rho
                 return np.asarray(shadow_dir, float)
-        return _unit(t + (self.prior if self.rho is None else self.rho) * w)
+        return unit_2d(t + (self.prior if self.rho is None else self.rho) * w)
 
 
 __all__ = ["MIN_SECTOR_SINE", "RHO_RANGE", "SectorMemory", "sector_basis", "sector_direction", "sector_rho"]
