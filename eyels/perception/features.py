@@ -150,7 +150,7 @@ class Features:
 
 def largest_component(mask: np.ndarray, min_area: float = 1.0) -> np.ndarray | None:
     """Boolean mask of the largest 8-connected component of ``mask``, or None if below ``min_area``."""
-    found = _largest_component_px(mask, min_area)
+    found = largest_component_px(mask, min_area)
     return None if found is None else found[0]
 
 
@@ -163,8 +163,8 @@ def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
 
-def _largest_component_px(mask: np.ndarray, min_area: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """:func:`largest_component` and its pixels' ``(rows, cols)``, exactly as ``np.nonzero`` gives them.
+def largest_component_px(mask: np.ndarray, min_area: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`largest_component` (the mask, or None) and its pixels' ``(rows, cols)``, exactly as ``np.nonzero`` gives them.
 
     Labelled and scanned within the mask's bounding box only (the same components in the same raster
     order): on a 512-px frame this is several times cheaper than whole-frame passes.
@@ -190,7 +190,7 @@ def _largest_component_px(mask: np.ndarray, min_area: float) -> tuple[np.ndarray
 
 def blob_centroid(mask: np.ndarray, min_area: float) -> np.ndarray | None:
     """Area centroid (col, row) of the largest component, or None."""
-    found = _largest_component_px(mask, min_area)
+    found = largest_component_px(mask, min_area)
     if found is None:
         return None
     _, rows, cols = found
@@ -319,7 +319,7 @@ def fit_circle_fixed(pts: np.ndarray, r: float, c0: np.ndarray) -> tuple[np.ndar
 def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray | None = None,
                  elliptic_cap: bool = False, fov: tuple[float, float, float] | None = None,
                  cfg: FeatureConfig = FeatureConfig(), scale: float = 0.5,
-                 score=None, neck_frac: float = 0.0) -> LineFeature | None:
+                 score=None, neck_frac: float = 0.0, component=None) -> LineFeature | None:
     """Tip and direction of the line object in boolean ``mask`` (see the module docstring).
 
     ``trocar``: image point (col, row) the object comes from. ``occluder``: pixels that may hide the
@@ -328,8 +328,9 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
     ``score(y0, y1, x0, x1) -> (h, w)`` soft margin of the class (> 0 inside) for sub-pixel edges.
     ``neck_frac`` > 0: first drop the pixels beyond the last 1-px slice across the axis that is at least this fraction
     of the object's (median) width, plus the cap's taper (the cannula: ``cfg.cannula_neck_frac``).
+    ``component``: ``mask``'s largest component as :func:`largest_component_px` gives it, when the caller has it.
     """
-    found = _largest_component_px(mask, cfg.min_line_area * scale * scale)
+    found = component if component is not None else largest_component_px(mask, cfg.min_line_area * scale * scale)
     if found is None:
         return None
     comp, rows, cols = found
@@ -599,12 +600,13 @@ def _line_from_stub(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, occlud
 
 def shadow_on_light_line(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarray, trocar: np.ndarray,
                          fov: tuple[float, float, float], cfg: FeatureConfig = FeatureConfig(),
-                         scale: float = 0.5, occluder: np.ndarray | None = None) -> LineFeature | None:
+                         scale: float = 0.5, occluder: np.ndarray | None = None, component=None) -> LineFeature | None:
     """The tip of a shadow ``mask`` whose cap the field-of-view rim cuts, on the image line from ``light_tip``
     through the cannula ``tip`` (beyond it): where the band's centre line crosses that line, or, for a cap
     with no band behind it, the centre on that line of the circle through the cap's visible arc. None when
-    neither fits (see the module docstring). ``occluder``: pixels whose edges with the shadow are not its edges."""
-    found = _largest_component_px(mask, cfg.min_line_area * scale * scale)
+    neither fits (see the module docstring). ``occluder``: pixels whose edges with the shadow are not its edges.
+    ``component``: as for :func:`extract_line`."""
+    found = component if component is not None else largest_component_px(mask, cfg.min_line_area * scale * scale)
     if found is None:
         return None
     comp, rows, cols = found
@@ -729,7 +731,7 @@ def _band_front(xy: np.ndarray, trocar: np.ndarray, scale: float
 
 def shadow_behind_cover(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarray, trocar: np.ndarray,
                         cover: np.ndarray, fov, cfg: FeatureConfig = FeatureConfig(),
-                        scale: float = 0.5, cannula: np.ndarray | None = None) -> LineFeature | None:
+                        scale: float = 0.5, cannula: np.ndarray | None = None, component=None) -> LineFeature | None:
     """The tip of a shadow ``mask`` whose cap is hidden: its front borders ``cover`` (the target in front of the
     shadow, the target's shadow merged with it — dark on dark, no edge between them) rather than background, so
     no cap fit is possible. Never under the ``cannula``: a shadow tip hidden there is the tip meeting its shadow,
@@ -739,8 +741,9 @@ def shadow_behind_cover(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarra
     from the light, from 3 half-widths behind the band's visible front (a segmenter may grow the band into the
     merged shadows) to 4 beyond it, on a shadow or cover pixel (a shadow tip is never on background) in the
     field of view, and when ``hidden_cap_cover`` of the front's outline borders ``cover``. A ``stub`` tip
-    (presence and p_esp for the paper's controller, no depth for servo and metric)."""
-    found = _largest_component_px(mask, cfg.min_line_area * scale * scale)
+    (presence and p_esp for the paper's controller, no depth for servo and metric). ``component``: as for
+    :func:`extract_line`."""
+    found = component if component is not None else largest_component_px(mask, cfg.min_line_area * scale * scale)
     if found is None:
         return None
     comp, rows, cols = found
@@ -829,22 +832,30 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
     tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale, score=score(CANNULA), neck_frac=cfg.cannula_neck_frac)
     occ = can if shadow_occluder is None else can | shadow_occluder
     shadow = labels == CANNULA_SHADOW
+    sh_comp = largest_component_px(shadow, cfg.min_line_area * scale * scale)  # (one labelling for all three)
+    if sh_comp is None:
+        return _with_blobs(labels, tip, None, cfg, scale, blobs)
     sh = extract_line(shadow, trocar, occluder=occ, elliptic_cap=cfg.shadow_ellipse, fov=fov,
-                      cfg=cfg, scale=scale, score=score(CANNULA_SHADOW))
+                      cfg=cfg, scale=scale, score=score(CANNULA_SHADOW), component=sh_comp)
     if sh is None and cfg.light_line and tip is not None and light_tip is not None and fov is not None:
-        sh = shadow_on_light_line(shadow, tip, light_tip, trocar, fov, cfg, scale, occluder=occ)
+        sh = shadow_on_light_line(shadow, tip, light_tip, trocar, fov, cfg, scale, occluder=occ, component=sh_comp)
     if sh is None and cfg.hidden_cap and tip is not None and light_tip is not None:
         # not the cannula: a shadow tip hidden under it is the tip meeting its shadow (the guard's case)
         hidden = (labels == TARGET) | (labels == TARGET_SHADOW)
         if cover is not None:
             hidden |= cover
-        sh = shadow_behind_cover(shadow, tip, light_tip, trocar, hidden, fov, cfg, scale, cannula=can)
+        sh = shadow_behind_cover(shadow, tip, light_tip, trocar, hidden, fov, cfg, scale, cannula=can,
+                                 component=sh_comp)
+    return _with_blobs(labels, tip, sh, cfg, scale, blobs)
+
+
+def _with_blobs(labels: np.ndarray, tip: LineFeature | None, sh: LineFeature | None, cfg: FeatureConfig,
+                scale: float, blobs: bool) -> Features:
+    """The Features of ``tip`` and ``sh``, with the target / target-shadow centroids when ``blobs``."""
     if not blobs:
         return Features(tip, sh, None, None)
     amin = cfg.min_blob_area * scale * scale
-    tgt = blob_centroid(labels == TARGET, amin)
-    tsh = blob_centroid(labels == TARGET_SHADOW, amin)
-    return Features(tip, sh, tgt, tsh)
+    return Features(tip, sh, blob_centroid(labels == TARGET, amin), blob_centroid(labels == TARGET_SHADOW, amin))
 
 
 def target_shadow_region(labels: np.ndarray, point, max_dist_px: float) -> np.ndarray | None:
