@@ -539,3 +539,27 @@ def test_retinal_floor_lies_above_both_light_ray_fits_with_measured_noise():
         ServoConfig(two_fits_max_alt_unc_mm=-1.0).validate()
     # the plain fit already the higher: unchanged
     assert _two_fits_unc(cfg, th, samples, False, plain, unc_p, sigma=0.5) == unc_p
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_endgame_samples_take_the_shadow_beyond_the_target_as_a_sample_at_the_end(on):
+    """Endgame, retinal target, the tip's image on the target and its shadow 14 px beyond it along the light line:
+    with ``endgame_samples`` a light-ray sample at d = 0 (flagged as the endgame's) whose offset lies along the
+    camera ray; without it none. A shadow off the light line gives none either way."""
+    cfg = dataclasses.replace(CFG, endgame_samples=on)
+    v = rcm.tip_offset(JOINTS)
+    end, w1 = v - np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
+    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (-60.0, -45.0, -32.0, -24.0))
+    mem = _shadow_probed_memory(near_end=True, samples=samples, phase="endgame")
+    target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
+    u_t = (target - light) / np.linalg.norm(target - light)
+    _, out = decide(cfg, _obs(tip=tuple(target), shadow=tuple(target + 14.0 * u_t), target=tuple(target),
+                              ts=tuple(target)), mem)
+    assert len(out.samples) == len(samples) + (1 if on else 0)
+    if on:
+        new = out.samples[-1]
+        assert abs(new[3]) < 1e-9 and new[10] == 1.0 and np.linalg.norm(new[4:7]) > 0.0
+    across = np.array([-u_t[1], u_t[0]])
+    _, off = decide(cfg, _obs(tip=tuple(target), shadow=tuple(target + 14.0 * u_t + 10.0 * across),
+                              target=tuple(target), ts=tuple(target)), mem)
+    assert len(off.samples) == len(samples)

@@ -72,6 +72,12 @@ Imperfect perception and robots (measured, not configured):
   ``floating_guard_patience`` — for a floating target, the slide's floor (the light-ray fit's end less the standoff)
   is set aside after this many guarded frames without a new light-ray sample, until the next one: the shadow kept
   asking to descend past a fit whose end lay 0.5 mm too high (episode 69). A retinal target's floor always holds.
+  ``endgame_samples`` — for a retinal target, light-ray samples also in the endgame: with the tip's image on the target
+  (within ``on_ray_px``) and its shadow seen beyond the target shadow along the light line (across it within
+  ``on_ray_px``), the frame is a sample at d = 0 whose offset f3 / k_z lies along the camera ray; β, fitted with the
+  ray, scales it. They are the samples closest to the retina (a shadow that still shows 12–17 px from the tip at 512).
+  They are flagged (the samples' 11th column): the test that the fit's end lies below its samples and the careful
+  fit's off-ray correction error (β's error is in the end's own standard error there) leave them out.
 """
 
 from __future__ import annotations
@@ -167,6 +173,7 @@ class ServoConfig:
     floating_stub_shadow: bool = False  # floating targets: a rim stub's shadow tip counts as seen (retinal: never)
     floating_across_px: float = 0.0  # floating: along_line_samples' across-line bound, near-end radius (px at 1024)
     floating_guard_patience: int = 0  # floating: the floor set aside after this many guarded frames, no sample
+    endgame_samples: bool = False  # retinal: light-ray samples also in the endgame, where the shadow shows on the target
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -247,7 +254,8 @@ class ServoMemory:
     ``A``/``B`` the tip's / shadow's image Jacobians (2×3 row-major, px per mm) once probed;
     ``probes_a``/``probes_b`` the probing moves so far as (dv, dpx); ``prev`` the last frame's
     (tip px, shadow px or None, v mm, joints) and ``prev_dv`` the joint steps (Δr, Δpolar, Δazimuth) commanded then; ``samples``
-    light-ray samples (x, y, z mm, d px); ``goal`` the extrapolated goal (mm, trocar frame).
+    light-ray samples (x, y, z mm, d px, offset o (3, mm per unit β), 1/k_z, the sample's std mm, the tip's std px,
+    1 for an endgame sample); ``goal`` the extrapolated goal (mm, trocar frame).
     """
 
     frame: int = 0
@@ -358,12 +366,16 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
     qkw = dict(quadratic_min_n=10**9) if noisy else dict(quadratic_min_span_px=max(th.wfit, 0.6 * dmax))
     fit = depth.fit_ray_end(S[:, :3], S[:, 3], w, **qkw, **kw)
     # usable only if the samples spread along the ray and its end lies below them (the ray descends to the goal)
-    if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= (S[:, 2] - fit.beta * S[:, 6]).min():
+    # (the endgame's samples, ``endgame_samples``, lie at the end itself, d ≈ 0: not counted in that test)
+    along_ray = S[:, 10] == 0.0 if S.shape[1] > 10 else np.ones(len(S), bool)
+    z_ray = (S[:, 2] - fit.beta * S[:, 6])[along_ray] if fit is not None and along_ray.any() else None
+    if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= z_ray.min():
         return None, math.inf
     stat = cfg.unc_sigmas * float(fit.end_se[2]) if fit.n >= 4 else 0.0  # noise: a few standard errors
     if noisy and cfg.correction_unc > 0.0:
         # careful (noisy or rough): the off-ray corrections β·o carry β's error (B's k_z): this fraction of each, propagated to the end
         sig_c = cfg.correction_unc * S[:, 7] * np.linalg.norm(S[:, 4:7], axis=1)
+        sig_c = np.where(along_ray, sig_c, 0.0)  # (at the end, β·o is the depth measured, β fitted: end_se has its error)
         if float(sig_c.max()) > 0.0:
             fit_c = depth.fit_ray_end(S[:, :3], S[:, 3], w, sample_sigma=np.maximum(sig_c, 1e-9), **qkw, **kw)
             stat = max(stat, cfg.unc_sigmas * float(fit_c.end_se_noise[2]))
@@ -600,22 +612,29 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         if frame is None:  # the shadow's height sensitivity has the wrong sign: probe the shadow again
             B, frame = None, None
             mem = replace(mem, B=None, probes_b=(), probes_b_issued=0)
-    if sh is not None and frame is not None and mem.phase != "endgame":
+    in_endgame = mem.phase == "endgame"
+    if sh is not None and frame is not None and (not in_endgame or (cfg.endgame_samples and retinal)):
         c, m, p, k_z, k_d = frame
         f3 = float((sh - ts) @ u_t)
         f1 = float(e_tip @ _perp(u_t))
-        if (noisy and _on_ray(sh - ts, u_t, settle_px, across, along) and se_sh > cfg.settle_mm * k_z
+        if (not in_endgame and noisy and _on_ray(sh - ts, u_t, settle_px, across, along) and se_sh > cfg.settle_mm * k_z
                 and mem.settle < cfg.settle_max_frames):
             # a light-ray sample is only as good as its shadow: hold still and average a few frames first
             return _hold_still(mem, joints, tip_raw, sh_raw, v)
-        if _on_ray(sh - ts, u_t, th.on_ray, across, along):
+        if in_endgame:
+            # the tip's image on the target, its shadow beyond the target shadow along the light line: a
+            # sample at d ≈ 0 whose offset along the camera ray is f3 / k_z (β fitted with the ray)
+            take = (abs(float((sh - ts) @ _perp(u_t))) <= on_ray_loose and float(np.hypot(*e_tip)) <= on_ray_loose)
+        else:
+            take = _on_ray(sh - ts, u_t, th.on_ray, across, along)
+        if take:
             # the light-ray point seen at the same d lies ≈ −f3/k_z along the camera ray c; k_z is refitted
             # with the ray (β), since B's estimate of it lags. With noise, the sample's std (mm) from the
             # shadow's and the tip's standard errors, and the std of d (px)
             P = v + p * (-f1)
             o = c * f3  # P = ray point + β·o with β = 1/k_z
             s_mm = math.hypot(se_sh / k_z * float(np.linalg.norm(c)), se_tip * float(np.linalg.norm(p)))
-            mem = replace(mem, samples=(mem.samples + ((*P, float(e_tip @ u_t), *o, 1.0 / k_z, s_mm, se_tip),))[
+            mem = replace(mem, samples=(mem.samples + ((*P, float(e_tip @ u_t), *o, 1.0 / k_z, s_mm, se_tip, float(in_endgame)),))[
                 -cfg.max_samples:])
     fit, unc = _ray_fit(cfg, th, mem.samples, careful, fit_tip if model_ok else None, target)
     goal = None
