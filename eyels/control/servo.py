@@ -368,8 +368,9 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
     # usable only if the samples spread along the ray and its end lies below them (the ray descends to the goal)
     # (the endgame's samples, ``endgame_samples``, lie at the end itself, d ≈ 0: not counted in that test)
     along_ray = S[:, 10] == 0.0 if S.shape[1] > 10 else np.ones(len(S), bool)
-    z_ray = (S[:, 2] - fit.beta * S[:, 6])[along_ray] if fit is not None and along_ray.any() else None
-    if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= z_ray.min():
+    if not along_ray.any():  # (only endgame samples left in the window: judge the end by them all)
+        along_ray = np.ones(len(S), bool)
+    if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= (S[:, 2] - fit.beta * S[:, 6])[along_ray].min():
         return None, math.inf
     stat = cfg.unc_sigmas * float(fit.end_se[2]) if fit.n >= 4 else 0.0  # noise: a few standard errors
     if noisy and cfg.correction_unc > 0.0:
