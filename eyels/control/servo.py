@@ -74,7 +74,7 @@ Imperfect perception and robots (measured, not configured):
   asking to descend past a fit whose end lay 0.5 mm too high (episode 69). A retinal target's floor always holds.
   ``endgame_samples`` — for a retinal target, light-ray samples also in the endgame: with the tip's image on the target
   (within ``on_ray_px``) and its shadow seen beyond the target shadow along the light line (across it within
-  ``on_ray_px``), the frame is a sample at d = 0 whose offset f3 / k_z lies along the camera ray; β, fitted with the
+  ``on_ray_px``), the frame is a sample at d ≈ 0 whose offset f3 / k_z lies along the camera ray; β, fitted with the
   ray, scales it. They are the samples closest to the retina (a shadow that still shows 12–17 px from the tip at 512).
   They are flagged (the samples' 11th column): the test that the fit's end lies below its samples and the careful
   fit's off-ray correction error (β's error is in the end's own standard error there) leave them out.
@@ -625,7 +625,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         if in_endgame:
             # the tip's image on the target, its shadow beyond the target shadow along the light line: a
             # sample at d ≈ 0 whose offset along the camera ray is f3 / k_z (β fitted with the ray)
-            take = (abs(float((sh - ts) @ _perp(u_t))) <= on_ray_loose and float(np.hypot(*e_tip)) <= on_ray_loose)
+            take = (_on_ray(sh - ts, u_t, math.inf, on_ray_loose, along_only=True)
+                    and float(np.hypot(*e_tip)) <= on_ray_loose)
         else:
             take = _on_ray(sh - ts, u_t, th.on_ray, across, along)
         if take:
@@ -635,8 +636,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             P = v + p * (-f1)
             o = c * f3  # P = ray point + β·o with β = 1/k_z
             s_mm = math.hypot(se_sh / k_z * float(np.linalg.norm(c)), se_tip * float(np.linalg.norm(p)))
-            mem = replace(mem, samples=(mem.samples + ((*P, float(e_tip @ u_t), *o, 1.0 / k_z, s_mm, se_tip, float(in_endgame)),))[
-                -cfg.max_samples:])
+            row = (*P, float(e_tip @ u_t), *o, 1.0 / k_z, s_mm, se_tip, float(in_endgame))
+            mem = replace(mem, samples=(mem.samples + (row,))[-cfg.max_samples:])
     fit, unc = _ray_fit(cfg, th, mem.samples, careful, fit_tip if model_ok else None, target)
     goal = None
     floor = -math.inf
