@@ -238,3 +238,33 @@ def test_smoothing_auto_follows_the_perception():
     assert learned["robust"]["temporal"]["smooth"] is True and learned["robust"]["enabled"] is True
     payload, _ = make_payload(compose_config(["controller=servo", "robust=on", "perception.noise_px=1"]))
     assert make_controller(payload["controller"]).cfg.temporal.smooth is True
+
+
+def test_a_far_stub_after_the_shadow_was_near_the_tip_is_no_shadow():
+    """Benchmark 269 / 290 (paper × learned): a 12 px tip–shadow gap, then a stub tip 57–63 px away that
+    shadow_align followed into the retina. After a near shadow such a stub is dropped and the guard latched."""
+    ctl = wrapped(need=False, shadow_guard_px=40.0, shadow_guard_latch=True, shadow_guard_stub_px=80.0)
+    m = ctl.init_memory(obs())
+
+    def frame(shadow, stub):
+        return replace(obs(shadow=shadow), info={"shadow_stub": stub})
+
+    near, far = (156.0, 265.0), (170.0, 310.0)  # 11 px and 58 px from the tip (150, 255.5), at 512 px
+    cmd, m = ctl.decide(frame(far, True), m)  # no near shadow before it: a far stub is a shadow
+    assert cmd.phase == "move" and m.inner.calls == 1 and not m.guard_latched and not m.shadow_near
+    cmd, m = ctl.decide(frame(near, False), m)  # near the tip
+    assert cmd.phase == "move" and m.shadow_near
+    cmd, m = ctl.decide(frame(far, True), m)  # dropped: the guard latched turns ΔV down into ΔR out
+    assert cmd.phase == "shadow_guard" and m.guard_latched
+    cmd, m = ctl.decide(frame(far, True), m)  # latched: still none
+    assert cmd.phase == "shadow_guard"
+    cmd, m = ctl.decide(frame(far, False), m)  # a shadow with its cap measured: believed, the latch released
+    assert cmd.phase == "move" and not m.guard_latched
+    # a stub within the bound after a near shadow is kept; the rule off keeps every stub
+    for c, sh in ((ctl, (158.0, 270.0)), (wrapped(need=False, shadow_guard_latch=True), far)):
+        m = c.init_memory(obs())
+        _, m = c.decide(frame(near, False), m)
+        cmd, m = c.decide(frame(sh, True), m)
+        assert cmd.phase == "move" and not m.guard_latched
+    with pytest.raises(ControlConfigError, match="shadow_guard_stub_px"):
+        RobustConfig(shadow_guard_stub_px=-1.0).validate()

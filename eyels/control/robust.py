@@ -83,6 +83,7 @@ class RobustConfig:
     shadow_guard_px: float = 40.0  # shadow pixels this close to the tip, its tip unmeasured: no descent (px at 1024; 0: off)
     shadow_guard_mm: float = 0.1  # ... back out this far instead (ΔR out, mm)
     shadow_guard_latch: bool = False  # ... and keep refusing descents until a shadow tip is measured again
+    shadow_guard_stub_px: float = 0.0  # a stub shadow tip this far from the tip after the shadow was near it: none (px at 1024; 0: off)
 
     def validate(self) -> "RobustConfig":
         if not (isinstance(self.hold_patience, int) and 1 <= self.hold_patience <= 10_000):
@@ -95,6 +96,9 @@ class RobustConfig:
             raise ControlConfigError(f"controller.robust.shadow_guard_px = {self.shadow_guard_px!r}: allowed [0, 500] px")
         if not 0.0 < self.shadow_guard_mm <= 2.0:
             raise ControlConfigError(f"controller.robust.shadow_guard_mm = {self.shadow_guard_mm!r}: allowed (0, 2] mm")
+        if not 0.0 <= self.shadow_guard_stub_px <= 1000.0:
+            raise ControlConfigError(f"controller.robust.shadow_guard_stub_px = {self.shadow_guard_stub_px!r}: "
+                                     "allowed [0, 1000] px (0: off)")
         if self.temporal is not None:
             self.temporal.validate()
         self.degenerate.validate()
@@ -103,7 +107,7 @@ class RobustConfig:
 
 
 _ROBUST_KEYS = ("enabled", "hold_patience", "fov_radius_frac", "rim_margin_px", "shadow_guard_px", "shadow_guard_mm",
-                "shadow_guard_latch", "temporal", "degenerate", "light_control")
+                "shadow_guard_latch", "shadow_guard_stub_px", "temporal", "degenerate", "light_control")
 
 
 def robust_config_from(mapping: Mapping | None) -> tuple[bool | str, RobustConfig]:
@@ -142,7 +146,8 @@ def robust_config_from(mapping: Mapping | None) -> tuple[bool | str, RobustConfi
                        rim_margin_px=float(d.get("rim_margin_px", 16.0)),
                        shadow_guard_px=float(d.get("shadow_guard_px", 40.0)),
                        shadow_guard_mm=float(d.get("shadow_guard_mm", 0.1)),
-                       shadow_guard_latch=bool(d.get("shadow_guard_latch", False)))
+                       shadow_guard_latch=bool(d.get("shadow_guard_latch", False)),
+                       shadow_guard_stub_px=float(d.get("shadow_guard_stub_px", 0.0)))
     cfg.validate()
     if cfg.light.mode == "auto" and enabled is False:
         raise ControlConfigError("light_control=auto needs the robust wrapper: controller.robust.enabled must be "
@@ -314,6 +319,7 @@ class RobustMemory:
     light_moves: int = 0
     light_steps: int = 0
     guard_latched: bool = False  # shadow_guard_latch: the guard fired and no shadow tip was measured since
+    shadow_near: bool = False  # the last frame's shadow (its tip or, unmeasured, its pixels) lay within the guard's reach
     room_tried: bool = False  # light_control.start_room_px: the light's walk for approach room was tried
 
     def __getattr__(self, name):
@@ -348,6 +354,7 @@ class RobustController:
         keeps_stub = getattr(self.inner, "keeps_stub_shadow", None)
         if getattr(self.inner, "own_retina_guard", False) and not (keeps_stub is not None and keeps_stub(obs)):
             obs = without_stub_shadow(obs)  # servo, metric: not visible, as they see it themselves
+        obs, mem = self._far_stub(obs, mem)
         if cfg.temporal is not None:
             obs, filt, events = filter_observation(cfg.temporal, mem.filt, obs)
             mem = replace(mem, filt=filt, rejections=mem.rejections + len(events))
@@ -418,6 +425,31 @@ class RobustController:
             return None
         return (f"{CRAMPED}: from the target towards the light tip {room:.0f} px of view (< {want:.0f} px); "
                 "move the light")
+
+    def _far_stub(self, obs: Observation, mem: RobustMemory) -> tuple[Observation, RobustMemory]:
+        """A stub shadow tip (``info["shadow_stub"]``: placed without its cap) more than ``shadow_guard_stub_px``
+        from the cannula tip, on a frame after the shadow lay within ``shadow_guard_px`` of it (or while the guard
+        is latched), is no shadow: the tip–shadow gap grows with the height, which one frame cannot change that
+        much, so the net saw a far piece of dark (paper × learned, benchmark 269 and 290: a 12 px gap, then a
+        stub 57–63 px away, shadow_align drove V+ into the retina). Latches the guard (with
+        ``shadow_guard_latch``). Also records whether this frame's shadow is near the tip, for the next frame."""
+        cfg = self.cfg
+        if cfg.shadow_guard_stub_px <= 0.0 or cfg.shadow_guard_px <= 0.0 or getattr(self.inner, "own_retina_guard",
+                                                                                    False):
+            return obs, mem
+        reach = scale_px(cfg.shadow_guard_px, obs.size)
+        gap = None
+        if obs.cannula_visible and obs.shadow_visible:
+            gap = float(np.hypot(*(np.asarray(obs.shadow_tip, float) - np.asarray(obs.tip, float))))
+            if (obs.info.get("shadow_stub") and (mem.shadow_near or mem.guard_latched)
+                    and gap > scale_px(cfg.shadow_guard_stub_px, obs.size)):
+                info = {**obs.info, "far_stub_px": gap}
+                obs = replace(obs, shadow_tip=None, shadow_dir=None, info=info)
+                mem = replace(mem, guard_latched=mem.guard_latched or cfg.shadow_guard_latch)
+                gap = None
+        if gap is None:
+            gap = obs.info.get("shadow_gap_px")
+        return obs, replace(mem, shadow_near=gap is not None and gap <= reach)
 
     def _shadow_guard(self, obs: Observation, cmd: Command, latched: bool = False) -> Command:
         """No descent while shadow pixels touch the tip and the shadow's tip is not measured.
