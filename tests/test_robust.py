@@ -268,3 +268,34 @@ def test_a_far_stub_after_the_shadow_was_near_the_tip_is_no_shadow():
         assert cmd.phase == "move" and not m.guard_latched
     with pytest.raises(ControlConfigError, match="shadow_guard_stub_px"):
         RobustConfig(shadow_guard_stub_px=-1.0).validate()
+
+
+def test_a_shadow_beside_the_cannula_while_waiting_for_it_is_a_degenerate_light():
+    """Benchmark 321 (paper × learned): the light line 15° off the cannula's, shadow pixels beside the cannula
+    20–34 px (at 512) from the tip and no shadow tip while the paper descended blindly to enable it: contact."""
+    on = DegenerateConfig(beside_px=80.0)
+
+    def frame(gap, light=(450.0, 335.5)):  # light 80 px off the horizontal cannula line, 300 px ahead: sine 0.26
+        return replace(obs(shadow=None, light=light), info={"shadow_gap_px": gap})
+
+    assert degenerate_reason(frame(12.0), DegenerateConfig(), need=True, esp=True, waiting=True) is None  # 0.26 > 0.25
+    why = degenerate_reason(frame(12.0), on, need=True, esp=True, waiting=True)
+    assert why and why.startswith("degenerate light") and "beside the cannula 12.0 px" in why
+    assert degenerate_reason(frame(12.0), on, need=True, esp=True, waiting=False) is None  # mid-approach: the guard's
+    assert degenerate_reason(frame(50.0), on, need=True, esp=True, waiting=True) is None  # 100 px at 1024 > 80
+    assert degenerate_reason(frame(None), on, need=True, esp=True, waiting=True) is None  # no shadow pixels
+    assert degenerate_reason(frame(12.0, light=(450.0, 455.5)), on, need=True, esp=True, waiting=True) is None  # 0.62
+    with pytest.raises(ControlConfigError, match="beside_px"):
+        DegenerateConfig(beside_px=-1.0).validate()
+
+    class Waiting(Stub):
+        def waits_for_shadow(self, m):
+            return True
+
+    ctl = RobustController(Waiting(need=False), RobustConfig(temporal=TemporalConfig(smooth=False), degenerate=on))
+    m = ctl.init_memory(obs())
+    cmds = []
+    for _ in range(3):
+        cmd, m = ctl.decide(frame(12.0), m)
+        cmds.append(cmd)
+    assert [c.abort is None for c in cmds] == [True, True, False] and "beside the cannula" in cmds[-1].abort

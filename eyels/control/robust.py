@@ -4,7 +4,9 @@
 :func:`eyels.control.make_controller` when ``controller.robust.enabled`` is true). Per frame:
 
 1. **Gate** the tip and shadow-tip keypoints (:mod:`eyels.perception.temporal`): a jump larger than
-   the last commands can explain is treated as missing this frame.
+   the last commands can explain is treated as missing this frame; so is, for controllers without their own
+   retina guard (paper), a stub shadow tip far from the tip right after the shadow lay at the tip
+   (``shadow_guard_stub_px``: the gap follows the height, which one frame cannot change that much).
 2. **Hold** (no motion at all) while the cannula is missing, or while the cannula shadow is missing
    and the inner controller *needs* it now (:func:`needs_shadow`); after ``hold_patience`` frames in a
    row: abort, outcome ``lost``, with the reason. The inner controller does not see a held frame.
@@ -58,6 +60,9 @@ class DegenerateConfig:
     at_target: bool = True  # check the configuration at the target on the first frame (hand marks only)
     esp_min_deg: float = 2.0  # p_esp users: shadow line within this of l_lp→t is ill-defined
     patience: int = 3  # frames in a row before the runtime checks fire
+    beside_px: float = 0.0  # waiting for the shadow: its pixels this close to the tip, no tip, sine below beside_max_sin:
+    #                         it hides under the cannula (px at 1024; 0: off)
+    beside_max_sin: float = 0.5
 
     def validate(self) -> "DegenerateConfig":
         if not 0.0 <= self.min_sin < 1.0:
@@ -65,6 +70,10 @@ class DegenerateConfig:
         if not 0.0 <= self.esp_min_deg < 45.0:
             raise ControlConfigError(f"controller.robust.degenerate.esp_min_deg = {self.esp_min_deg!r}: "
                                      "allowed [0, 45) deg")
+        if not 0.0 <= self.beside_px <= 500.0:
+            raise ControlConfigError(f"controller.robust.degenerate.beside_px = {self.beside_px!r}: allowed [0, 500] px (0: off)")
+        if not 0.0 <= self.beside_max_sin <= 1.0:
+            raise ControlConfigError(f"controller.robust.degenerate.beside_max_sin = {self.beside_max_sin!r}: allowed [0, 1]")
         if not (isinstance(self.patience, int) and 1 <= self.patience <= 1000):
             raise ControlConfigError(f"controller.robust.degenerate.patience = {self.patience!r}: allowed [1, 1000]")
         return self
@@ -274,12 +283,18 @@ def target_degenerate(obs: Observation, cfg: DegenerateConfig, esp: bool) -> str
     return None
 
 
-def degenerate_reason(obs: Observation, cfg: DegenerateConfig, need: bool, esp: bool) -> str | None:
+def degenerate_reason(obs: Observation, cfg: DegenerateConfig, need: bool, esp: bool,
+                      waiting: bool = False) -> str | None:
     """One frame's runtime check (cannula visible; ``need``: the inner controller needs the missing
-    shadow now): None, or why the light is degenerate now."""
+    shadow now; ``waiting``: it moves blindly until one shows): None, or why the light is degenerate now.
+
+    ``beside_px`` (while waiting): shadow pixels (``info["shadow_gap_px"]``) that close to the tip with no
+    shadow tip, the light line within ``beside_max_sin`` of the cannula's: the shadow is there but its tip
+    hides under the cannula, however far the tip descends (paper × learned, benchmark 321: sine 0.26, pixels
+    20–34 px from the tip at 512 down to contact)."""
     tip = obs.tip
     if not obs.shadow_visible:
-        if not need:  # (a shadow not seen yet: the at-target check judged the light; the tip is on its way)
+        if not (need or waiting):  # (a shadow not seen yet: the at-target check judged the light; the tip is on its way)
             return None
         s, c = light_sine(tip, obs.light_tip, obs.trocar)
         if s < cfg.min_sin and c > 0.0:
@@ -287,6 +302,12 @@ def degenerate_reason(obs: Observation, cfg: DegenerateConfig, need: bool, esp: 
             return (f"{DEGENERATE}: the cannula shadow is missing and the light tip lies {d:.1f} px from the cannula's "
                     f"image line ({math.degrees(math.asin(s)):.1f}° seen from the tip): the shadow hides under the "
                     "cannula")
+        gap = obs.info.get("shadow_gap_px")
+        if (waiting and cfg.beside_px > 0.0 and gap is not None and gap <= scale_px(cfg.beside_px, obs.size)
+                and s < cfg.beside_max_sin and c > 0.0):
+            return (f"{DEGENERATE}: the cannula shadow shows beside the cannula {gap:.1f} px from the tip without its "
+                    f"tip ({math.degrees(math.asin(s)):.1f}° between the light line and the cannula's): it hides "
+                    "under the cannula")
         return None
     if esp and cfg.esp_min_deg > 0.0:
         lp, t = obs.light_tip, obs.target
@@ -388,8 +409,8 @@ class RobustController:
                 why = target_degenerate(obs, dcfg, esp)
                 if why:
                     return self._degenerate(mem, why, moved=False)
-            why = degenerate_reason(obs, dcfg, need or (not obs.shadow_visible and waits_for_shadow(self.inner, mem.inner)),
-                                    esp)
+            waiting = not obs.shadow_visible and waits_for_shadow(self.inner, mem.inner)
+            why = degenerate_reason(obs, dcfg, need or waiting, esp, waiting=waiting)
             n = mem.degenerate_frames + 1 if why else 0
             mem = replace(mem, degenerate_frames=n)
             if why and n >= dcfg.patience:
