@@ -12,7 +12,7 @@ shadow_guard_mm: 0.1        # ... by this much (ΔR out, mm)
 shadow_guard_latch: true    # ... and refuse descents until a shadow tip is measured again (paper × learned 200: 18 contacts -> 0, RESULTS)
 shadow_guard_stub_px: 80.0  # a stub shadow tip (placed without its cap) this far from the tip, on a frame after the shadow
                             # lay within shadow_guard_px of it or while the guard is latched: no shadow, the guard latched
-                            # (px at 1024; 0: off; paper x learned benchmark 269, 290: contact -> lost, RESULTS)
+                            # (px at 1024; 0: off; paper x learned 500: 269, 290 contact -> stuck, no landing changed, RESULTS)
 temporal:                   # eyels.perception.temporal.TemporalConfig
   enabled: true
   slack_px: 12.0            # jitter allowed on top of what the last commands explain (px at 1024)
