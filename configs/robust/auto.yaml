@@ -37,8 +37,8 @@ degenerate:                 # eyels.control.robust.DegenerateConfig
   at_target: true           # first frame: check the configuration at the target from the hand marks
   esp_min_deg: 2.0          # p_esp controllers (paper): shadow line within this of l_lp→t: ill-defined
   patience: 3               # frames in a row before a runtime check fires
-  beside_px: 0.0            # waiting for the shadow (the paper's enabling shadow): its pixels this close to the tip with
+  beside_px: 80.0           # waiting for the shadow (the paper's enabling shadow): its pixels this close to the tip with
                             # no shadow tip, the light line within beside_max_sin of the cannula's: it hides under the
-                            # cannula (px at 1024; 0: off; 80 stops paper x learned benchmark 321 at 1.9 mm instead of its
-                            # contact, RESULTS; not measured on a full run, so off)
+                            # cannula (px at 1024; 0: off; paper x learned 500: 321 contact -> lost at 1.9 mm, no landing
+                            # changed, RESULTS)
   beside_max_sin: 0.5

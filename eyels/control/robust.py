@@ -13,7 +13,10 @@
 3. **Degenerate light** (paper Fig. 9; :func:`degenerate_reason`): the light tip's image on the
    cannula's image line, seen from the target (first frame, from the hand marks) or from the tip
    (while a needed shadow is missing, or one the inner controller waits for: :func:`waits_for_shadow`), or — for controllers using p_esp — the shadow
-   line within ``esp_min_deg`` of l_lp→t: abort with ``degenerate light: ...``. With
+   line within ``esp_min_deg`` of l_lp→t, or — while the inner controller waits for its shadow — shadow
+   pixels within ``beside_px`` of the tip with no shadow tip and the light line within ``beside_max_sin`` of
+   the cannula's (the shadow shows beside the cannula, its tip hidden under it): abort with
+   ``degenerate light: ...``. With
    ``light_control.mode = auto`` the cannula first backs out ``retract_mm`` (mid-approach only), then
    the closed loop calls :meth:`RobustController.recover`, which moves the light probe
    (:func:`eyels.light.reposition`), re-takes the hand marks and restarts the inner controller.
