@@ -192,6 +192,8 @@ def test_every_config_composes():
     assert c.controller.floating_across_px > c.controller.on_ray_px and c.controller.floating_guard_patience > 0
     assert c.controller.waypoint_max_frac < compose_config(["controller=servo"]).controller.waypoint_max_frac
     assert c.controller.robust.light_control.start_room_px > 0 and c.controller.robust.light_control.mode == "auto"
+    assert c.controller.retinal_stub_px > 0 and c.perception.features.stub_ellipse
+    assert compose_config(["controller=servo"]).controller.retinal_stub_px == 0
     from eyels.closed_loop import make_payload
 
     make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)

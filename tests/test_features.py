@@ -113,6 +113,35 @@ def test_a_stub_cut_by_the_rim_behind_its_cap(ang):
     assert _line_from_stub(m, *np.nonzero(m), None, fov, FeatureConfig(rim_stubs=True), 0.5) is not None
 
 
+def _fixture_cases(name: str, image_key: str) -> list:
+    """(image path, case) of each case in ``tests/fixtures/<name>``, a JSON file with a ``cases`` list."""
+    import json
+    from pathlib import Path
+    here = Path(__file__).parent / "fixtures"
+    meta = json.loads((here / name).read_text())
+    return [(here / c[image_key], c) for c in meta["cases"]]
+
+
+@pytest.mark.parametrize("path,case", _fixture_cases("truth_shadow_stubs.json", "labels"), ids=lambda x: getattr(x, "stem", ""))
+def test_a_shadow_stub_is_centred_by_the_ellipse_of_its_cap(path, case):
+    """The renderer's exact labels where the cannula shadow enters the view as a rim stub (benchmark 55, 441,
+    453: retinal targets 20–35 px inside the rim at 512). The circle through the stub's cap puts the tip 2.6 px
+    behind the exact one; ``stub_ellipse`` centres it by the ellipse of its cap's front half, as the band fit does."""
+    lab = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    gt = np.array(case["gt_shadow_tip"])
+
+    def shadow(**kw):
+        f = extract_features(lab, np.array(case["trocar"]), fov=tuple(case["fov"]), blobs=False,
+                             cfg=FeatureConfig(rim_stubs=True, light_line=True, **kw),
+                             light_tip=np.array(case["light_tip"]))
+        assert f.shadow is not None and f.shadow.stub and f.shadow.stub_kind == "rim"
+        return f.shadow
+
+    assert np.linalg.norm(shadow().tip - gt) > 2.0
+    assert np.linalg.norm(shadow(stub_ellipse=True).tip - gt) < 0.5
+    assert np.allclose(shadow(stub_ellipse=True, shadow_ellipse=False).tip, shadow(shadow_ellipse=False).tip)
+
+
 def test_shadow_direction_from_its_edges_where_the_rim_cuts_the_band_obliquely():
     """A shadow band entering the view at 40° to the rim's normal: the PCA of its pixels tilts (the rim cuts one
     edge shorter), the two-edge fit does not."""
@@ -156,6 +185,7 @@ def test_a_cap_cut_at_its_centre_by_the_rim_is_placed_on_the_light_line(ang, ins
                             light_tip=light).shadow is None
     f = extract_features(lab, trocar, fov=fov, cfg=on, blobs=False, light_tip=light)
     assert f.shadow is not None and f.shadow.stub and np.linalg.norm(f.shadow.tip - s) < 1.0
+    assert f.shadow.stub_kind in ("light_line", "light_line_cap")
     assert extract_features(lab, trocar, fov=fov, cfg=on, blobs=False).shadow is None  # no light tip marked
     off_line = light + 60.0 * np.array([-w[1], w[0]])
     assert extract_features(lab, trocar, fov=fov, cfg=on, blobs=False, light_tip=off_line).shadow is None
@@ -199,7 +229,7 @@ def test_a_cap_hidden_in_the_target_shadow_is_placed_on_the_light_line(ang, rel,
     merged = (lab == CANNULA_SHADOW) | blob
     region = cv2.dilate(blob.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     g = shadow_behind_cover(merged, f.tip, light, trocar, region, fov, on)  # the fallback itself, in every case
-    assert g is not None and g.stub and np.linalg.norm(g.tip - s) < 1.0
+    assert g is not None and g.stub and g.stub_kind == "hidden_cap" and np.linalg.norm(g.tip - s) < 1.0
     assert shadow_behind_cover(merged, f.tip, light, trocar, np.zeros_like(blob), fov, on) is None
     # never under the cannula: a shadow tip hidden there is the tip meeting its shadow (left to the guard)
     assert shadow_behind_cover(merged, f.tip, light, trocar, region, fov, on, cannula=region) is None
@@ -321,13 +351,13 @@ def test_a_stub_shadow_is_present_for_the_paper_and_absent_for_depth_controllers
 
     marks = HandMarks(np.array([1.0, 2.0]), np.array([3.0, 4.0]), np.array([5.0, 6.0]), np.array([-200.0, 256.0]))
     line = LineFeature(np.array([100.0, 200.0]), np.array([1.0, 0.0]), 12.0, 500, 0.3)
-    stub = LineFeature(np.array([60.0, 300.0]), np.array([0.0, -1.0]), 20.0, 400, 0.4, stub=True)
+    stub = LineFeature(np.array([60.0, 300.0]), np.array([0.0, -1.0]), 20.0, 400, 0.4, stub=True, stub_kind="rim")
     obs = observation_from_features(Features(line, stub, None, None), marks, 512)
-    assert obs.shadow_visible and obs.info["shadow_stub"] is True
+    assert obs.shadow_visible and obs.info["shadow_stub"] is True and obs.info["shadow_stub_kind"] == "rim"
     bare = without_stub_shadow(obs)
     assert not bare.shadow_visible and bare.cannula_visible
     full = observation_from_features(Features(line, line, None, None), marks, 512)
-    assert without_stub_shadow(full) is full
+    assert without_stub_shadow(full) is full and full.info["shadow_stub_kind"] == ""
 
 
 @pytest.fixture(scope="module")
@@ -362,15 +392,7 @@ def test_gt_masks_to_keypoints_within_1px(rendered):
     assert np.median(sh_err) < 0.7 and np.mean(sh_err < 1.0) >= 0.7 and sh_err.max() < 2.5, np.round(sh_err, 2)
 
 
-def _merged_cases():
-    import json
-    from pathlib import Path
-    here = Path(__file__).parent / "fixtures"
-    meta = json.loads((here / "net_cannula_merged.json").read_text())
-    return [(here / c["mask"], c) for c in meta["cases"]]
-
-
-@pytest.mark.parametrize("path,case", _merged_cases(), ids=lambda x: getattr(x, "stem", ""))
+@pytest.mark.parametrize("path,case", _fixture_cases("net_cannula_merged.json", "mask"), ids=lambda x: getattr(x, "stem", ""))
 def test_a_cannula_tip_merged_with_its_shadow_is_found_on_the_shaft(path, case):
     # the shipped net's cannula masks where the tip meets its shadow: a lobe on the cap; the band's cap fit
     # gives no tip (a hold in the closed loop) or one several px off with a radius too large; the shaft's centre

@@ -387,6 +387,30 @@ def test_floating_stub_shadow_counts_for_floating_targets_only(on):
     assert seen == [on]
 
 
+def test_a_retinal_targets_rim_stub_counts_by_the_target_shadow_away_from_the_tip_with_the_option():
+    """Benchmark 55 / 441 / 453: a retinal target 20–35 px (at 512) inside the rim, where the shadow's band leaves
+    the view right behind its cap. With ``retinal_stub_px`` a rim stub counts while it lies that near the target
+    shadow and that far from the cannula tip (nearer the tip the cannula covers part of its cap; far from the
+    target shadow it is the shadow entering the view; a stub on the light line is no cap fit)."""
+    from eyels.control.servo import keeps_stub_shadow
+
+    base = _obs(tip=(200.0, 250.0), shadow=(255.0, 285.0), ts=(260.0, 280.0))  # 7 px from ts, 65 from the tip
+    rim = dataclasses.replace(base, info={"shadow_stub": True, "shadow_stub_kind": "rim"})
+    near_tip = dataclasses.replace(rim, tip=np.array([240.0, 275.0]))  # 18 px from the tip at 512: 36 at 1024
+    far_ts = dataclasses.replace(rim, shadow_tip=np.array([300.0, 330.0]))  # 64 px from ts at 512
+    on_line = dataclasses.replace(rim, info={"shadow_stub": True, "shadow_stub_kind": "light_line"})
+    off = dataclasses.replace(CFG, floating_stub_shadow=True)
+    on = dataclasses.replace(off, retinal_stub_px=60.0)
+    assert keeps_stub_shadow(off, rim) is False and keeps_stub_shadow(on, rim) is True
+    assert not any(keeps_stub_shadow(on, o) for o in (near_tip, far_ts, on_line))
+    _, mem = decide(on, rim, _probed_memory())
+    assert mem.shadow_seen is True
+    _, mem = decide(on, on_line, _probed_memory())
+    assert mem.shadow_seen is False
+    with pytest.raises(ValueError, match="retinal_stub_px"):
+        dataclasses.replace(CFG, retinal_stub_px=-1.0).validate()
+
+
 @pytest.mark.parametrize("px", [0.0, 16.0])
 def test_floating_across_px_widens_the_across_line_bound_for_floating_targets_only(px):
     # a segmenter's keypoints: the tip on the target, its shadow on the light line's depth but 7 px (at 512)

@@ -69,7 +69,8 @@ tight_samples: false       # true: the tight sample threshold also without noise
 floating_endgame: false    # floating: a shadow lost on the light ray (on the target shadow) ends on the joints (endgame) at any tip-shadow gap
 along_line_samples: false  # true: the tight sample (and arrival) threshold on the shadow's along-line error only; across the line within on_ray_px
 probe_missing_axes: false  # true: shadow probes keep the moves that showed the shadow and probe the axes they miss
-floating_stub_shadow: false # true: for a floating target a rim stub's shadow tip counts as seen (retinal: never)
+floating_stub_shadow: false # true: for a floating target a rim stub's shadow tip counts as seen
+retinal_stub_px: 0.0       # > 0: for a retinal target too, within this of the target shadow and this far from the cannula tip (px at 1024; 0: never)
 floating_across_px: 0.0     # floating, with along_line_samples: a sample's across-line bound, and the near-end radius (px at 1024; 0: on_ray_px)
 floating_guard_patience: 0  # floating: the slide's floor set aside after this many guarded frames since the last sample (0: never)
 endgame_samples: false      # retinal: light-ray samples also in the endgame (the shadow still seen beyond the target shadow); in servo_learned_calibrated on 500: retinal 0.2211 -> 0.2074 mm, one landing fewer (docs/RESULTS.md)

@@ -24,6 +24,10 @@
 #   (at 1024) of view lie from the target towards it (controller.robust.light_control.start_room_px), and the ray
 #   acquired at most half-way to the light tip (controller.waypoint_max_frac: nearer, the cannula tip sits by the
 #   light's glow at the rim, where the net loses it).
+# - for a retinal target by the rim, where the shadow's band leaves the view behind its cap, a rim stub's shadow
+#   tip counted as seen within 60 px (at 1024) of the target shadow and 60 px or more from the cannula tip
+#   (controller.retinal_stub_px), its tip centred by the ellipse of its cap (perception.features.stub_ellipse, retinal
+#   targets only: the circle's centre lay 2.6 px at 512 behind the exact tip).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -37,8 +41,11 @@ perception:
   features:
     shadow_dir_edges: false  # the bias is subtracted along the shadow's direction: as in the measured 500-target run
     shaft_cap_fit: true
+    stub_ellipse: true
   floating_features:
     min_partial_arc_deg: 20.0
+    stub_ellipse: false  # measured with it for floating stubs too: mean |dz| 0.0443 -> 0.0415 mm (two outliers mended,
+                         # 67 of 122 changed landings worse, median 0.0281 -> 0.0299), on exact masks 0.0226 -> 0.0246
     hidden_cap: false  # perception=learned's hidden-cap shadow tip (2026-12-22) was measured with the paper's controller
                        # only; with it servo (which counts a floating target's stub as seen) changes benchmark episode 15
 controller:
@@ -50,6 +57,7 @@ controller:
   floating_across_px: 16.0
   floating_guard_patience: 20
   waypoint_max_frac: 0.5
+  retinal_stub_px: 60.0
   robust:
     light_control:
       start_room_px: 100.0

@@ -63,8 +63,17 @@ Imperfect perception and robots (measured, not configured):
   probing began again, so a shadow a segmenter loses now and then ran out of probes. With the option the
   recorded moves are kept (the last six) and the next probe goes along the first axis none of them covers.
   ``floating_stub_shadow`` — for a floating target a rim stub's shadow tip counts as seen (for a retinal
-  one never: its 1–4 px bias puts the extrapolated retina too low). The floating target's shadow near the
-  view's rim is where the slide must hold the shadow, and there only a stub is seen.
+  one not by this option: its 1–4 px bias puts the extrapolated retina too low). The floating target's shadow
+  near the view's rim is where the slide must hold the shadow, and there only a stub is seen.
+  ``retinal_stub_px`` — for a retinal target 20–35 px (at 512) inside the rim the shadow's band leaves the view
+  right behind its cap, and the slide cycled for 1500 frames between a pose with the shadow short of the target
+  shadow and one with a stub there, not seen (benchmark 55, 441, 453, on exact masks too). With the option (and
+  ``perception.features.stub_ellipse``, which takes the stub's bias away) a retinal target's rim stub (placed
+  from its cap, not on the light line: those were 12–16 px off on benchmark 301) counts while it lies within
+  that distance (px at 1024) of the target shadow, the slide's goal, and at least that far from the cannula
+  tip. Nearer the tip the cannula covers part of its cap (the stub's tip 3–13 px off on those episodes); far
+  from the target shadow a stub is the shadow entering the view, where the net's stubs are up to 19 px off
+  (benchmark 33, 132, 199, 321, 170–425 px from the target shadow at 512).
   ``floating_across_px`` — for a floating target, with ``along_line_samples``, the across-line bound (px at 1024)
   instead of ``on_ray_px`` (and the near-end test's radius, if larger): with the tip on the light line, a
   segmenter's shadow 7 px (at 512) across it left every frame unsampled and the slide still (benchmark episodes
@@ -170,7 +179,8 @@ class ServoConfig:
     floating_endgame: bool = False  # floating: a shadow lost on the light ray ends on the joints (endgame), at any gap
     along_line_samples: bool = False  # the tight sample threshold on the shadow's along-line error only (across: on_ray_px)
     probe_missing_axes: bool = False  # shadow probes: keep the moves that showed it, probe the axes they miss
-    floating_stub_shadow: bool = False  # floating targets: a rim stub's shadow tip counts as seen (retinal: never)
+    floating_stub_shadow: bool = False  # floating targets: a rim stub's shadow tip counts as seen
+    retinal_stub_px: float = 0.0  # retinal targets: ... within this of the target shadow, this far from the tip (px at 1024; 0: never)
     floating_across_px: float = 0.0  # floating: along_line_samples' across-line bound, near-end radius (px at 1024)
     floating_guard_patience: int = 0  # floating: the floor set aside after this many guarded frames, no sample
     endgame_samples: bool = False  # retinal: light-ray samples also in the endgame, where the shadow shows on the target
@@ -195,6 +205,8 @@ class ServoConfig:
         check(0.0 < self.tol_mm <= 0.5, "controller.tol_mm", self.tol_mm, "(0, 0.5] mm")
         check(0 <= self.floating_guard_patience <= 10_000, "controller.floating_guard_patience",
               self.floating_guard_patience, "[0, 10000] frames (0: never)")
+        check(0.0 <= self.retinal_stub_px <= 200.0, "controller.retinal_stub_px", self.retinal_stub_px,
+              "[0, 200] px at 1024 (0: a retinal target's stub is never seen)")
         check(0.0 <= self.floating_across_px <= 200.0, "controller.floating_across_px", self.floating_across_px,
               "[0, 200] px at 1024 (0: on_ray_px)")
         check(0.0 <= self.min_clearance_mm <= self.standoff_mm or self.min_clearance_mm == 0.0,
@@ -446,10 +458,22 @@ def _limit_descent(dv: np.ndarray, max_down: float) -> np.ndarray:
 
 
 def keeps_stub_shadow(cfg: ServoConfig, obs: Observation) -> bool:
-    """Does servo take a rim stub's shadow tip (``obs.info["shadow_stub"]``) as seen: only with
-    ``floating_stub_shadow`` and a floating target (its marks apart), never for a retinal one."""
-    return (cfg.floating_stub_shadow and obs.target is not None and obs.target_shadow is not None
-            and not marks_retinal(obs.target, obs.target_shadow, obs.size, cfg.retinal_px))
+    """Does servo take a rim stub's shadow tip (``obs.info["shadow_stub"]``) as seen: with
+    ``floating_stub_shadow`` for a floating target (its marks apart); for a retinal one with
+    ``retinal_stub_px`` > 0, a rim stub (its cap's fit) while it lies within that distance of the target shadow
+    and at least that far from the cannula tip."""
+    if obs.target is None or obs.target_shadow is None:
+        return False
+    if not marks_retinal(obs.target, obs.target_shadow, obs.size, cfg.retinal_px):
+        return cfg.floating_stub_shadow
+    if cfg.retinal_stub_px <= 0.0 or obs.tip is None or obs.shadow_tip is None:
+        return False
+    if obs.info.get("shadow_stub_kind") != "rim":
+        return False  # placed on the light line, not from its cap: 12–16 px off on benchmark 301
+    r = scale_px(cfg.retinal_stub_px, obs.size)
+    sh = obs.shadow_tip
+    return (math.hypot(sh[0] - obs.target_shadow[0], sh[1] - obs.target_shadow[1]) <= r
+            and math.hypot(sh[0] - obs.tip[0], sh[1] - obs.tip[1]) >= r)
 
 
 def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Command, ServoMemory]:

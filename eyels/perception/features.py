@@ -33,7 +33,9 @@ the centre of the circle that best fits its boundary against visible background 
 point triples), accepted only if that circle's arc spans ``stub_min_arc_deg``; its direction is the arc's
 mid-direction (the cap is symmetric about the line). ``rim_stubs``: off in the library default (the
 segmenter's keypoint figures), on in ``perception=learned`` (a shadow there is seen, and the paper's blind
-insertion must stop); on ground-truth masks such a tip lies 1–4 px behind the true one.
+insertion must stop); on ground-truth masks such a tip lies 1–4 px behind the true one (the shadow's cap is no
+circle). With ``stub_ellipse`` a shadow stub's centre is refined by the ellipse of step 4 (on exact masks of
+benchmark frames: 2.6 px off → 0.04–0.3 px).
 
 A shadow whose cap the rim cuts near its centre has neither a band fit nor a stub. With ``light_line``
 (and the hand-marked light-probe tip) its tip is then where the band's centre line crosses the image line
@@ -91,6 +93,7 @@ class FeatureConfig:
     stub_inlier_px: float = 2.0  # ... boundary points this close to the cap circle are its arc (px at 1024)
     stub_min_arc_deg: float = 150.0  # ... which must span this much angle
     stub_max_len: float = 3.0  # ... and the whole component lies within this many cap radii of the tip
+    stub_ellipse: bool = False  # ... a shadow stub's tip from the ellipse through its cap's front half (else: circle)
     shadow_dir_edges: bool = False  # the shadow's direction from its band's two edges (else: PCA of its pixels)
     min_edge_points: int = 5  # ... boundary points an edge needs to count
     light_line: bool = False  # a rim-cut shadow cap: its tip where the band meets the line light tip → cannula tip
@@ -127,7 +130,9 @@ class FeatureConfig:
 @dataclass(frozen=True)
 class LineFeature:
     """A line object's tip (col, row) px, unit direction towards the tip, half-width px, cap fit;
-    ``stub``: placed from a rim stub's cap alone (1–4 px behind the true tip)."""
+    ``stub``: placed without its cap's full fit, ``stub_kind`` how: ``rim`` (a rim stub's cap alone, 1–4 px behind
+    the true tip), ``light_line`` (the band on the light line), ``light_line_cap`` (a cap with no band, centred on
+    the light line), ``hidden_cap`` (a hidden cap: the band on the light line)."""
 
     tip: np.ndarray
     direction: np.ndarray
@@ -135,6 +140,7 @@ class LineFeature:
     area: int
     residual: float
     stub: bool = False
+    stub_kind: str = ""
 
 
 @dataclass(frozen=True)
@@ -349,7 +355,7 @@ def extract_line(mask: np.ndarray, trocar: np.ndarray, *, occluder: np.ndarray |
         if shaft is not None and (out is None or abs(out.half_width - shaft[2]) > cfg.shaft_width_tol * shaft[2]):
             out = _cap_on_shaft(comp, xy, shaft, occluder, fov, cfg, scale) or out
     if out is None and cfg.rim_stubs and fov is not None:
-        out = _line_from_stub(comp, rows, cols, occluder, fov, cfg, scale)
+        out = _line_from_stub(comp, rows, cols, occluder, fov, cfg, scale, elliptic_cap)
     return out
 
 
@@ -416,18 +422,7 @@ def _line_from_band(comp, xy, axis, occluder, elliptic_cap, fov, cfg, scale, sco
         centre, r, res = fit_circle(bp_all[sel])
         partial = False
     if elliptic_cap and not partial:
-        # the shadow's cap is a conic section of the light's cone around the tip, not a circle:
-        # a direct least-squares ellipse on the front half (±90°) of the cap locates its centre
-        d = bp_all - centre
-        rho = np.hypot(d[:, 0], d[:, 1])
-        cosang = (d @ u) / np.maximum(rho, 1e-9)
-        sel = (rho > 0.5 * r) & (rho < 1.6 * r) & (cosang > 0.0)
-        side = (d[:, 0] * u[1] - d[:, 1] * u[0]) / np.maximum(rho, 1e-9)
-        if sel.sum() >= cfg.min_cap_points and side[sel].min() < -0.8 and side[sel].max() > 0.8:
-            (ex, ey), (ea, eb), _ = cv2.fitEllipseDirect(bp_all[sel].astype(np.float32))
-            ec = np.array([ex, ey])
-            if np.linalg.norm(ec - centre) < 0.5 * r and 1.2 * r < min(ea, eb) and max(ea, eb) < 4 * r:
-                centre = ec
+        centre = _ellipse_centre(bp_all, centre, u, r, cfg)
     # the band behind the cap must be there: a stub cut by the rim has no reliable line
     sb = (xy - centre) @ u
     if np.count_nonzero((sb < -0.2 * r) & (sb > -1.2 * r)) < 1.0 * r * r:
@@ -439,6 +434,23 @@ def _line_from_band(comp, xy, axis, occluder, elliptic_cap, fov, cfg, scale, sco
     if elliptic_cap and cfg.shadow_dir_edges:
         u = _edge_direction(comp, centre, r, u, occluder, fov, cfg)
     return LineFeature(tip=centre, direction=u.copy(), half_width=r, area=len(xy), residual=res)
+
+
+def _ellipse_centre(bp: np.ndarray, centre: np.ndarray, u: np.ndarray, r: float, cfg: FeatureConfig) -> np.ndarray:
+    """The shadow's cap is a conic section of the light's cone around the tip, not a circle: the centre of a
+    direct least-squares ellipse through the cap's front half (±90° of ``u`` about the circle fit's ``centre``,
+    radius ``r``), where it is plausible; else ``centre``. ``bp``: the cap's boundary points (col, row) px."""
+    d = bp - centre
+    rho = np.hypot(d[:, 0], d[:, 1])
+    cosang = (d @ u) / np.maximum(rho, 1e-9)
+    sel = (rho > 0.5 * r) & (rho < 1.6 * r) & (cosang > 0.0)
+    side = (d[:, 0] * u[1] - d[:, 1] * u[0]) / np.maximum(rho, 1e-9)
+    if sel.sum() >= cfg.min_cap_points and side[sel].min() < -0.8 and side[sel].max() > 0.8:
+        (ex, ey), (ea, eb), _ = cv2.fitEllipseDirect(bp[sel].astype(np.float32))
+        ec = np.array([ex, ey])
+        if np.linalg.norm(ec - centre) < 0.5 * r and 1.2 * r < min(ea, eb) and max(ea, eb) < 4 * r:
+            return ec
+    return centre
 
 
 def _shaft_line(xy: np.ndarray, axis: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -539,9 +551,11 @@ def _tip_acceptable(centre: np.ndarray, res: float, shape: tuple[int, int], fov,
 
 
 def _line_from_stub(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, occluder: np.ndarray | None,
-                    fov: tuple[float, float, float], cfg: FeatureConfig, scale: float) -> LineFeature | None:
+                    fov: tuple[float, float, float], cfg: FeatureConfig, scale: float,
+                    elliptic_cap: bool = False) -> LineFeature | None:
     """A component cut by the field-of-view rim right behind its cap: the tip from the cap's arc alone;
-    ``rows, cols``: its pixels (``np.nonzero(comp)``)."""
+    ``rows, cols``: its pixels (``np.nonzero(comp)``). With ``elliptic_cap`` and ``cfg.stub_ellipse`` (the
+    shadow) the circle's centre is refined by the ellipse of the band fit (:func:`_ellipse_centre`)."""
     H, W = comp.shape
     y0, y1 = max(int(rows.min()) - 2, 0), min(int(rows.max()) + 3, H)
     x0, x1 = max(int(cols.min()) - 2, 0), min(int(cols.max()) + 3, W)
@@ -592,10 +606,12 @@ def _line_from_stub(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, occlud
     rim_c = np.array([gx[at_rim].mean(), gy[at_rim].mean()])
     if float((centre - rim_c) @ u) <= 0.0:
         return None  # the arc must face away from where the object enters the view
+    if elliptic_cap and cfg.stub_ellipse:
+        centre = _ellipse_centre(bp, centre, u, radius, cfg)
     if not _tip_acceptable(centre, res, comp.shape, fov, cfg, scale):
         return None
     return LineFeature(tip=centre, direction=u, half_width=float(radius), area=int(rows.size), residual=res,
-                       stub=True)
+                       stub=True, stub_kind="rim")
 
 
 def shadow_on_light_line(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarray, trocar: np.ndarray,
@@ -652,7 +668,8 @@ def _band_crossing(xy: np.ndarray, t: np.ndarray, v: np.ndarray, trocar: np.ndar
     sr = (xy[near][at_rim] - c) @ u
     if float(sr.max() - sr.min()) > 2.0 * hw:
         return None  # the rim runs along the band, not across it: its visible part's centre line is off
-    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub=True)
+    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub=True,
+                       stub_kind="light_line")
 
 
 def _cap_on_line(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, t: np.ndarray, v: np.ndarray,
@@ -707,7 +724,8 @@ def _cap_on_line(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, t: np.nda
     arc = _arc_axis(bp[inl], c)
     if arc is None or arc[1] < cfg.light_line_min_arc_deg or res > cfg.max_cap_residual * max(scale * 2, 0.5):
         return None
-    return LineFeature(tip=c, direction=arc[0], half_width=rho, area=int(rows.size), residual=res, stub=True)
+    return LineFeature(tip=c, direction=arc[0], half_width=rho, area=int(rows.size), residual=res, stub=True,
+                       stub_kind="light_line_cap")
 
 
 def _band_front(xy: np.ndarray, trocar: np.ndarray, scale: float
@@ -782,7 +800,8 @@ def shadow_behind_cover(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarra
     covered = cover[y0:y1, x0:x1][gy[at_front], gx[at_front]]
     if covered.mean() < cfg.hidden_cap_cover:
         return None  # the front is seen against background: its cap fit's verdict stands
-    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub=True)
+    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub=True,
+                       stub_kind="hidden_cap")
 
 
 def _arc_axis(points: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, float] | None:
@@ -906,4 +925,5 @@ def observation_from_features(f: Features, marks: HandMarks, size: int, **info) 
         shadow_dir=None if f.shadow is None else f.shadow.direction,
         target=marks.target, target_shadow=marks.target_shadow, light_tip=marks.light_tip, trocar=marks.trocar,
         info={"seg_target": f.target, "seg_target_shadow": f.target_shadow,
-              "shadow_stub": f.shadow is not None and f.shadow.stub, **info})
+              "shadow_stub": f.shadow is not None and f.shadow.stub,
+              "shadow_stub_kind": f.shadow.stub_kind if f.shadow is not None else "", **info})
