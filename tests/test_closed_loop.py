@@ -193,6 +193,7 @@ def test_every_config_composes():
     assert c.controller.waypoint_max_frac < compose_config(["controller=servo"]).controller.waypoint_max_frac
     assert c.controller.robust.light_control.start_room_px > 0 and c.controller.robust.light_control.mode == "auto"
     assert c.controller.retinal_stub_px > 0 and c.perception.features.stub_ellipse
+    assert c.controller.retinal_across_px > c.controller.on_ray_px
     assert compose_config(["controller=servo"]).controller.retinal_stub_px == 0
     from eyels.closed_loop import make_payload
 

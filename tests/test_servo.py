@@ -432,6 +432,25 @@ def test_floating_across_px_widens_the_across_line_bound_for_floating_targets_on
         dataclasses.replace(cfg, floating_across_px=-1.0).validate()
 
 
+@pytest.mark.parametrize("px", [0.0, 20.0])
+def test_retinal_across_px_takes_a_retinal_sample_whose_shadow_lies_across_the_light_line(px):
+    # benchmark 143 / 154 / 401: by the target shadow the net's shadow tip lies 7–9 px (at 512) across the light
+    # line, beyond on_ray_px (6 px): no sample, no progress, 1500 frames. With the option (20 px at 1024) it samples
+    cfg = dataclasses.replace(CFG, along_line_samples=True, tight_samples=True, retinal_across_px=px)
+    mem = _shadow_probed_memory()
+    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
+    u = (target - light) / np.linalg.norm(target - light)
+    across, ts = np.array([-u[1], u[0]]), target + np.array([0.0, 0.3])
+    obs = _obs(tip=tuple(target + 0.3 * (light - target)), shadow=tuple(ts + 7.0 * across), ts=tuple(ts))
+    _, m = decide(cfg, obs, mem)
+    assert len(m.samples) == len(mem.samples) + (1 if px else 0)
+    # a floating target keeps its own bound (floating_across_px): the same decision either way
+    f_obs = _obs(tip=tuple(target + 0.3 * (light - target)), shadow=(300.0 + 7.0 * across[0], 330.0 + 7.0 * across[1]))
+    assert decide(cfg, f_obs, mem) == decide(dataclasses.replace(cfg, retinal_across_px=0.0), f_obs, mem)
+    with pytest.raises(ValueError, match="retinal_across_px"):
+        dataclasses.replace(cfg, retinal_across_px=-1.0).validate()
+
+
 @pytest.mark.parametrize("patience", [0, 2])
 def test_floating_guard_patience_sets_aside_a_floor_the_shadow_keeps_asking_to_pass(patience):
     # a floating target whose light-ray fit ends 0.3 mm above the tip (its floor 0.2 mm above it), while the

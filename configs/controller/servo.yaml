@@ -71,6 +71,7 @@ along_line_samples: false  # true: the tight sample (and arrival) threshold on t
 probe_missing_axes: false  # true: shadow probes keep the moves that showed the shadow and probe the axes they miss
 floating_stub_shadow: false # true: for a floating target a rim stub's shadow tip counts as seen
 retinal_stub_px: 0.0       # > 0: for a retinal target too, within this of the target shadow and this far from the cannula tip (px at 1024; 0: never)
+retinal_across_px: 0.0     # retinal, with along_line_samples: a sample's across-line bound (px at 1024; 0: on_ray_px)
 floating_across_px: 0.0     # floating, with along_line_samples: a sample's across-line bound, and the near-end radius (px at 1024; 0: on_ray_px)
 floating_guard_patience: 0  # floating: the slide's floor set aside after this many guarded frames since the last sample (0: never)
 endgame_samples: false      # retinal: light-ray samples also in the endgame (the shadow still seen beyond the target shadow); in servo_learned_calibrated on 500: retinal 0.2211 -> 0.2074 mm, one landing fewer (docs/RESULTS.md)

@@ -28,6 +28,8 @@
 #   tip counted as seen within 60 px (at 1024) of the target shadow and 60 px or more from the cannula tip
 #   (controller.retinal_stub_px), its tip centred by the ellipse of its cap (perception.features.stub_ellipse, retinal
 #   targets only: the circle's centre lay 2.6 px at 512 behind the exact tip).
+# - for a retinal target, a light-ray sample's shadow up to 20 px (at 1024) across the light line
+#   (controller.retinal_across_px: by the target shadow the net's shadow tip lay 7-9 px at 512 across it).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -58,6 +60,7 @@ controller:
   floating_guard_patience: 20
   waypoint_max_frac: 0.5
   retinal_stub_px: 60.0
+  retinal_across_px: 20.0
   robust:
     light_control:
       start_room_px: 100.0

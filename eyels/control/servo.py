@@ -77,7 +77,8 @@ Imperfect perception and robots (measured, not configured):
   ``floating_across_px`` — for a floating target, with ``along_line_samples``, the across-line bound (px at 1024)
   instead of ``on_ray_px`` (and the near-end test's radius, if larger): with the tip on the light line, a
   segmenter's shadow 7 px (at 512) across it left every frame unsampled and the slide still (benchmark episodes
-  139, 414). Retinal targets keep ``on_ray_px``.
+  139, 414). Retinal targets keep ``on_ray_px`` unless ``retinal_across_px`` > 0: the same bound for them (the net's
+  shadow tip by the target shadow 7–9 px at 512 across the line: benchmark 143, 154, 401, stuck or lost).
   ``floating_guard_patience`` — for a floating target, the slide's floor (the light-ray fit's end less the standoff)
   is set aside after this many guarded frames without a new light-ray sample, until the next one: the shadow kept
   asking to descend past a fit whose end lay 0.5 mm too high (episode 69). A retinal target's floor always holds.
@@ -181,6 +182,7 @@ class ServoConfig:
     probe_missing_axes: bool = False  # shadow probes: keep the moves that showed it, probe the axes they miss
     floating_stub_shadow: bool = False  # floating targets: a rim stub's shadow tip counts as seen
     retinal_stub_px: float = 0.0  # retinal targets: ... within this of the target shadow, this far from the tip (px at 1024; 0: never)
+    retinal_across_px: float = 0.0  # retinal: along_line_samples' across-line bound (px at 1024; 0: on_ray_px)
     floating_across_px: float = 0.0  # floating: along_line_samples' across-line bound, near-end radius (px at 1024)
     floating_guard_patience: int = 0  # floating: the floor set aside after this many guarded frames, no sample
     endgame_samples: bool = False  # retinal: light-ray samples also in the endgame, where the shadow shows on the target
@@ -207,6 +209,8 @@ class ServoConfig:
               self.floating_guard_patience, "[0, 10000] frames (0: never)")
         check(0.0 <= self.retinal_stub_px <= 200.0, "controller.retinal_stub_px", self.retinal_stub_px,
               "[0, 200] px at 1024 (0: a retinal target's stub is never seen)")
+        check(0.0 <= self.retinal_across_px <= 200.0, "controller.retinal_across_px", self.retinal_across_px,
+              "[0, 200] px at 1024 (0: on_ray_px)")
         check(0.0 <= self.floating_across_px <= 200.0, "controller.floating_across_px", self.floating_across_px,
               "[0, 200] px at 1024 (0: on_ray_px)")
         check(0.0 <= self.min_clearance_mm <= self.standoff_mm or self.min_clearance_mm == 0.0,
@@ -623,6 +627,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     retinal = marks_retinal(target, ts, obs.size, cfg.retinal_px)
     # the across-line bound of a sample: the keypoints' inconsistency a floating target's shadow may show
     across = scale_px(cfg.floating_across_px, obs.size) if cfg.floating_across_px and not retinal else on_ray_loose
+    if retinal and cfg.retinal_across_px:
+        across = scale_px(cfg.retinal_across_px, obs.size)
     u_t = unit_2d(target - light)
     if u_t is None:
         return Command(abort="the light tip coincides with the target in the image", phase="lost"), mem
