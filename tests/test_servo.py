@@ -411,44 +411,36 @@ def test_a_retinal_targets_rim_stub_counts_by_the_target_shadow_away_from_the_ti
         dataclasses.replace(CFG, retinal_stub_px=-1.0).validate()
 
 
-@pytest.mark.parametrize("px", [0.0, 16.0])
-def test_floating_across_px_widens_the_across_line_bound_for_floating_targets_only(px):
-    # a segmenter's keypoints: the tip on the target, its shadow on the light line's depth but 7 px (at 512)
-    # across it, beyond on_ray_px (6 px) and within 16 px at 1024
-    cfg = dataclasses.replace(CFG, along_line_samples=True, tight_samples=True, floating_across_px=px)
-    mem = _shadow_probed_memory()
+def _across_line_frames() -> tuple[Observation, Observation]:
+    """A segmenter's keypoints with the shadow on the light line's depth but 7 px (at 512) across it, beyond
+    on_ray_px (6 px): (a floating target's frame with the tip on the target, a retinal target's frame with the tip
+    on the light line short of it)."""
     light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
     u = (target - light) / np.linalg.norm(target - light)
-    across, ts = np.array([-u[1], u[0]]), np.array([300.0, 330.0])
-    cmd, _ = decide(cfg, _obs(tip=tuple(target), shadow=tuple(ts + 7.0 * across)), mem)
-    assert cmd.arrive is (px > 0)
-    # a retinal target (it lies on its shadow) keeps on_ray_px across the line: the same decision either way
-    ts_r = target + np.array([0.0, 0.3])
-    obs = _obs(tip=tuple(target + 0.3 * (light - target)), shadow=tuple(ts_r + 7.0 * across), ts=tuple(ts_r))
-    cmd, m1 = decide(cfg, obs, mem)
-    cmd0, m0 = decide(dataclasses.replace(cfg, floating_across_px=0.0), obs, mem)
-    assert cmd == cmd0 and m1 == m0
-    with pytest.raises(ValueError, match="floating_across_px"):
-        dataclasses.replace(cfg, floating_across_px=-1.0).validate()
+    across, ts_r = np.array([-u[1], u[0]]), target + np.array([0.0, 0.3])
+    floating = _obs(tip=tuple(target), shadow=tuple(np.array([300.0, 330.0]) + 7.0 * across))
+    retinal = _obs(tip=tuple(target + 0.3 * (light - target)), shadow=tuple(ts_r + 7.0 * across), ts=tuple(ts_r))
+    return floating, retinal
 
 
-@pytest.mark.parametrize("px", [0.0, 20.0])
-def test_retinal_across_px_takes_a_retinal_sample_whose_shadow_lies_across_the_light_line(px):
-    # benchmark 143 / 154 / 401: by the target shadow the net's shadow tip lies 7–9 px (at 512) across the light
-    # line, beyond on_ray_px (6 px): no sample, no progress, 1500 frames. With the option (20 px at 1024) it samples
-    cfg = dataclasses.replace(CFG, along_line_samples=True, tight_samples=True, retinal_across_px=px)
+@pytest.mark.parametrize("kind,px", [("floating", 0.0), ("floating", 16.0), ("retinal", 0.0), ("retinal", 20.0)])
+def test_an_across_line_bound_widens_one_kind_of_target_and_leaves_the_other_alone(kind, px):
+    # floating_across_px (benchmark 139 / 414): within 16 px at 1024 the floating target arrives.
+    # retinal_across_px (benchmark 143 / 154 / 401: by the target shadow the net's shadow tip lay 7–9 px at 512
+    # across the light line, no sample, no progress, 1500 frames): within 20 px the retinal frame is a sample
+    key = f"{kind}_across_px"
+    cfg = dataclasses.replace(CFG, along_line_samples=True, tight_samples=True, **{key: px})
     mem = _shadow_probed_memory()
-    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
-    u = (target - light) / np.linalg.norm(target - light)
-    across, ts = np.array([-u[1], u[0]]), target + np.array([0.0, 0.3])
-    obs = _obs(tip=tuple(target + 0.3 * (light - target)), shadow=tuple(ts + 7.0 * across), ts=tuple(ts))
-    _, m = decide(cfg, obs, mem)
-    assert len(m.samples) == len(mem.samples) + (1 if px else 0)
-    # a floating target keeps its own bound (floating_across_px): the same decision either way
-    f_obs = _obs(tip=tuple(target + 0.3 * (light - target)), shadow=(300.0 + 7.0 * across[0], 330.0 + 7.0 * across[1]))
-    assert decide(cfg, f_obs, mem) == decide(dataclasses.replace(cfg, retinal_across_px=0.0), f_obs, mem)
-    with pytest.raises(ValueError, match="retinal_across_px"):
-        dataclasses.replace(cfg, retinal_across_px=-1.0).validate()
+    floating, retinal = _across_line_frames()
+    own, other = (floating, retinal) if kind == "floating" else (retinal, floating)
+    cmd, m = decide(cfg, own, mem)
+    if kind == "floating":
+        assert cmd.arrive is (px > 0)
+    else:
+        assert len(m.samples) == len(mem.samples) + (1 if px else 0)
+    assert decide(cfg, other, mem) == decide(dataclasses.replace(cfg, **{key: 0.0}), other, mem)
+    with pytest.raises(ValueError, match=key):
+        dataclasses.replace(cfg, **{key: -1.0}).validate()
 
 
 @pytest.mark.parametrize("patience", [0, 2])
