@@ -351,7 +351,7 @@ def test_a_stub_shadow_is_present_for_the_paper_and_absent_for_depth_controllers
 
     marks = HandMarks(np.array([1.0, 2.0]), np.array([3.0, 4.0]), np.array([5.0, 6.0]), np.array([-200.0, 256.0]))
     line = LineFeature(np.array([100.0, 200.0]), np.array([1.0, 0.0]), 12.0, 500, 0.3)
-    stub = LineFeature(np.array([60.0, 300.0]), np.array([0.0, -1.0]), 20.0, 400, 0.4, stub=True, stub_kind="rim")
+    stub = LineFeature(np.array([60.0, 300.0]), np.array([0.0, -1.0]), 20.0, 400, 0.4, stub_kind="rim")
     obs = observation_from_features(Features(line, stub, None, None), marks, 512)
     assert obs.shadow_visible and obs.info["shadow_stub"] is True and obs.info["shadow_stub_kind"] == "rim"
     bare = without_stub_shadow(obs)

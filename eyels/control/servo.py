@@ -625,10 +625,9 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     if u is None:
         return Command(abort="the light tip coincides with the cannula tip in the image", phase="lost"), mem
     retinal = marks_retinal(target, ts, obs.size, cfg.retinal_px)
-    # the across-line bound of a sample: the keypoints' inconsistency a floating target's shadow may show
-    across = scale_px(cfg.floating_across_px, obs.size) if cfg.floating_across_px and not retinal else on_ray_loose
-    if retinal and cfg.retinal_across_px:
-        across = scale_px(cfg.retinal_across_px, obs.size)
+    # the across-line bound of a sample: the keypoints' inconsistency a target's shadow may show (0: on_ray_px)
+    across_px = cfg.retinal_across_px if retinal else cfg.floating_across_px
+    across = scale_px(across_px, obs.size) if across_px else on_ray_loose
     u_t = unit_2d(target - light)
     if u_t is None:
         return Command(abort="the light tip coincides with the target in the image", phase="lost"), mem

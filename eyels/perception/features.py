@@ -130,17 +130,21 @@ class FeatureConfig:
 @dataclass(frozen=True)
 class LineFeature:
     """A line object's tip (col, row) px, unit direction towards the tip, half-width px, cap fit;
-    ``stub``: placed without its cap's full fit, ``stub_kind`` how: ``rim`` (a rim stub's cap alone, 1–4 px behind
-    the true tip), ``light_line`` (the band on the light line), ``light_line_cap`` (a cap with no band, centred on
-    the light line), ``hidden_cap`` (a hidden cap: the band on the light line)."""
+    ``stub_kind``: how a tip placed without its cap's full fit was placed ("": it was not, a full fit): ``rim`` (a rim
+    stub's cap alone, 1–4 px behind the true tip), ``light_line`` (the band on the light line), ``light_line_cap``
+    (a cap with no band, centred on the light line), ``hidden_cap`` (a hidden cap: the band on the light line)."""
 
     tip: np.ndarray
     direction: np.ndarray
     half_width: float
     area: int
     residual: float
-    stub: bool = False
     stub_kind: str = ""
+
+    @property
+    def stub(self) -> bool:
+        """Placed without its cap's full fit (any ``stub_kind``)."""
+        return bool(self.stub_kind)
 
 
 @dataclass(frozen=True)
@@ -611,7 +615,7 @@ def _line_from_stub(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, occlud
     if not _tip_acceptable(centre, res, comp.shape, fov, cfg, scale):
         return None
     return LineFeature(tip=centre, direction=u, half_width=float(radius), area=int(rows.size), residual=res,
-                       stub=True, stub_kind="rim")
+                       stub_kind="rim")
 
 
 def shadow_on_light_line(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarray, trocar: np.ndarray,
@@ -668,8 +672,7 @@ def _band_crossing(xy: np.ndarray, t: np.ndarray, v: np.ndarray, trocar: np.ndar
     sr = (xy[near][at_rim] - c) @ u
     if float(sr.max() - sr.min()) > 2.0 * hw:
         return None  # the rim runs along the band, not across it: its visible part's centre line is off
-    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub=True,
-                       stub_kind="light_line")
+    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub_kind="light_line")
 
 
 def _cap_on_line(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, t: np.ndarray, v: np.ndarray,
@@ -724,7 +727,7 @@ def _cap_on_line(comp: np.ndarray, rows: np.ndarray, cols: np.ndarray, t: np.nda
     arc = _arc_axis(bp[inl], c)
     if arc is None or arc[1] < cfg.light_line_min_arc_deg or res > cfg.max_cap_residual * max(scale * 2, 0.5):
         return None
-    return LineFeature(tip=c, direction=arc[0], half_width=rho, area=int(rows.size), residual=res, stub=True,
+    return LineFeature(tip=c, direction=arc[0], half_width=rho, area=int(rows.size), residual=res,
                        stub_kind="light_line_cap")
 
 
@@ -800,8 +803,7 @@ def shadow_behind_cover(mask: np.ndarray, tip: LineFeature, light_tip: np.ndarra
     covered = cover[y0:y1, x0:x1][gy[at_front], gx[at_front]]
     if covered.mean() < cfg.hidden_cap_cover:
         return None  # the front is seen against background: its cap fit's verdict stands
-    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub=True,
-                       stub_kind="hidden_cap")
+    return LineFeature(tip=p, direction=u.copy(), half_width=hw, area=len(xy), residual=0.0, stub_kind="hidden_cap")
 
 
 def _arc_axis(points: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, float] | None:
