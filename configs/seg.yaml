@@ -12,6 +12,8 @@ out_dir: null                     # where log.csv / last.pt / metrics.json go (n
 seed: 0                           # weights init and batch order
 threads: 2                        # torch.set_num_threads (the machine has 2 cores)
 backend: torch                    # eval: torch | onnx
+zoom_checkpoint: null             # eval: with a zoom net (train=zoom), every figure is of the zoom pass of
+                                  # perception.zoom: the windows around the tips found relabelled by this net
 update_card: false                # eval: rewrite the checkpoint's model card with the figures measured here
 refine:                           # edge-aware refinement of the upsampled class probabilities against the frame's edges
   mode: guided                    # (a guided filter, eyels.perception.refine): none | guided. Used by every evaluation

@@ -30,7 +30,10 @@ def _code_digest() -> str:
 def checkpoint_digest(perception: dict) -> str | None:
     """sha1 (hex) of the segmenter checkpoint a perception config loads; None if it loads none or the
     file is missing."""
-    ckpt = perception.get("checkpoint")
+    return _file_digest(perception, perception.get("checkpoint"))
+
+
+def _file_digest(perception: dict, ckpt) -> str | None:
     if not ckpt or perception.get("masks", "net") == "truth":
         return None
     from eyels.perception.learned import resolve_checkpoint
@@ -41,8 +44,10 @@ def checkpoint_digest(perception: dict) -> str | None:
 
 def run_key(payload: dict) -> str:
     """16 hex digits naming what determines every episode's result (payload, code, checkpoint)."""
-    spec = {"payload": payload, "code": _code_digest(),
-            "checkpoint": checkpoint_digest(dict(payload.get("perception") or {}))}
+    perception = dict(payload.get("perception") or {})
+    spec = {"payload": payload, "code": _code_digest(), "checkpoint": checkpoint_digest(perception)}
+    if perception.get("zoom") and perception.get("zoom_checkpoint"):
+        spec["zoom_checkpoint"] = _file_digest(perception, perception["zoom_checkpoint"])
     return hashlib.sha1(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -195,6 +195,8 @@ def test_every_config_composes():
     assert c.controller.retinal_stub_px > 0 and c.perception.features.stub_ellipse
     assert c.controller.retinal_across_px > c.controller.on_ray_px
     assert compose_config(["controller=servo"]).controller.retinal_stub_px == 0
+    assert c.perception.zoom and c.perception.zoom_checkpoint and not compose_config(["perception=learned"]).perception.zoom
+    assert c.controller.min_clearance_mm > compose_config(["controller=servo"]).controller.min_clearance_mm
     from eyels.closed_loop import make_payload
 
     make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)

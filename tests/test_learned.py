@@ -198,3 +198,56 @@ def test_shipped_checkpoint_finds_the_tip(backend):
         if obs.tip is not None:
             errs.append(np.linalg.norm(obs.tip - true))
     assert len(errs) >= 3 and np.median(errs) < 3.0, errs
+
+
+def test_the_zoom_pass_relabels_around_the_tips_found_and_reads_the_tips_again(tiny_ckpt, tmp_path, monkeypatch):
+    from eyels.perception.segmenter import Segmenter
+
+    seen = {}
+    truth = {}
+
+    def predict(self, image):  # the frame's exact labels stand in for a trained net's
+        return truth["mask"]
+
+    def zoom_labels(self, image, labels, centres, margin_px=16):
+        seen["centres"] = [np.asarray(c, float) for c in centres]
+        seen["margin"] = margin_px
+        out = labels.copy()
+        out[labels == 2] = 0  # the zoomed labels show no cannula shadow
+        return out
+
+    from eyels.render import Renderer
+
+    orig_render = Renderer.render
+
+    def render(self, scene, rng):
+        f = orig_render(self, scene, rng)
+        truth["mask"] = f.mask
+        return f
+
+    monkeypatch.setattr(Renderer, "render", render)
+    monkeypatch.setattr(Segmenter, "predict", predict)
+    monkeypatch.setattr(Segmenter, "zoom_labels", zoom_labels)
+    plain, zoom = _perception(checkpoint=str(tiny_ckpt), threads=1), _perception(checkpoint=str(tiny_ckpt), threads=1,
+                                                                                 zoom=True)
+    from eyels.perception.seg_data import sample_pose_variety
+
+    for k in range(40):
+        rng = episode_rng(9, k)
+        scene = sample_pose_variety(rng, sample_scene(rng, SceneConfig()))
+        plain.reset(scene, rng)
+        a = plain.observe(scene, episode_rng(5, k))
+        if a.tip is not None and a.shadow_tip is not None and np.hypot(*(a.tip - a.shadow_tip)) > 250:
+            break  # two windows
+    zoom.reset(scene, rng)
+    b = zoom.observe(scene, episode_rng(5, k))
+    # the windows are centred on the tips read off the first labels, the features are those of the zoomed labels
+    np.testing.assert_allclose(seen["centres"][0], a.tip)
+    assert len(seen["centres"]) == 2 and seen["margin"] == 16  # 32 px at 1024 on a 512 px frame
+    np.testing.assert_allclose(b.tip, a.tip)
+    assert b.shadow_tip is None
+    other = tmp_path / "other.pt"
+    cfg = {"name": "unet", "channels": [8, 16], "unshuffle": 4, "enc_convs": 1, "dec_convs": 1}
+    save_checkpoint(other, build_model(**cfg), cfg, 64)
+    with pytest.raises(SegmenterError, match="perception.zoom_checkpoint .* runs at 64 px, the segmenter at 128 px"):
+        LearnedPerception(checkpoint=str(tiny_ckpt), zoom=True, zoom_checkpoint=str(other))

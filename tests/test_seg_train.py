@@ -39,6 +39,11 @@ def test_default_config_composes():
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         smoke = compose("seg", overrides=["train=smoke"])
     assert smoke.train.name == "smoke" and smoke.data.num_frames < 50 and "checkpoints/" not in smoke.checkpoint
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        zoom = compose("seg", overrides=["train=zoom", "checkpoint=checkpoints/segmenter_zoom.pt"])
+    # the zoom net: the shipped net fine-tuned on crops only, the rest of the default schedule
+    assert zoom.train.init == "checkpoints/segmenter.pt" and zoom.train.zoom_fraction == 1.0
+    assert zoom.train.batch_size == cfg.train.batch_size and cfg.train.zoom_fraction == 0.0
 
 
 def test_smoke_train_writes_checkpoint_card_log_and_resumes(tmp_path):

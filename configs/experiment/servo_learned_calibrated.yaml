@@ -30,6 +30,11 @@
 #   targets only: the circle's centre lay 2.6 px at 512 behind the exact tip).
 # - for a retinal target, a light-ray sample's shadow up to 20 px (at 1024) across the light line
 #   (controller.retinal_across_px: by the target shadow the net's shadow tip lay 7-9 px at 512 across it).
+# - the windows around the cannula tip and its shadow tip segmented a second time at the frame's own resolution, by
+#   the zoom net (perception.zoom, perception.zoom_checkpoint: the shipped net fine-tuned on such crops only,
+#   python train/seg.py train=zoom checkpoint=checkpoints/segmenter_zoom.pt), and the retina guard's clearance above
+#   the extrapolated retina raised from 0.05 to 0.08 mm (controller.min_clearance_mm: with the zoom's tips the
+#   light-ray fit's uncertainty is smaller, its end no less wrong, 0.05 mm left one contact in 500).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -38,6 +43,8 @@ defaults:
   - override /controller: servo
   - override /light_control: auto
 perception:
+  zoom: true
+  zoom_checkpoint: checkpoints/segmenter_zoom.pt
   static_target_shadow: true
   shadow_tip_bias_px: 1.6
   features:
@@ -51,6 +58,7 @@ perception:
     hidden_cap: false  # perception=learned's hidden-cap shadow tip (2026-12-22) was measured with the paper's controller
                        # only; with it servo (which counts a floating target's stub as seen) changes benchmark episode 15
 controller:
+  min_clearance_mm: 0.08
   two_fits_max_alt_unc_mm: 0.5
   along_line_samples: true
   floating_endgame: true

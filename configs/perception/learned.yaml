@@ -26,6 +26,10 @@ refine:                   # edge-aware refinement of the net's class probabiliti
   radius_px: 8.0          # window radius (px at 1024)
   eps: 1.0e-4             # regulariser (brightness in [0, 1], squared)
   target_guide: grey      # the target plane's guide: value | grey (the other planes: the value channel)
+zoom: false               # segment the windows around the tips a second time at the frame's own resolution (a crop of
+                          # the net's input size, not resized; Segmenter.zoom_labels) and read the tips off those
+                          # labels. Needs a net trained on such crops too (train.zoom_fraction > 0)
+zoom_checkpoint: null     # the net of the zoom pass (null: checkpoint's); same input size as checkpoint's
 shadow_dir_sector_rho: 0.95  # the shadow's direction where its band cannot give it (a rim stub, or a band
                           # direction outside the sector between the cannula's and the light tip's directions):
                           # t + rho w, rho from the episode's last band, this prior before one

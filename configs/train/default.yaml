@@ -13,6 +13,9 @@ loss_size: net          # net: CE + Dice against soft labels at the net's input 
                         # frame: the logits upsampled to the frame (as in use) against the frame's labels;
                         # tried (v7, docs/RESULTS.md): target IoU 0.869 -> 0.878, mAP50-95 0.839 -> 0.849, but
                         # shadow tip p95 3.86 -> 4.47 px and 1.6x the step time, so not the default
+zoom_fraction: 0.0      # the share of samples that are native-resolution crops of the net's input size around a
+                        # cannula tip or shadow tip (not resized), for perception.zoom; 0: whole frames only
+zoom_jitter_px: 64.0    # a crop's centre moved up to this far from its tip each way (frame px)
 log_every: 10
 val_every: 450
 save_every: 50

@@ -13,6 +13,8 @@ train:
   dice_weight: 1.0
   loss_size: net        # net | frame (configs/train/default.yaml)
   class_weights: null   # cross-entropy weight per class (background, cannula, cannula_shadow, target, target_shadow)
+  zoom_fraction: 0.0    # native-resolution crops (configs/train/default.yaml)
+  zoom_jitter_px: 64.0
   log_every: 5
   val_every: 10
   save_every: 10

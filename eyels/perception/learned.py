@@ -22,7 +22,7 @@ from eyels.perception.features import (CANNULA_SHADOW, TARGET, FeatureConfig, cl
                                        target_shadow_region)
 from eyels.perception.marks import hand_marks
 from eyels.perception.observation import Observation, marks_retinal
-from eyels.perception.segmenter import Segmenter, SegmenterError
+from eyels.perception.segmenter import Segmenter, SegmenterError, zoom_margin_px, zoom_net
 from eyels.perception.shadow_dir import RHO_RANGE, SectorMemory
 from eyels.scene import Scene
 
@@ -71,6 +71,9 @@ class LearnedPerception:
     (:mod:`eyels.perception.shadow_dir`): a rim stub's direction, or a band's outside the sector between the
     cannula's direction and the light tip's, becomes t + ρ·w, ρ from the episode's last band (this prior
     before one); only the paper's p_esp reads the direction. 0: off.
+    ``zoom``: the windows around the tips found are segmented a second time at the frame's own resolution
+    (:meth:`~eyels.perception.segmenter.Segmenter.zoom_labels`) and the tips read again off those labels;
+    ``zoom_checkpoint``: that pass's net (None: ``checkpoint``'s), one trained on such crops (``train=zoom``).
     ``floating_features``: overrides of ``features`` used while the target is a floating one (its marks apart),
     e.g. a shadow cap accepted from less of its arc where the floating target hides part of it; a retinal
     target's tips keep ``features`` (their retina is extrapolated from them). With ``hidden_cap`` in the
@@ -83,12 +86,14 @@ class LearnedPerception:
                  probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None,
                  masks: str = "net", static_target_shadow: bool = False, shadow_tip_bias_px: float = 0.0,
                  refine: dict | None = None, fast: bool = True, floating_features: dict | None = None,
-                 shadow_dir_sector_rho: float = 0.0, **_ignored):
+                 shadow_dir_sector_rho: float = 0.0, zoom: bool = False, zoom_checkpoint: str | None = None,
+                 **_ignored):
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
                                          "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
                                          "features, floating_features, masks, static_target_shadow, "
-                                         "shadow_tip_bias_px, refine, fast, shadow_dir_sector_rho")
+                                         "shadow_tip_bias_px, refine, fast, shadow_dir_sector_rho, zoom, "
+                                         "zoom_checkpoint")
         if masks not in MASK_SOURCES:
             raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
         if trocar not in TROCAR_MODES:
@@ -123,6 +128,12 @@ class LearnedPerception:
         self._ts_region: np.ndarray | None = None  # static_target_shadow: dilated region, once taken
         self._ts_taken = False
         self.shadow_dir_sector_rho = float(shadow_dir_sector_rho)
+        self.zoom = bool(zoom)
+        self.zoom_segmenter = self.segmenter
+        if self.zoom and zoom_checkpoint and self.segmenter is not None:
+            self.zoom_segmenter = zoom_net(resolve_checkpoint(zoom_checkpoint), self.segmenter,
+                                           "perception.zoom_checkpoint", backend=backend, threads=int(threads),
+                                           fast=bool(fast))
         self._sector: SectorMemory | None = None
         self._marks = None
         self._key = None
@@ -155,15 +166,14 @@ class LearnedPerception:
         marks = self._marks
         if self.trocar_override is not None:
             marks = replace(marks, trocar=self.trocar_override)
-        occ = None
         retinal = marks_retinal(marks.target, marks.target_shadow, scene.camera.size)
         fcfg = self.fcfg if retinal else self.fcfg_floating
-        if self.static_target_shadow:
-            labels, occ = self._static_target_shadow(labels, marks, scene.camera.size)
-        elif fcfg.hidden_cap:
-            self._take_target_shadow_region(labels, marks, scene.camera.size)
-        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=fcfg, blobs=False, shadow_occluder=occ,
-                                 light_tip=marks.light_tip, cover=self._ts_region if fcfg.hidden_cap else None)
+        net_labels = labels
+        labels, feats = self._features(labels, marks, fcfg, scene.camera.size)
+        if self.zoom and self.segmenter is not None and (feats.tip is not None or feats.shadow is not None):
+            centres = [f.tip for f in (feats.tip, feats.shadow) if f is not None]
+            zoomed = self.zoom_segmenter.zoom_labels(frame.image, net_labels, centres, zoom_margin_px(scene.camera.size))
+            labels, feats = self._features(zoomed, marks, fcfg, scene.camera.size)
         gap = shadow_gap_px(labels, feats)
         if self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub and not retinal:
             b = self.shadow_tip_bias_px * scene.camera.size / 1024.0
@@ -179,6 +189,17 @@ class LearnedPerception:
         tm["features"] += t3 - t2
         tm["frames"] += 1
         return observation_from_features(feats, marks, scene.camera.size, shadow_gap_px=gap)
+
+    def _features(self, labels: np.ndarray, marks, fcfg: FeatureConfig, size: int):
+        """(labels as extracted from, features) of a frame's net labels with the options in use."""
+        occ = None
+        if self.static_target_shadow:
+            labels, occ = self._static_target_shadow(labels, marks, size)
+        elif fcfg.hidden_cap:
+            self._take_target_shadow_region(labels, marks, size)
+        feats = extract_features(labels, marks.trocar, fov=self._fov, cfg=fcfg, blobs=False, shadow_occluder=occ,
+                                 light_tip=marks.light_tip, cover=self._ts_region if fcfg.hidden_cap else None)
+        return labels, feats
 
     def _take_target_shadow_region(self, labels: np.ndarray, marks, size: int) -> None:
         """On the first frame after the marks: the target shadow's region (its component at the marked point,

@@ -32,7 +32,7 @@ from eyels.perception.seg_data import CACHE_VERSION, KEYPOINT_ORDER, FrameSet, b
 from eyels.perception.seg_metrics import SegMetrics, keypoint_summary
 from eyels.perception.refine import refined_logits
 from eyels.perception.segmenter import (Segmenter, library_versions, measure_fps, preprocess, refine_config,
-                                        save_checkpoint, upsample_logits)
+                                        save_checkpoint, upsample_logits, zoom_margin_px, zoom_net, zoom_windows)
 
 TIP, SHADOW_TIP, TROCAR = KEYPOINT_ORDER.index("cannula_tip"), KEYPOINT_ORDER.index("cannula_shadow_tip"), \
     KEYPOINT_ORDER.index("trocar")
@@ -101,12 +101,28 @@ def soft_target(mask: np.ndarray, size: int) -> np.ndarray:
     return onehot.transpose(2, 0, 1)
 
 
-def make_batch(fs: FrameSet, idx: np.ndarray, size: int, aug, rng: np.random.Generator, loss_size: str = "net"):
+def zoom_crop(fs: FrameSet, i: int, size: int, rng: np.random.Generator, jitter_px: float):
+    """A ``size`` px native-resolution crop of frame ``i`` (image, mask) centred on its cannula tip or shadow
+    tip (one of the visible ones at random) moved by up to ``jitter_px`` (frame px) each way."""
+    kp = fs.keypoints[i]
+    vis = [k for k in (TIP, SHADOW_TIP) if kp[k, 2] > 0]
+    n = fs.images.shape[1]
+    c = kp[vis[int(rng.integers(len(vis)))], :2] if vis else np.array([n / 2.0, n / 2.0])
+    (c0, r0), = zoom_windows([c + rng.uniform(-jitter_px, jitter_px, 2)], n, size, 0)  # as the zoom pass crops
+    return fs.images[i][r0:r0 + size, c0:c0 + size], fs.masks[i][r0:r0 + size, c0:c0 + size]
+
+
+def make_batch(fs: FrameSet, idx: np.ndarray, size: int, aug, rng: np.random.Generator, loss_size: str = "net",
+               zoom_fraction: float = 0.0, zoom_jitter_px: float = 64.0):
     """Augmented (x (B,3,S,S) float, y) for frames ``idx``: y (B,C,S,S) soft labels at the net's size, or with
-    ``loss_size="frame"`` (B,H,W) int64 labels at the frame's size."""
+    ``loss_size="frame"`` (B,H,W) int64 labels at the frame's size. ``zoom_fraction`` of the samples (drawn
+    from ``rng``) are :func:`zoom_crop` s of their frame (the net at the frame's own resolution); 0 draws nothing,
+    so the batches of a run without zoom are unchanged."""
     xs, ys = [], []
     for i in idx:
         img, msk = fs.images[i], fs.masks[i]
+        if zoom_fraction > 0 and fs.images.shape[1] > size and rng.random() < zoom_fraction:
+            img, msk = zoom_crop(fs, int(i), size, rng, zoom_jitter_px)
         if aug is not None:
             # albumentations draws from its own seeded generator; reseed it from ours for determinism
             aug.set_random_seed(int(rng.integers(0, 2**31 - 1)))
@@ -118,11 +134,13 @@ def make_batch(fs: FrameSet, idx: np.ndarray, size: int, aug, rng: np.random.Gen
 
 
 def evaluate_frames(seg_fn, fs: FrameSet, fcfg: FeatureConfig = FeatureConfig(), full: bool = True,
-                    progress: bool = False) -> dict:
+                    progress: bool = False, zoom_fn=None) -> dict:
     """Metrics of ``seg_fn(image) -> (H, W, C) logits`` on ``fs``: IoU/Dice/mAP, tip and shadow-tip errors.
 
     The trocar for the tip orientation is the ground-truth trocar keypoint (it is hand-marked in use).
-    ``full=False`` skips mAP (cheaper, for validation during training).
+    ``full=False`` skips mAP (cheaper, for validation during training). ``zoom_fn(image, labels, centres) ->
+    labels`` (e.g. :meth:`Segmenter.zoom_labels`): every figure is of the labels it returns around the tips found
+    on the net's labels, as ``perception.zoom`` reads them (mAP scores stay the net's mean probabilities).
     """
     sm = SegMetrics()
     errs = {"tip": [], "shadow": [], "gt_tip": [], "gt_shadow": []}
@@ -132,6 +150,11 @@ def evaluate_frames(seg_fn, fs: FrameSet, fcfg: FeatureConfig = FeatureConfig(),
     for k in tqdm(range(len(fs)), desc="eval", disable=not progress, leave=False):
         logits = seg_fn(fs.images[k])
         pred = np.argmax(logits, axis=2).astype(np.uint8)
+        kp = fs.keypoints[k]
+        fov = tuple(float(v) for v in fs.fov[k])
+        if zoom_fn is not None:
+            f0 = extract_features(pred, kp[TROCAR, :2], fov=fov, cfg=fcfg)
+            pred = zoom_fn(fs.images[k], pred, [f.tip for f in (f0.tip, f0.shadow) if f is not None])
         if full:
             e = np.exp(logits - logits.max(2, keepdims=True))
             probs = e / e.sum(2, keepdims=True)
@@ -142,8 +165,6 @@ def evaluate_frames(seg_fn, fs: FrameSet, fcfg: FeatureConfig = FeatureConfig(),
         else:
             sm.iou.update(torch.from_numpy(pred.astype(np.int64))[None],
                           torch.from_numpy(fs.masks[k].astype(np.int64))[None])
-        kp = fs.keypoints[k]
-        fov = tuple(float(v) for v in fs.fov[k])
         fp = extract_features(pred, kp[TROCAR, :2], fov=fov, cfg=fcfg)
         fg = extract_features(fs.masks[k], kp[TROCAR, :2], fov=fov, cfg=fcfg) if full else None
         for name, j, attr in (("tip", TIP, "tip"), ("shadow", SHADOW_TIP, "shadow")):
@@ -223,6 +244,13 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     if loss_size not in ("net", "frame"):
         raise ValueError(f"train.loss_size = {loss_size!r}; allowed: 'net' (soft labels at the net's input size) "
                          "or 'frame' (the logits upsampled to the frame, against its labels)")
+    zoom_fraction, zoom_jitter = float(tc.get("zoom_fraction", 0.0)), float(tc.get("zoom_jitter_px", 64.0))
+    if not 0.0 <= zoom_fraction <= 1.0:
+        raise ValueError(f"train.zoom_fraction = {zoom_fraction}; allowed: [0, 1] (the share of native-resolution crops)")
+    if zoom_fraction > 0 and loss_size == "frame":
+        raise ValueError("train.zoom_fraction > 0 needs train.loss_size = net (a crop has no frame-size labels)")
+    if not zoom_jitter >= 0.0:
+        raise ValueError(f"train.zoom_jitter_px = {zoom_jitter}; allowed: ≥ 0 (frame px)")
     t_data = time.perf_counter()
     train_fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
     val_fs = _frames(cfg, cfg.val.seed, cfg.val.num_frames)
@@ -285,7 +313,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     while step < steps:
         rng = np.random.default_rng([int(cfg.seed), step])
         idx = rng.integers(0, len(train_fs), bs)
-        x, y = make_batch(train_fs, idx, size, aug, rng, loss_size)
+        x, y = make_batch(train_fs, idx, size, aug, rng, loss_size, zoom_fraction, zoom_jitter)
         x = x.contiguous(memory_format=torch.channels_last)
         logits = model(x)
         if loss_size == "frame":
@@ -436,8 +464,13 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
     seg = Segmenter(cfg.checkpoint, backend=str(cfg.backend), threads=int(cfg.threads), refine=cfg.get("refine"))
     fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
     fcfg = eval_feature_config(cfg.get("features"))
+    zoom_fn = None
+    if cfg.get("zoom_checkpoint"):  # the zoom pass of perception.zoom, with this net (the coarse one: checkpoint)
+        zseg = zoom_net(cfg.zoom_checkpoint, seg, backend=str(cfg.backend), threads=int(cfg.threads))
+        margin = zoom_margin_px(fs.images.shape[1])
+        zoom_fn = lambda image, labels, centres: zseg.zoom_labels(image, labels, centres, margin)  # noqa: E731
     t = time.perf_counter()
-    m = evaluate_frames(seg.frame_logits, fs, fcfg, full=True, progress=True)
+    m = evaluate_frames(seg.frame_logits, fs, fcfg, full=True, progress=True, zoom_fn=zoom_fn)
     m["eval_seconds"] = round(time.perf_counter() - t, 1)
     m["frames_per_s"] = measure_fps(seg)
     m["frames_per_s_batch8"] = measure_fps(seg, n=10, batch=8)
@@ -453,7 +486,8 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
         lab = seg.predict(fs.images[k])
         extract_features(lab, kp[TROCAR, :2], fov=tuple(float(v) for v in fs.fov[k]))
     m["perception_frames_per_s"] = float(n / (time.perf_counter() - t))
-    m.update({"checkpoint": str(cfg.checkpoint), "backend": str(cfg.backend), "threads": int(cfg.threads),
+    m.update({"checkpoint": str(cfg.checkpoint), "zoom_checkpoint": cfg.get("zoom_checkpoint"),
+              "backend": str(cfg.backend), "threads": int(cfg.threads),
               "data": {"source": cfg.data.source, "seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)},
               "input_size": seg.input_size, "versions": library_versions(),
               "features": {k: v for k, v in (cfg.get("features") or {}).items()},
@@ -462,7 +496,7 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
     print(json.dumps({k: m[k] for k in ("iou", "map50", "map50_95", "tip_px", "shadow_tip_px", "frames_per_s",
                                         "frames_per_s_by_backend")}, indent=1))
     if cfg.get("update_card"):
-        _card_with_eval(Path(cfg.checkpoint), m, cfg)
+        _card_with_eval(Path(cfg.get("zoom_checkpoint") or cfg.checkpoint), m, cfg)  # the zoom net's card: its figures
     return m
 
 
@@ -478,11 +512,20 @@ def _card_with_eval(ckpt: Path, m: dict, cfg: DictConfig) -> None:
     meta["val"] = {"seed": int(cfg.data.seed), "num_frames": int(cfg.data.num_frames)}
     fps = m.get("frames_per_s_by_backend", {})
     loop = f"data.loop_fraction={cfg.data.get('loop_fraction', 0.0):g} "  # which frames: random poses (0), closed-loop ones
-    note = (f"\n\nMeasured with `python train/seg.py mode=eval checkpoint={ckpt} data.seed={cfg.data.seed} "
-            f"data.num_frames={cfg.data.num_frames} {loop}out_dir=... update_card=true` ({m['threads']} threads). "
-            f"Net alone at {m['input_size']}×{m['input_size']}, batch 1: "
+    zoom = cfg.get("zoom_checkpoint")
+    extra = "".join(f"+features.{k}={str(v).lower() if isinstance(v, bool) else v} "
+                    for k, v in (cfg.get("features") or {}).items())
+    extra += "" if m["refine"]["mode"] == "guided" else f"refine.mode={m['refine']['mode']} "
+    note = (f"\n\nMeasured with `python train/seg.py mode=eval checkpoint={cfg.checkpoint} "
+            + (f"zoom_checkpoint={zoom} " if zoom else "")
+            + f"data.seed={cfg.data.seed} data.num_frames={cfg.data.num_frames} {loop}{extra}out_dir=... "
+            f"update_card=true` ({m['threads']} threads)"
+            + ("; every figure of the zoom pass: the windows around the tips found on the labels of "
+               f"`{cfg.checkpoint}` relabelled by this net at the frame's own resolution. " if zoom else ". ")
+            + (f"`{cfg.checkpoint}`" if zoom else "Net")
+            + f" alone at {m['input_size']}×{m['input_size']}, batch 1: "
             + ", ".join(f"{k} {v:.0f} frames/s" for k, v in fps.items())
-            + f"; whole perception step (resize + net + upsample + "
+            + ("; its" if zoom else ";") + " whole perception step (resize + net + upsample + "
             + ("" if m["refine"]["mode"] == "none" else "refinement + ")
             + f"argmax + tips, torch): "
             f"{m['perception_frames_per_s']:.0f} frames/s. The training-time validation (seed "

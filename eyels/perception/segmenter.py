@@ -217,6 +217,28 @@ class Segmenter:
         (the same argmax and softmax as those probabilities)."""
         return refined_logits(image, upsample_logits(self.logits(image), image.shape[:2]), self.refine)
 
+    def zoom_labels(self, image: np.ndarray, labels: np.ndarray, centres, margin_px: int = 16) -> np.ndarray:
+        """``labels`` with the windows around ``centres`` (frame px (col, row), e.g. the tips found on them)
+        relabelled by the net at the frame's own resolution: each window is a crop of the net's input size
+        (:func:`zoom_windows`), segmented without resizing; its labels replace the frame's except within
+        ``margin_px`` of a window edge inside the frame (the crop's edge has no context there). Only for a net
+        trained on such crops as well (``train.zoom_fraction``); a frame no larger than the net's input is
+        returned as it is."""
+        n, s = image.shape[0], self.input_size
+        if image.shape[1] != n or n <= s:
+            return labels
+        wins = zoom_windows(centres, n, s, margin_px)
+        if not wins:
+            return labels
+        x = np.concatenate([preprocess(image[r0:r0 + s, c0:c0 + s], s) for c0, r0 in wins])
+        out = labels.copy()
+        for (c0, r0), lg in zip(wins, self.run(x)):
+            lab = np.argmax(lg, axis=0).astype(np.uint8)
+            a0, b0 = (0 if r0 == 0 else margin_px), (s if r0 + s == n else s - margin_px)
+            a1, b1 = (0 if c0 == 0 else margin_px), (s if c0 + s == n else s - margin_px)
+            out[r0 + a0:r0 + b0, c0 + a1:c0 + b1] = lab[a0:b0, a1:b1]
+        return out
+
     def predict(self, image: np.ndarray) -> np.ndarray:
         """(H, W) uint8 label mask (DESIGN §2 classes) at the frame's size: argmax of the upsampled logits
         (of the refined probabilities with ``refine`` on)."""
@@ -228,6 +250,41 @@ class Segmenter:
         if self.fast:
             return labels_from_logits(self.logits(image), image.shape[:2])
         return np.argmax(self.frame_logits(image), axis=2).astype(np.uint8)
+
+
+ZOOM_MARGIN_PX = 32.0  # px at 1024: a zoom window's labels are not used this near its edge inside the frame
+
+
+def zoom_margin_px(frame_size: int) -> int:
+    """:data:`ZOOM_MARGIN_PX` in px of a ``frame_size`` px frame."""
+    return max(int(round(ZOOM_MARGIN_PX * frame_size / 1024.0)), 1)
+
+
+def zoom_net(checkpoint: str | Path, coarse: Segmenter, what: str = "zoom_checkpoint", **kw) -> Segmenter:
+    """The zoom pass's net (``kw``: :class:`Segmenter` options), checked to run at ``coarse``'s input size: the zoom
+    window is the net's input, so both must share it."""
+    z = Segmenter(checkpoint, **kw)
+    if z.input_size != coarse.input_size:
+        raise SegmenterError(f"{what} {str(checkpoint)!r} runs at {z.input_size} px, the segmenter at "
+                             f"{coarse.input_size} px: the zoom window is the net's input, so both must share it")
+    return z
+
+
+def zoom_windows(centres, frame_size: int, size: int, margin_px: int) -> list[tuple[int, int]]:
+    """(col0, row0) of the ``size`` px windows of a ``frame_size`` px frame that hold each of ``centres`` (col, row)
+    at least ``margin_px`` inside: one window for points that fit in one together, one per point otherwise."""
+    pts = [np.asarray(c, float) for c in centres if c is not None]
+    if not pts:
+        return []
+    lo, hi = np.min(pts, axis=0), np.max(pts, axis=0)
+    if np.all(hi - lo <= size - 2 * margin_px):
+        pts = [(lo + hi) / 2.0]
+    out = []
+    for c in pts:
+        w = tuple(int(v) for v in np.clip(np.round(c - size / 2.0), 0, frame_size - size))
+        if w not in out:
+            out.append(w)
+    return out
 
 
 def refine_config(refine: RefineConfig | Mapping | None) -> RefineConfig:
