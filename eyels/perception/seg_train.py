@@ -32,7 +32,7 @@ from eyels.perception.seg_data import CACHE_VERSION, KEYPOINT_ORDER, FrameSet, b
 from eyels.perception.seg_metrics import SegMetrics, keypoint_summary
 from eyels.perception.refine import refined_logits
 from eyels.perception.segmenter import (Segmenter, library_versions, measure_fps, preprocess, refine_config,
-                                        save_checkpoint, upsample_logits, zoom_margin_px, zoom_net, zoom_windows)
+                                        save_checkpoint, upsample_logits, zoom_net, zoom_windows)
 
 TIP, SHADOW_TIP, TROCAR = KEYPOINT_ORDER.index("cannula_tip"), KEYPOINT_ORDER.index("cannula_shadow_tip"), \
     KEYPOINT_ORDER.index("trocar")
@@ -467,8 +467,7 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
     zoom_fn = None
     if cfg.get("zoom_checkpoint"):  # the zoom pass of perception.zoom, with this net (the coarse one: checkpoint)
         zseg = zoom_net(cfg.zoom_checkpoint, seg, backend=str(cfg.backend), threads=int(cfg.threads))
-        margin = zoom_margin_px(fs.images.shape[1])
-        zoom_fn = lambda image, labels, centres: zseg.zoom_labels(image, labels, centres, margin)  # noqa: E731
+        zoom_fn = zseg.zoom_labels  # (its margin: the frame's zoom_margin_px, as perception.zoom's)
     t = time.perf_counter()
     m = evaluate_frames(seg.frame_logits, fs, fcfg, full=True, progress=True, zoom_fn=zoom_fn)
     m["eval_seconds"] = round(time.perf_counter() - t, 1)

@@ -217,16 +217,18 @@ class Segmenter:
         (the same argmax and softmax as those probabilities)."""
         return refined_logits(image, upsample_logits(self.logits(image), image.shape[:2]), self.refine)
 
-    def zoom_labels(self, image: np.ndarray, labels: np.ndarray, centres, margin_px: int = 16) -> np.ndarray:
+    def zoom_labels(self, image: np.ndarray, labels: np.ndarray, centres, margin_px: int | None = None) -> np.ndarray:
         """``labels`` with the windows around ``centres`` (frame px (col, row), e.g. the tips found on them)
         relabelled by the net at the frame's own resolution: each window is a crop of the net's input size
         (:func:`zoom_windows`), segmented without resizing; its labels replace the frame's except within
-        ``margin_px`` of a window edge inside the frame (the crop's edge has no context there). Only for a net
+        ``margin_px`` (None: :func:`zoom_margin_px` of the frame) of a window edge inside the frame (the crop's
+        edge has no context there). Only for a net
         trained on such crops as well (``train.zoom_fraction``); a frame no larger than the net's input is
         returned as it is."""
         n, s = image.shape[0], self.input_size
         if image.shape[1] != n or n <= s:
             return labels
+        margin_px = zoom_margin_px(n) if margin_px is None else margin_px
         wins = zoom_windows(centres, n, s, margin_px)
         if not wins:
             return labels
