@@ -197,6 +197,7 @@ def test_every_config_composes():
     assert compose_config(["controller=servo"]).controller.retinal_stub_px == 0
     assert c.perception.zoom and c.perception.zoom_checkpoint and not compose_config(["perception=learned"]).perception.zoom
     assert c.controller.min_clearance_mm > compose_config(["controller=servo"]).controller.min_clearance_mm
+    assert c.controller.retinal_cert_check and not compose_config(["controller=servo"]).controller.retinal_cert_check
     from eyels.closed_loop import make_payload
 
     make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)

@@ -598,3 +598,22 @@ def test_endgame_samples_take_the_shadow_beyond_the_target_as_a_sample_at_the_en
     _, off = decide(cfg, _obs(tip=tuple(target), shadow=tuple(target + 14.0 * u_t + 10.0 * across),
                               target=tuple(target), ts=tuple(target)), mem)
     assert len(off.samples) == len(samples)
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_retinal_cert_check_drops_a_light_ray_fit_ending_above_the_certified_retina(on):
+    """A retinal target, a light-ray fit whose end lies 0.1 mm below the tip while the shadow shows 60 px from the
+    tip (at 512: the retina at least 60 / k_max = 1 mm below it). With ``retinal_cert_check`` the fit sets no goal
+    (the slide goes on, on the gap's certificate); without it its goal stands, and with the tip already below the floor
+    it lands there, on the joints (benchmark episode 265: 2.7 mm above the retina)."""
+    cfg = dataclasses.replace(CFG, retinal_cert_check=on)
+    v = rcm.tip_offset(JOINTS)
+    end, w1 = v - np.array([0.0, 0.0, 0.1]), np.array([0.01, 0.0, -0.002])
+    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (-60.0, -45.0, -32.0, -24.0))
+    mem = _shadow_probed_memory(samples=samples, phase="slide")
+    target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
+    u_t = (target - light) / np.linalg.norm(target - light)
+    tip = target - 60.0 * u_t  # on the light line, 60 px short of the target; its shadow on the target
+    cmd, out = decide(cfg, _obs(tip=tuple(tip), shadow=tuple(target), target=tuple(target), ts=tuple(target)), mem)
+    assert (out.goal is None) is on
+    assert (cmd.phase == "endgame") is not on

@@ -35,6 +35,9 @@
 #   python train/seg.py train=zoom checkpoint=checkpoints/segmenter_zoom.pt), and the retina guard's clearance above
 #   the extrapolated retina raised from 0.05 to 0.08 mm (controller.min_clearance_mm: with the zoom's tips the
 #   light-ray fit's uncertainty is smaller, its end no less wrong, 0.05 mm left one contact in 500).
+# - for a retinal target, a light-ray fit whose end lies above the retina the visible gap certifies (gap / k_max below
+#   the tip, the shadow over 3 occlusion radii from it) used for neither goal nor floor (controller.retinal_cert_check:
+#   three samples far from the end put one 3 mm too high, and the tip landed 2.7 mm above the retina, episode 265).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -69,6 +72,7 @@ controller:
   waypoint_max_frac: 0.5
   retinal_stub_px: 60.0
   retinal_across_px: 20.0
+  retinal_cert_check: true
   robust:
     light_control:
       start_room_px: 100.0

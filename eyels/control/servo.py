@@ -88,6 +88,12 @@ Imperfect perception and robots (measured, not configured):
   ray, scales it. They are the samples closest to the retina (a shadow that still shows 12–17 px from the tip at 512).
   They are flagged (the samples' 11th column): the test that the fit's end lies below its samples and the careful
   fit's off-ray correction error (β's error is in the end's own standard error there) leave them out.
+  ``retinal_cert_check`` — for a retinal target, a light-ray fit whose end (the extrapolated retina) lies above the
+  retina the visible gap certifies (``h_cert`` = gap / ``k_max`` or the measured secant's bound, below the tip), while
+  that gap is over 3 × ``occlusion_px``, is wrong and sets neither goal nor floor; the slide goes on, its descent
+  bounded by the certificate. Three samples far
+  from the end (benchmark episode 265, 78–107 px at 512) put the end 3 mm above the retina; the tip, already below
+  that fit's floor, landed there, 2.7 mm above the retina.
 """
 
 from __future__ import annotations
@@ -186,6 +192,7 @@ class ServoConfig:
     floating_across_px: float = 0.0  # floating: along_line_samples' across-line bound, near-end radius (px at 1024)
     floating_guard_patience: int = 0  # floating: the floor set aside after this many guarded frames, no sample
     endgame_samples: bool = False  # retinal: light-ray samples also in the endgame, where the shadow shows on the target
+    retinal_cert_check: bool = False  # retinal: a light-ray fit whose end lies above the visible gap's certified retina is not used
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -698,6 +705,15 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         if k_loc is not None:
             h_cert = max(h_cert, max(gap, 0.0) / (1.25 * k_loc))
         mem = replace(mem, last_vis=(gap, float(v[2]), tuple(tip)), k_local=k_loc, h_vis=(h_cert, float(v[2])))
+
+    if (cfg.retinal_cert_check and retinal and fit is not None and h_cert is not None and gap > 3.0 * th.occ
+            and float(fit.end[2]) > float(v[2]) - h_cert):
+        # the visible gap certifies the retina at least h_cert below the tip: a fit ending above that is wrong (a few
+        # samples far from the end, extrapolated): no goal and no floor from it; the slide goes on, on the certificate.
+        # (Only with the shadow far from the tip: near its end the fit is what lands, and without it the slide cycles
+        # between the shadow hiding and retreats, benchmark 129)
+        fit, goal, floor = None, None, -math.inf
+        mem = replace(mem, goal=None, phase="slide" if mem.phase == "endgame" else mem.phase)
 
     # --- the endgame (sticky): the shadow hid near the end of the light ray; descend on the joint readings
     d_min = min((abs(q[3]) for q in mem.samples), default=math.inf)  # the closest sample to the end (px)
