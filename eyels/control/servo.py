@@ -91,9 +91,8 @@ Imperfect perception and robots (measured, not configured):
   ``retinal_cert_check`` — for a retinal target, a light-ray fit whose end (the extrapolated retina) lies above the
   retina the visible gap certifies (``h_cert`` = gap / ``k_max`` or the measured secant's bound, below the tip), while
   that gap is over 3 × ``occlusion_px``, is wrong and sets neither goal nor floor; the slide goes on, its descent
-  bounded by the certificate. Three samples far
-  from the end (benchmark episode 265, 78–107 px at 512) put the end 3 mm above the retina; the tip, already below
-  that fit's floor, landed there, 2.7 mm above the retina.
+  bounded by the certificate. Three samples far from the end (benchmark episode 265, 78–107 px at 512) put the end
+  3 mm above the retina; the tip, already below that fit's floor, landed there, 2.7 mm above the retina.
 """
 
 from __future__ import annotations
