@@ -24,6 +24,10 @@ below the cannula tip (visible too: a controller descending until the shadow sho
 :func:`make_room` (``start_room_px`` > 0, asked for by the wrapper on the first frame, before the cannula moves):
 the same walks scored on ``start_room_px`` of approach room, when the light tip's image leaves less than that
 beyond the target (at the view's rim, the cannula tip acquiring the light ray there meets the light's glow).
+With ``start_shadow_sep_px`` > 0 they are also scored, for a floating target, on the image distance between the
+target's mark and its shadow's (:func:`shadow_separation`), asked for when it is shorter: at arrival the cannula's
+shadow lies there, and within the cannula tip's image radius it hides under the cannula, so the last of the
+approach is blind.
 
 :func:`degenerate_scene` builds the test cases: the light moved into the vertical plane of the
 cannula's approach (trocar → target), ``ahead`` of the target (its shadow falls back under the
@@ -67,6 +71,7 @@ class LightControlConfig:
     fov_radius_frac: float = 0.95  # field-of-view circle radius / half frame
     approach_room_px: float = 100.0  # ... and from the target towards the light tip's image, this much view (px at 1024)
     start_room_px: float = 0.0  # auto: at the first frame, move the light for this much approach room if short (px at 1024; 0: never)
+    start_shadow_sep_px: float = 0.0  # auto: ... and, for a floating target, for this much image between it and its shadow (px at 1024; 0: never)
     lit_margin_deg: float = 5.0  # the target's and the tip's shadows this far inside the light cone
     approach_mm: float = 1.0  # shadows of the points this far above the target / below the tip: visible and lit
     retract_mm: float = 2.0  # before a repositioning mid-approach, back the cannula out this far (ΔR out)
@@ -90,6 +95,7 @@ class LightControlConfig:
         chk(0.1 <= self.fov_radius_frac <= 1.5, "fov_radius_frac", "[0.1, 1.5]")
         chk(0.0 <= self.approach_room_px <= 500.0, "approach_room_px", "[0, 500] px at 1024")
         chk(0.0 <= self.start_room_px <= 500.0, "start_room_px", "[0, 500] px at 1024")
+        chk(0.0 <= self.start_shadow_sep_px <= 300.0, "start_shadow_sep_px", "[0, 300] px at 1024")
         chk(0.0 <= self.lit_margin_deg <= 45.0, "lit_margin_deg", "[0, 45] deg")
         chk(0.0 <= self.approach_mm <= 10.0, "approach_mm", "[0, 10] mm")
         chk(0.0 <= self.retract_mm <= 5.0, "retract_mm", "[0, 5] mm")
@@ -225,12 +231,26 @@ def approach_room(target_px, light_tip_px, size: int, cfg: LightControlConfig) -
     return min(d, g.ray_exit_distance(t, (lp - t) / d, (size - 1) / 2.0, _fov_px(cfg, size)))
 
 
-def _score(tip, target, light_tip, trocar, size: int, cfg: LightControlConfig) -> float:
-    """:func:`separability` against the thresholds, and the approach room against ``approach_room_px``:
+def shadow_separation(target_px, target_shadow_px, size: int) -> float | None:
+    """Image distance (px) between a floating target's mark and its shadow's; None for a retinal target (the marks
+    coincide: :func:`eyels.perception.observation.marks_retinal`)."""
+    from eyels.perception.observation import marks_retinal
+
+    if marks_retinal(target_px, target_shadow_px, size):
+        return None
+    return float(np.hypot(*(np.asarray(target_shadow_px, float) - np.asarray(target_px, float))))
+
+
+def _score(tip, target, light_tip, trocar, size: int, cfg: LightControlConfig, target_shadow=None) -> float:
+    """:func:`separability` against the thresholds, the approach room against ``approach_room_px`` and, with
+    ``target_shadow`` and ``start_shadow_sep_px``, a floating target's :func:`shadow_separation` against that:
     ≥ 1 when the light placement is good enough to go on."""
     sc = separability(tip, target, light_tip, trocar, cfg.separable_tip_sin, cfg.separable_sin)
     if cfg.approach_room_px > 0.0:
         sc = min(sc, approach_room(target, light_tip, size, cfg) / (cfg.approach_room_px * g.px_scale(size)))
+    sep = None if target_shadow is None or cfg.start_shadow_sep_px <= 0.0 else shadow_separation(target, target_shadow, size)
+    if sep is not None:
+        sc = min(sc, sep / (cfg.start_shadow_sep_px * g.px_scale(size)))
     return sc
 
 
@@ -265,16 +285,19 @@ def reposition(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) ->
 
 
 def make_room(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) -> LightMove | None:
-    """Move the light probe until the approach room at the target reaches ``start_room_px`` (with the
-    shadows still separable): :func:`reposition`'s walks scored on that room, without their fallback on
-    separability alone. None when no walk gets there within ``max_steps`` frames (the light then stays)."""
-    if cfg.start_room_px <= 0.0:
+    """Move the light probe until the approach room at the target reaches ``start_room_px`` and a floating
+    target's :func:`shadow_separation` ``start_shadow_sep_px`` (with the shadows still separable):
+    :func:`reposition`'s walks scored on those, without their fallback on separability alone. None when no walk
+    gets there within ``max_steps`` frames (the light then stays)."""
+    if cfg.start_room_px <= 0.0 and cfg.start_shadow_sep_px <= 0.0:
         return None
-    return _walk(scene, tip_px, replace(cfg, approach_room_px=cfg.start_room_px), trocar_px)[0]
+    return _walk(scene, tip_px, replace(cfg, approach_room_px=cfg.start_room_px), trocar_px, shadow_sep=True)[0]
 
 
-def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px) -> tuple[LightMove | None, int]:
-    """:func:`reposition`'s walks under one scoring; the move (or None) and the light frames spent."""
+def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px, shadow_sep: bool = False
+          ) -> tuple[LightMove | None, int]:
+    """:func:`reposition`'s walks under one scoring (``shadow_sep``: with the target shadow's separation too); the
+    move (or None) and the light frames spent."""
     aim = aim_point(scene.light, scene.eye_radius)
     base = hand_marks(scene)
     trocar = np.asarray(trocar_px if trocar_px is not None else base.trocar, float)
@@ -282,7 +305,7 @@ def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px) -> tuple[Lig
     tip = np.asarray(tip_px, float)
     lp0 = np.asarray(base.light_tip, float)
     size = scene.camera.size
-    before = _score(tip, target, lp0, trocar, size, cfg)
+    before = _score(tip, target, lp0, trocar, size, cfg, base.target_shadow if shadow_sep else None)
     if before >= 1.0 and _feasible(scene, scene.light, cfg)[0]:
         return LightMove(scene, 0, float(before), float(before)), 0
     line = target - trocar
@@ -307,7 +330,7 @@ def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px) -> tuple[Lig
                 ok, marks = _feasible(scene, at(sgn * k), cfg)
                 if not ok:
                     break
-                sc = _score(tip, target, marks.light_tip, trocar, size, cfg)
+                sc = _score(tip, target, marks.light_tip, trocar, size, cfg, marks.target_shadow if shadow_sep else None)
                 if sc >= 1.0:
                     try:
                         new = replace(scene, light=at(sgn * k)).validated()

@@ -96,6 +96,52 @@ def test_make_room_walks_the_light_for_start_room_px():
         light_control_config_from({"start_room_px": -1.0})
 
 
+def test_make_room_walks_the_light_for_start_shadow_sep_px():
+    # benchmark target 357: floating, its image 8 px (at 512) from its shadow's, within the cannula tip's radius
+    from eyels.light import shadow_separation
+
+    scene = sample_scene(episode_rng(1926, 357), SceneConfig())
+    tip = g.project(scene.camera, scene.tip)
+    size = scene.camera.size
+    m = hand_marks(scene)
+    want = 48.0 * g.px_scale(size)
+    assert shadow_separation(m.target, m.target_shadow, size) < 10.0
+    assert shadow_separation(m.target, m.target, size) is None  # a retinal target: its marks coincide
+    cfg = LightControlConfig(mode="auto", start_shadow_sep_px=48.0)
+    move = make_room(scene, tip, cfg)
+    assert move is not None and move.steps >= 1
+    m2 = hand_marks(move.scene)
+    assert shadow_separation(m2.target, m2.target_shadow, size) >= want
+    assert separability(tip, m2.target, m2.light_tip, m2.trocar, cfg.separable_tip_sin, cfg.separable_sin) >= 1.0
+    # the approach room alone (start_room_px) does not ask for this light: it stays
+    room = make_room(scene, tip, LightControlConfig(mode="auto", start_room_px=100.0))
+    assert room is not None and room.steps == 0 and room.scene.light == scene.light
+    with pytest.raises(LightControlConfigError, match="start_shadow_sep_px"):
+        light_control_config_from({"start_shadow_sep_px": -1.0})
+
+
+def test_the_first_frame_asks_for_a_light_move_for_a_target_on_its_shadow():
+    # benchmark 357 (above) with start_shadow_sep_px: a light move before the first move, and the episode goes on;
+    # a retinal target (benchmark 95) is never asked for one by this option
+    from eyels.control.robust import CRAMPED
+
+    def first(k, overrides):
+        scene = sample_scene(episode_rng(1926, k), SceneConfig())
+        payload, _ = make_payload(compose_config(["controller=servo", "light_control=auto", *overrides]))
+        ctl = make_controller(payload["controller"])
+        per = build_perception(payload["perception"], payload["render"])
+        res = run_episode(scene, ctl, per, EpisodeConfig(3, record=True), run_rng(1926, k), episode=k)
+        return scene, res, res.trajectory[0].command
+
+    scene, res, cmd = first(357, ["controller.robust.light_control.start_shadow_sep_px=48"])
+    assert cmd.abort.startswith(CRAMPED) and "target's shadow" in cmd.abort and cmd.phase == "light_move"
+    assert res.extra["light_moves"] == 1 and res.scene.light != scene.light
+    scene, res, cmd = first(357, [])
+    assert not cmd.abort and res.scene.light == scene.light
+    scene, res, cmd = first(95, ["controller.robust.light_control.start_shadow_sep_px=48"])
+    assert not cmd.abort and res.scene.light == scene.light
+
+
 def _episode(overrides, scene, k):
     payload, _ = make_payload(compose_config(["controller=servo"] + overrides))
     ctl = make_controller(payload["controller"])
