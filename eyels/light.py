@@ -45,6 +45,7 @@ import numpy as np
 
 from eyels import geometry as g
 from eyels.perception.marks import hand_marks
+from eyels.perception.observation import marks_retinal
 from eyels.scene import LightProbe, Scene, SceneError, sphere_point
 from eyels.config_keys import known_fields
 
@@ -234,8 +235,6 @@ def approach_room(target_px, light_tip_px, size: int, cfg: LightControlConfig) -
 def shadow_separation(target_px, target_shadow_px, size: int) -> float | None:
     """Image distance (px) between a floating target's mark and its shadow's; None for a retinal target (the marks
     coincide: :func:`eyels.perception.observation.marks_retinal`)."""
-    from eyels.perception.observation import marks_retinal
-
     if marks_retinal(target_px, target_shadow_px, size):
         return None
     return float(np.hypot(*(np.asarray(target_shadow_px, float) - np.asarray(target_px, float))))
