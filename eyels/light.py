@@ -240,14 +240,14 @@ def shadow_separation(target_px, target_shadow_px, size: int) -> float | None:
     return float(np.hypot(*(np.asarray(target_shadow_px, float) - np.asarray(target_px, float))))
 
 
-def _score(tip, target, light_tip, trocar, size: int, cfg: LightControlConfig, target_shadow=None) -> float:
+def _score(tip, target, light_tip, trocar, target_shadow, size: int, cfg: LightControlConfig) -> float:
     """:func:`separability` against the thresholds, the approach room against ``approach_room_px`` and, with
-    ``target_shadow`` and ``start_shadow_sep_px``, a floating target's :func:`shadow_separation` against that:
-    ≥ 1 when the light placement is good enough to go on."""
+    ``start_shadow_sep_px``, a floating target's :func:`shadow_separation` against that: ≥ 1 when the light
+    placement is good enough to go on."""
     sc = separability(tip, target, light_tip, trocar, cfg.separable_tip_sin, cfg.separable_sin)
     if cfg.approach_room_px > 0.0:
         sc = min(sc, approach_room(target, light_tip, size, cfg) / (cfg.approach_room_px * g.px_scale(size)))
-    sep = None if target_shadow is None or cfg.start_shadow_sep_px <= 0.0 else shadow_separation(target, target_shadow, size)
+    sep = shadow_separation(target, target_shadow, size) if cfg.start_shadow_sep_px > 0.0 else None
     if sep is not None:
         sc = min(sc, sep / (cfg.start_shadow_sep_px * g.px_scale(size)))
     return sc
@@ -273,8 +273,10 @@ def reposition(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) ->
     placement the constraints forbid, or once the score has fallen for 3 frames (past its best);
     the probe walks back before the next try (those frames count too). Returns None when no walk
     succeeds within ``max_steps`` frames. The walks score the ``approach_room_px`` too; when none then
-    succeeds, they are walked again on separability alone (the frames of both count).
+    succeeds, they are walked again on separability alone (the frames of both count). The target shadow's
+    separation (``start_shadow_sep_px``, :func:`make_room`'s) is not scored here.
     """
+    cfg = replace(cfg, start_shadow_sep_px=0.0)
     move, steps = _walk(scene, tip_px, cfg, trocar_px)
     if move is None and cfg.approach_room_px > 0.0:
         move, _ = _walk(scene, tip_px, replace(cfg, approach_room_px=0.0), trocar_px)
@@ -290,13 +292,11 @@ def make_room(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) -> 
     gets there within ``max_steps`` frames (the light then stays)."""
     if cfg.start_room_px <= 0.0 and cfg.start_shadow_sep_px <= 0.0:
         return None
-    return _walk(scene, tip_px, replace(cfg, approach_room_px=cfg.start_room_px), trocar_px, shadow_sep=True)[0]
+    return _walk(scene, tip_px, replace(cfg, approach_room_px=cfg.start_room_px), trocar_px)[0]
 
 
-def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px, shadow_sep: bool = False
-          ) -> tuple[LightMove | None, int]:
-    """:func:`reposition`'s walks under one scoring (``shadow_sep``: with the target shadow's separation too); the
-    move (or None) and the light frames spent."""
+def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px) -> tuple[LightMove | None, int]:
+    """:func:`reposition`'s walks under one scoring; the move (or None) and the light frames spent."""
     aim = aim_point(scene.light, scene.eye_radius)
     base = hand_marks(scene)
     trocar = np.asarray(trocar_px if trocar_px is not None else base.trocar, float)
@@ -304,7 +304,7 @@ def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px, shadow_sep: 
     tip = np.asarray(tip_px, float)
     lp0 = np.asarray(base.light_tip, float)
     size = scene.camera.size
-    before = _score(tip, target, lp0, trocar, size, cfg, base.target_shadow if shadow_sep else None)
+    before = _score(tip, target, lp0, trocar, base.target_shadow, size, cfg)
     if before >= 1.0 and _feasible(scene, scene.light, cfg)[0]:
         return LightMove(scene, 0, float(before), float(before)), 0
     line = target - trocar
@@ -329,7 +329,7 @@ def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px, shadow_sep: 
                 ok, marks = _feasible(scene, at(sgn * k), cfg)
                 if not ok:
                     break
-                sc = _score(tip, target, marks.light_tip, trocar, size, cfg, marks.target_shadow if shadow_sep else None)
+                sc = _score(tip, target, marks.light_tip, trocar, marks.target_shadow, size, cfg)
                 if sc >= 1.0:
                     try:
                         new = replace(scene, light=at(sgn * k)).validated()

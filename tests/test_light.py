@@ -8,7 +8,7 @@ from eyels.closed_loop import EpisodeConfig, build_perception, compose_config, m
 from eyels.control import make_controller
 from eyels.light import (LightControlConfig, LightControlConfigError, aim_point, degenerate_scene, degenerate_set,
                          light_control_config_from, light_joints, light_sine, make_room, reposition, separability,
-                         approach_room)
+                         approach_room, shadow_separation)
 from eyels.perception.marks import hand_marks
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
@@ -98,8 +98,6 @@ def test_make_room_walks_the_light_for_start_room_px():
 
 def test_make_room_walks_the_light_for_start_shadow_sep_px():
     # benchmark target 357: floating, its image 8 px (at 512) from its shadow's, within the cannula tip's radius
-    from eyels.light import shadow_separation
-
     scene = sample_scene(episode_rng(1926, 357), SceneConfig())
     tip = g.project(scene.camera, scene.tip)
     size = scene.camera.size
