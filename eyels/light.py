@@ -27,7 +27,8 @@ beyond the target (at the view's rim, the cannula tip acquiring the light ray th
 With ``start_shadow_sep_px`` > 0 they are also scored, for a floating target, on the image distance between the
 target's mark and its shadow's (:func:`shadow_separation`), asked for when it is shorter: at arrival the cannula's
 shadow lies there, and within the cannula tip's image radius it hides under the cannula, so the last of the
-approach is blind.
+approach is blind. With ``start_rim_px`` > 0 likewise on the floating target shadow's distance from the view's rim
+(:func:`shadow_rim_room`): the cannula shadow's cap must stand there, and by the rim the net misses it.
 
 :func:`degenerate_scene` builds the test cases: the light moved into the vertical plane of the
 cannula's approach (trocar → target), ``ahead`` of the target (its shadow falls back under the
@@ -73,6 +74,8 @@ class LightControlConfig:
     approach_room_px: float = 100.0  # ... and from the target towards the light tip's image, this much view (px at 1024)
     start_room_px: float = 0.0  # auto: at the first frame, move the light for this much approach room if short (px at 1024; 0: never)
     start_shadow_sep_px: float = 0.0  # auto: ... and, for a floating target, for this much image between it and its shadow (px at 1024; 0: never)
+    start_rim_px: float = 0.0  # auto: ... and, for a floating target, for its shadow this far inside the view's rim (px at 1024; 0: never)
+    walk_through_steps: int = 0  # a walk goes on through this many forbidden placements in a row (0: it ends at the first)
     lit_margin_deg: float = 5.0  # the target's and the tip's shadows this far inside the light cone
     approach_mm: float = 1.0  # shadows of the points this far above the target / below the tip: visible and lit
     retract_mm: float = 2.0  # before a repositioning mid-approach, back the cannula out this far (ΔR out)
@@ -97,6 +100,9 @@ class LightControlConfig:
         chk(0.0 <= self.approach_room_px <= 500.0, "approach_room_px", "[0, 500] px at 1024")
         chk(0.0 <= self.start_room_px <= 500.0, "start_room_px", "[0, 500] px at 1024")
         chk(0.0 <= self.start_shadow_sep_px <= 300.0, "start_shadow_sep_px", "[0, 300] px at 1024")
+        chk(0.0 <= self.start_rim_px <= 300.0, "start_rim_px", "[0, 300] px at 1024")
+        chk(isinstance(self.walk_through_steps, int) and 0 <= self.walk_through_steps <= 100, "walk_through_steps",
+            "integer [0, 100]")
         chk(0.0 <= self.lit_margin_deg <= 45.0, "lit_margin_deg", "[0, 45] deg")
         chk(0.0 <= self.approach_mm <= 10.0, "approach_mm", "[0, 10] mm")
         chk(0.0 <= self.retract_mm <= 5.0, "retract_mm", "[0, 5] mm")
@@ -240,16 +246,28 @@ def shadow_separation(target_px, target_shadow_px, size: int) -> float | None:
     return float(np.hypot(*(np.asarray(target_shadow_px, float) - np.asarray(target_px, float))))
 
 
+def shadow_rim_room(target_px, target_shadow_px, size: int, cfg: LightControlConfig) -> float | None:
+    """Image distance (px) from a floating target's shadow mark in to the field-of-view circle (``fov_radius_frac``
+    of the half frame); None for a retinal target (the light does not move its shadow)."""
+    if marks_retinal(target_px, target_shadow_px, size):
+        return None
+    c = (size - 1) / 2.0
+    return cfg.fov_radius_frac * size / 2.0 - float(np.hypot(target_shadow_px[0] - c, target_shadow_px[1] - c))
+
+
 def _score(tip, target, light_tip, trocar, target_shadow, size: int, cfg: LightControlConfig) -> float:
     """:func:`separability` against the thresholds, the approach room against ``approach_room_px`` and, with
-    ``start_shadow_sep_px``, a floating target's :func:`shadow_separation` against that: ≥ 1 when the light
-    placement is good enough to go on."""
+    ``start_shadow_sep_px`` / ``start_rim_px``, a floating target's :func:`shadow_separation` /
+    :func:`shadow_rim_room` against those: ≥ 1 when the light placement is good enough to go on."""
     sc = separability(tip, target, light_tip, trocar, cfg.separable_tip_sin, cfg.separable_sin)
     if cfg.approach_room_px > 0.0:
         sc = min(sc, approach_room(target, light_tip, size, cfg) / (cfg.approach_room_px * g.px_scale(size)))
     sep = shadow_separation(target, target_shadow, size) if cfg.start_shadow_sep_px > 0.0 else None
     if sep is not None:
         sc = min(sc, sep / (cfg.start_shadow_sep_px * g.px_scale(size)))
+    rim = shadow_rim_room(target, target_shadow, size, cfg) if cfg.start_rim_px > 0.0 else None
+    if rim is not None:
+        sc = min(sc, rim / (cfg.start_rim_px * g.px_scale(size)))
     return sc
 
 
@@ -269,14 +287,14 @@ def reposition(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) ->
     whose first step moves the light tip's image away from the cannula's image line (trocar → target)
     on the side it already leans to, then the other way, then in polar. Each frame is one
     ``step_deg`` step; a walk ends once :func:`separability` clears ``separable_sin`` at the target and
-    ``separable_tip_sin`` at the tip (success), at a
-    placement the constraints forbid, or once the score has fallen for 3 frames (past its best);
+    ``separable_tip_sin`` at the tip (success), at a placement the constraints forbid (after
+    ``walk_through_steps`` of them in a row), or once the score has fallen for 3 frames (past its best);
     the probe walks back before the next try (those frames count too). Returns None when no walk
     succeeds within ``max_steps`` frames. The walks score the ``approach_room_px`` too; when none then
     succeeds, they are walked again on separability alone (the frames of both count). The target shadow's
-    separation (``start_shadow_sep_px``, :func:`make_room`'s) is not scored here.
+    separation and rim room (``start_shadow_sep_px``, ``start_rim_px``: :func:`make_room`'s) are not scored here.
     """
-    cfg = replace(cfg, start_shadow_sep_px=0.0)
+    cfg = replace(cfg, start_shadow_sep_px=0.0, start_rim_px=0.0)
     move, steps = _walk(scene, tip_px, cfg, trocar_px)
     if move is None and cfg.approach_room_px > 0.0:
         move, _ = _walk(scene, tip_px, replace(cfg, approach_room_px=0.0), trocar_px)
@@ -286,11 +304,11 @@ def reposition(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) ->
 
 
 def make_room(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) -> LightMove | None:
-    """Move the light probe until the approach room at the target reaches ``start_room_px`` and a floating
-    target's :func:`shadow_separation` ``start_shadow_sep_px`` (with the shadows still separable):
-    :func:`reposition`'s walks scored on those, without their fallback on separability alone. None when no walk
-    gets there within ``max_steps`` frames (the light then stays)."""
-    if cfg.start_room_px <= 0.0 and cfg.start_shadow_sep_px <= 0.0:
+    """Move the light probe until the approach room at the target reaches ``start_room_px``, a floating
+    target's :func:`shadow_separation` ``start_shadow_sep_px`` and its :func:`shadow_rim_room` ``start_rim_px``
+    (with the shadows still separable): :func:`reposition`'s walks scored on those, without their fallback on
+    separability alone. None when no walk gets there within ``max_steps`` frames (the light then stays)."""
+    if cfg.start_room_px <= 0.0 and cfg.start_shadow_sep_px <= 0.0 and cfg.start_rim_px <= 0.0:
         return None
     return _walk(scene, tip_px, replace(cfg, approach_room_px=cfg.start_room_px), trocar_px)[0]
 
@@ -322,13 +340,17 @@ def _walk(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px) -> tuple[Lig
         ok, marks = _feasible(scene, at(1), cfg)
         first = 1 if not ok or float((np.asarray(marks.light_tip) - lp0) @ want) >= 0 else -1
         for sgn in (first, -first):
-            best, falling, k = before, 0, 0
+            best, falling, k, forbidden = before, 0, 0, 0
             while steps < cfg.max_steps:
                 k += 1
                 steps += 1
                 ok, marks = _feasible(scene, at(sgn * k), cfg)
                 if not ok:
-                    break
+                    forbidden += 1
+                    if forbidden > cfg.walk_through_steps:
+                        break
+                    continue
+                forbidden = 0
                 sc = _score(tip, target, marks.light_tip, trocar, marks.target_shadow, size, cfg)
                 if sc >= 1.0:
                     try:

@@ -198,6 +198,11 @@ def test_every_config_composes():
     assert c.perception.zoom and c.perception.zoom_checkpoint and not compose_config(["perception=learned"]).perception.zoom
     assert c.controller.min_clearance_mm > compose_config(["controller=servo"]).controller.min_clearance_mm
     assert c.controller.retinal_cert_check and not compose_config(["controller=servo"]).controller.retinal_cert_check
+    lrn, auto = compose_config(["perception=learned"]).perception, compose_config(["light_control=auto"])
+    assert c.perception.floating_features.stray_cannula_px > 0 and not c.perception.features.get("stray_cannula_px")
+    assert lrn.floating_features.stray_cannula_px == 0 and not lrn.features.get("stray_cannula_px")
+    lc, lc0 = c.controller.robust.light_control, auto.controller.robust.light_control
+    assert lc.start_rim_px > 0 and lc.walk_through_steps > 0 and lc0.start_rim_px == 0 and lc0.walk_through_steps == 0
     from eyels.closed_loop import make_payload
 
     make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)

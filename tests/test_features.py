@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from eyels.perception.features import (CANNULA_SHADOW, TARGET_SHADOW, FeatureConfig, _line_from_stub,
-                                       boundary_points, claim_for_cannula_shadow, extract_features, extract_line,
-                                       fit_circle, largest_component, observation_from_features,
-                                       shadow_behind_cover, target_shadow_region)
+from eyels.perception.features import (CANNULA, CANNULA_SHADOW, TARGET, TARGET_SHADOW, FeatureConfig,
+                                       _line_from_stub, boundary_points, claim_for_cannula_shadow, claim_stray_cannula,
+                                       extract_features, extract_line, fit_circle, largest_component,
+                                       observation_from_features, shadow_behind_cover, target_shadow_region)
 from eyels.perception.marks import HandMarks
 
 
@@ -286,6 +286,49 @@ def test_the_cannula_shadows_cap_called_target_shadow_is_claimed_back():
     f = extract_features(fixed, trocar, blobs=False, shadow_occluder=static).shadow
     assert f is not None and np.linalg.norm(f.tip - tip) < 1.0
     assert claim_for_cannula_shadow(net, static | sh | far) is net  # nothing outside the region: unchanged
+
+
+def _ring_frame():
+    """A cannula, and its shadow running under a target whose dark ring (the shadow's cap) the net called cannula."""
+    yy, xx = np.mgrid[0:512, 0:512]
+    tip, sh_tip = np.array([220.0, 120.0]), np.array([330.0, 300.0])
+    can, sh = capsule(512, tip, 0.0, 10, 300), capsule(512, sh_tip, 0.0, 14, 220)
+    target = _disc(512, (318.0, 300.0), 8)
+    net = np.zeros((512, 512), np.uint8)
+    net[can] = CANNULA
+    net[sh] = CANNULA_SHADOW
+    net[sh & (xx > 300)] = CANNULA  # the ring around the target, and the cap
+    net[target] = TARGET
+    return net, sh_tip, target, _trocar(np.array([220.0, 210.0]), 0.0)
+
+
+def test_a_stray_cannula_ring_on_the_shadow_is_claimed_for_the_shadow():
+    net, sh_tip, target, trocar = _ring_frame()
+    before = extract_features(net, trocar, blobs=False, shadow_occluder=target).shadow
+    assert before is None or np.linalg.norm(before.tip - sh_tip) > 5.0
+    fixed = claim_stray_cannula(net, 40.0)
+    ring = (net == CANNULA) & (np.mgrid[0:512, 0:512][1] > 300)
+    assert ring.any() and (fixed[ring] == CANNULA_SHADOW).all()
+    assert (fixed[~ring] == net[~ring]).all()  # the cannula (and all else) stays
+    f = extract_features(fixed, trocar, blobs=False, shadow_occluder=target)
+    assert f.tip is not None and np.linalg.norm(f.tip.tip - np.array([220.0, 120.0])) < 1.0
+    assert f.shadow is not None and np.linalg.norm(f.shadow.tip - sh_tip) < 1.0
+    # the option in FeatureConfig does the same (the gap 40 px at 1024: 20 px at 512)
+    g = extract_features(net, trocar, blobs=False, shadow_occluder=target, cfg=FeatureConfig(stray_cannula_px=40.0))
+    assert g.shadow is not None and np.allclose(g.shadow.tip, f.shadow.tip)
+
+
+def test_a_stray_cannula_piece_near_the_cannula_or_off_the_shadow_stays_cannula():
+    net, _, _, _ = _ring_frame()
+    assert claim_stray_cannula(net, 400.0) is net  # the ring lies closer than 400 px to the cannula
+    lone = net.copy()
+    lone[lone == CANNULA_SHADOW] = 0  # no shadow to touch
+    assert claim_stray_cannula(lone, 40.0) is lone
+    one = np.where(net == CANNULA_SHADOW, net, 0).astype(np.uint8)
+    one[capsule(512, np.array([220.0, 120.0]), 0.0, 10, 300)] = CANNULA  # a single cannula component
+    assert claim_stray_cannula(one, 40.0) is one
+    with pytest.raises(ValueError, match="stray_cannula_px"):
+        FeatureConfig(stray_cannula_px=-1.0).validate()
 
 
 def _largest_component_full_frame(mask: np.ndarray) -> np.ndarray | None:

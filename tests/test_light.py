@@ -1,5 +1,7 @@
 """The light probe as an RCM instrument, separability, light_control=auto on degenerate scenes."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -8,7 +10,7 @@ from eyels.closed_loop import EpisodeConfig, build_perception, compose_config, m
 from eyels.control import make_controller
 from eyels.light import (LightControlConfig, LightControlConfigError, aim_point, degenerate_scene, degenerate_set,
                          light_control_config_from, light_joints, light_sine, make_room, reposition, separability,
-                         approach_room, shadow_separation)
+                         approach_room, shadow_rim_room, shadow_separation)
 from eyels.perception.marks import hand_marks
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
@@ -77,12 +79,15 @@ def test_reposition_leaves_room_towards_the_light():
     assert room(reposition(scene, tip, AUTO)) >= need
 
 
+def _benchmark_start(k: int):
+    """Benchmark scene ``k`` at its start: (scene, cannula tip's image px, frame size, hand marks)."""
+    scene = sample_scene(episode_rng(1926, k), SceneConfig())
+    return scene, g.project(scene.camera, scene.tip), scene.camera.size, hand_marks(scene)
+
+
 def test_make_room_walks_the_light_for_start_room_px():
     # benchmark target 95: retinal, the light tip's image on the view's top rim 45 px (at 1024) from it
-    scene = sample_scene(episode_rng(1926, 95), SceneConfig())
-    tip = g.project(scene.camera, scene.tip)
-    size = scene.camera.size
-    m = hand_marks(scene)
+    scene, tip, size, m = _benchmark_start(95)
     cfg = LightControlConfig(mode="auto", start_room_px=100.0)
     assert approach_room(m.target, m.light_tip, size, cfg) < 100.0 * g.px_scale(size)
     move = make_room(scene, tip, cfg)
@@ -98,10 +103,7 @@ def test_make_room_walks_the_light_for_start_room_px():
 
 def test_make_room_walks_the_light_for_start_shadow_sep_px():
     # benchmark target 357: floating, its image 8 px (at 512) from its shadow's, within the cannula tip's radius
-    scene = sample_scene(episode_rng(1926, 357), SceneConfig())
-    tip = g.project(scene.camera, scene.tip)
-    size = scene.camera.size
-    m = hand_marks(scene)
+    scene, tip, size, m = _benchmark_start(357)
     want = 48.0 * g.px_scale(size)
     assert shadow_separation(m.target, m.target_shadow, size) < 10.0
     assert shadow_separation(m.target, m.target, size) is None  # a retinal target: its marks coincide
@@ -116,6 +118,26 @@ def test_make_room_walks_the_light_for_start_shadow_sep_px():
     assert room is not None and room.steps == 0 and room.scene.light == scene.light
     with pytest.raises(LightControlConfigError, match="start_shadow_sep_px"):
         light_control_config_from({"start_shadow_sep_px": -1.0})
+
+
+def test_make_room_walks_the_light_for_start_rim_px():
+    # benchmark target 176: floating, its shadow 27.5 px (at 1024) inside the view's rim, where the net misses the
+    # cannula shadow's cap (the episode was stuck)
+    scene, tip, size, m = _benchmark_start(176)
+    cfg = LightControlConfig(mode="auto", start_rim_px=50.0)
+    assert shadow_rim_room(m.target, m.target_shadow, size, cfg) < 15.0  # px at 512
+    assert shadow_rim_room(m.target, m.target, size, cfg) is None  # a retinal target: the light cannot move it
+    c = (size - 1) / 2.0
+    assert shadow_rim_room(m.target, (c + 10.0, c), size, cfg) == pytest.approx(0.95 * size / 2.0 - 10.0)
+    assert make_room(scene, tip, cfg) is None  # its first four steps' placements are forbidden: no walk gets there
+    move = make_room(scene, tip, replace(cfg, walk_through_steps=5))  # ... unless it walks through them
+    assert move is not None and move.steps >= 5
+    m2 = hand_marks(move.scene)
+    assert shadow_rim_room(m2.target, m2.target_shadow, size, cfg) >= 50.0 * g.px_scale(size)
+    assert separability(tip, m2.target, m2.light_tip, m2.trocar, cfg.separable_tip_sin, cfg.separable_sin) >= 1.0
+    assert make_room(scene, tip, LightControlConfig(mode="auto")) is None  # no start option: no walk
+    with pytest.raises(LightControlConfigError, match="start_rim_px"):
+        light_control_config_from({"start_rim_px": -1.0})
 
 
 def test_the_first_frame_asks_for_a_light_move_for_a_target_on_its_shadow():
@@ -137,6 +159,12 @@ def test_the_first_frame_asks_for_a_light_move_for_a_target_on_its_shadow():
     scene, res, cmd = first(357, [])
     assert not cmd.abort and res.scene.light == scene.light
     scene, res, cmd = first(95, ["controller.robust.light_control.start_shadow_sep_px=48"])
+    assert not cmd.abort and res.scene.light == scene.light
+    # start_rim_px: benchmark 176's shadow by the rim asks for one; retinal 441 by the rim (its target there) does not
+    scene, res, cmd = first(176, ["controller.robust.light_control.start_rim_px=50",
+                                  "controller.robust.light_control.walk_through_steps=5"])
+    assert cmd.abort.startswith(CRAMPED) and "rim" in cmd.abort and res.extra["light_moves"] == 1
+    scene, res, cmd = first(441, ["controller.robust.light_control.start_rim_px=50"])
     assert not cmd.abort and res.scene.light == scene.light
 
 

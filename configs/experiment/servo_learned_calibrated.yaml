@@ -38,6 +38,14 @@
 # - for a retinal target, a light-ray fit whose end lies above the retina the visible gap certifies (gap / k_max below
 #   the tip, the shadow over 3 occlusion radii from it) used for neither goal nor floor (controller.retinal_cert_check:
 #   three samples far from the end put one 3 mm too high, and the tip landed 2.7 mm above the retina, episode 265).
+# - for a floating target, cannula pixels off the cannula's largest component, 40 px (at 1024) or more from it and touching
+#   the cannula shadow, relabelled cannula shadow (perception.floating_features.stray_cannula_px: where the shadow runs
+#   under a bright target the net calls its dark ring around the target cannula, and the shadow was missing; benchmark
+#   168 stuck -> landed; for retinal targets it is off: there it made a contact in 500 and one in 200 held out).
+# - for a floating target whose shadow lies within 50 px (at 1024) of the view's rim, the light moved before the first
+#   move until it does not (controller.robust.light_control.start_rim_px: by the rim the net misses the cannula shadow's
+#   cap; benchmark 176 and 405 stuck -> landed), its walks going on through up to 5 forbidden placements in a row
+#   (controller.robust.light_control.walk_through_steps: 176's first four are).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -58,6 +66,7 @@ perception:
     min_partial_arc_deg: 20.0
     stub_ellipse: false  # measured with it for floating stubs too: mean |dz| 0.0443 -> 0.0415 mm (two outliers mended,
                          # 67 of 122 changed landings worse, median 0.0281 -> 0.0299), on exact masks 0.0226 -> 0.0246
+    stray_cannula_px: 40.0
     hidden_cap: false  # perception=learned's hidden-cap shadow tip (2026-12-22) was measured with the paper's controller
                        # only; with it servo (which counts a floating target's stub as seen) changes benchmark episode 15
 controller:
@@ -76,3 +85,5 @@ controller:
   robust:
     light_control:
       start_room_px: 100.0
+      start_rim_px: 50.0
+      walk_through_steps: 5

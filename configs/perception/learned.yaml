@@ -42,6 +42,12 @@ floating_features:        # overrides of `features` while the target is a floati
   # light tip through the cannula tip (eyels.perception.features.shadow_behind_cover). A "stub" tip. Paper x
   # learned on benchmark targets 0-199: 75 -> 91 landings (the oracle: 92; docs/RESULTS.md); measured with paper only
   hidden_cap: true
+  # cannula pixels away from the cannula (off its largest component, this far from it, px at 1024) and touching its
+  # shadow are shadow: the net calls the shadow's dark ring around a bright floating target cannula
+  # (eyels.perception.features.claim_stray_cannula; 0: off, the library default; 40 in
+  # experiment=servo_learned_calibrated. For retinal targets it was measured worse: the cannula's own pieces by the
+  # merged tip and shadow, docs/RESULTS.md)
+  stray_cannula_px: 0.0
 features:                 # overrides of eyels.perception.features.FeatureConfig (px at 1024)
   # accept a shadow cap seen on one side only (under the cannula, at the rim) from 45° of arc (library
   # default 100°): less accurate (GT masks: shadow-tip p95 2.5 px instead of 1.3) but the shadow is lost

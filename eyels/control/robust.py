@@ -25,7 +25,8 @@
    :meth:`RobustController.recover` walks the light for ``start_room_px`` of it (:func:`eyels.light.make_room`),
    or, when no walk gets there, keeps it, and the episode goes on. ``light_control.start_shadow_sep_px`` > 0 does
    the same for a floating target whose image lies closer than that to its shadow's: at arrival the cannula's
-   shadow lies there, under the cannula tip's image, and the last of the approach would be blind.
+   shadow lies there, under the cannula tip's image, and the last of the approach would be blind;
+   ``light_control.start_rim_px`` > 0 for a floating target whose shadow lies closer than that to the view's rim.
 4. Otherwise the inner controller decides on the filtered Observation.
 
 ``needs_shadow``: an inner controller may answer itself with a method ``needs_shadow(memory) -> bool``;
@@ -47,7 +48,8 @@ import numpy as np
 
 from eyels.control.base import ControlConfigError, scale_px
 from eyels.control.command import HOLD, Command
-from eyels.light import LightControlConfig, approach_room, light_control_config_from, light_sine, shadow_separation
+from eyels.light import (LightControlConfig, approach_room, light_control_config_from, light_sine, shadow_rim_room,
+                         shadow_separation)
 from eyels.perception.observation import Observation, without_stub_shadow
 from eyels.perception.temporal import (FilterState, TemporalConfig, filter_observation, record_command,
                                        temporal_config_from)
@@ -440,13 +442,14 @@ class RobustController:
                 and not getattr(self.inner, "uses_light_position", getattr(self.inner, "name", "") == "metric"))
 
     def _cramped(self, obs: Observation, mem: RobustMemory) -> str | None:
-        """``light_control.start_room_px`` / ``start_shadow_sep_px``: before the first move, is the image room from
-        the target towards the light tip (:func:`eyels.light.approach_room`) too short to acquire a light ray in, or
-        a floating target's image too close to its shadow's (:func:`eyels.light.shadow_separation`: the cannula's
-        shadow hides under the cannula at arrival)? Why, or None."""
+        """``light_control.start_room_px`` / ``start_shadow_sep_px`` / ``start_rim_px``: before the first move, is the
+        image room from the target towards the light tip (:func:`eyels.light.approach_room`) too short to acquire a
+        light ray in, a floating target's image too close to its shadow's (:func:`eyels.light.shadow_separation`:
+        the cannula's shadow hides under the cannula at arrival), or its shadow too close to the view's rim
+        (:func:`eyels.light.shadow_rim_room`)? Why, or None."""
         lc = self.cfg.light
-        if (lc.start_room_px <= 0.0 and lc.start_shadow_sep_px <= 0.0) or mem.room_tried or mem.light_moves \
-                or not self._moves_light():
+        if (lc.start_room_px <= 0.0 and lc.start_shadow_sep_px <= 0.0 and lc.start_rim_px <= 0.0) or mem.room_tried \
+                or mem.light_moves or not self._moves_light():
             return None
         if lc.start_room_px > 0.0:
             room = approach_room(obs.target, obs.light_tip, obs.size, lc)
@@ -459,6 +462,11 @@ class RobustController:
         if sep is not None and sep < want:
             return (f"{CRAMPED}: the target's shadow {sep:.0f} px from the target (< {want:.0f} px: the cannula's "
                     "shadow hides under it at arrival); move the light")
+        rim = shadow_rim_room(obs.target, obs.target_shadow, obs.size, lc) if lc.start_rim_px > 0.0 else None
+        want = scale_px(lc.start_rim_px, obs.size)
+        if rim is not None and rim < want:
+            return (f"{CRAMPED}: the target's shadow {rim:.0f} px inside the view's rim (< {want:.0f} px: the cannula "
+                    "shadow's cap must stand there); move the light")
         return None
 
     def _far_stub(self, obs: Observation, mem: RobustMemory) -> tuple[Observation, RobustMemory]:

@@ -104,6 +104,7 @@ class FeatureConfig:
     shaft_cap_fit: bool = False  # the cannula (a line fitted without elliptic_cap): a failed or too-wide cap fit is retried on the shaft's centre line and width (a tip merged with its shadow)
     shaft_cap_min_arc_deg: float = 90.0  # ... the cap's agreeing boundary points must span this much arc
     shaft_width_tol: float = 0.2  # ... also retried when the cap's radius and the shaft's half-width differ by this fraction
+    stray_cannula_px: float = 0.0  # cannula pixels off the cannula's largest component, at least this far from it (px at 1024) and touching the cannula shadow, are cannula shadow: the net calls the shadow's dark ring around a bright target cannula (0: off)
     cannula_neck_frac: float = 0.0  # the cannula's pixels beyond its last cross-section this fraction of the shaft's width wide (plus the cap's taper) are dropped: a thin neck the net grows from the cap into the target's shadow (0: off)
 
     def validate(self) -> "FeatureConfig":
@@ -120,6 +121,8 @@ class FeatureConfig:
             raise ValueError(f"features.hidden_cap_cover = {self.hidden_cap_cover}; allowed: (0, 1] (a fraction of the front's outline)")
         if not 0.0 < float(self.shaft_width_tol) <= 1.0:
             raise ValueError(f"features.shaft_width_tol = {self.shaft_width_tol}; allowed: (0, 1] (a fraction of the shaft's half-width)")
+        if not 0.0 <= float(self.stray_cannula_px) <= 1024.0:
+            raise ValueError(f"features.stray_cannula_px = {self.stray_cannula_px}; allowed: [0, 1024] px at 1024 (0: off)")
         if not 0.0 <= float(self.cannula_neck_frac) < 1.0:
             raise ValueError(f"features.cannula_neck_frac = {self.cannula_neck_frac}; allowed: [0, 1) (0: off)")
         if not 10.0 <= float(self.shaft_cap_min_arc_deg) <= 180.0:
@@ -843,6 +846,8 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
         raise ValueError(f"labels must be a (H, W) label mask; got shape {labels.shape}")
     scale = labels.shape[0] / 1024.0
     trocar = np.asarray(trocar, float)
+    if cfg.stray_cannula_px > 0.0:
+        labels = claim_stray_cannula(labels, cfg.stray_cannula_px * scale)
     can = labels == CANNULA
 
     def score(c):
@@ -892,6 +897,41 @@ def target_shadow_region(labels: np.ndarray, point, max_dist_px: float) -> np.nd
     if d[k] > max_dist_px:
         return None
     return lab == lab[rows[k], cols[k]]
+
+
+def claim_stray_cannula(labels: np.ndarray, min_gap_px: float) -> np.ndarray:
+    """``labels`` with each cannula component but the largest that touches the cannula shadow and lies at least
+    ``min_gap_px`` from the largest relabelled cannula shadow.
+
+    The cannula is one body entering from its trocar; where its shadow runs under a bright target the net may call
+    the dark ring around the target cannula, and the shadow's band then ends at a "cannula" it cannot hide under
+    (benchmark 168: the ring 120 px at 512 from the cannula tip, the shadow's cap on it, the shadow called missing).
+    """
+    can = np.ascontiguousarray(labels == CANNULA, dtype=np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(can, connectivity=8)
+    if n <= 2:
+        return labels
+    main = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    shadow = cv2.dilate(np.ascontiguousarray(labels == CANNULA_SHADOW, dtype=np.uint8), np.ones((3, 3), np.uint8)) > 0
+    if not shadow.any():
+        return labels
+    dist = None
+    out = labels
+    for k in range(1, n):
+        if k == main:
+            continue
+        x, y, w, h = stats[k, :4]
+        comp = lab[y:y + h, x:x + w] == k
+        if not (comp & shadow[y:y + h, x:x + w]).any():
+            continue
+        if dist is None:  # distance (px) to the largest component
+            dist = cv2.distanceTransform(np.ascontiguousarray(lab != main, dtype=np.uint8), cv2.DIST_L2, 3)
+        if float(dist[y:y + h, x:x + w][comp].min()) < min_gap_px:
+            continue
+        if out is labels:
+            out = labels.copy()
+        out[y:y + h, x:x + w][comp] = CANNULA_SHADOW
+    return out
 
 
 def claim_for_cannula_shadow(labels: np.ndarray, static: np.ndarray) -> np.ndarray:
