@@ -44,8 +44,9 @@
 #   168 stuck -> landed; for retinal targets it is off: there it made a contact in 500 and one in 200 held out).
 # - for a floating target whose shadow lies within 50 px (at 1024) of the view's rim, the light moved before the first
 #   move until it does not (controller.robust.light_control.start_rim_px: by the rim the net misses the cannula shadow's
-#   cap; benchmark 176 and 405 stuck -> landed), its walks going on through up to 5 forbidden placements in a row
-#   (controller.robust.light_control.walk_through_steps: 176's first four are).
+#   cap; benchmark 176 and 405 stuck -> landed; on 400 held-out targets one landing lost, seed 2028 episode 190), its
+#   walks going on through up to 5 forbidden placements in a row (controller.robust.light_control.walk_through_steps:
+#   176's first four are).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
