@@ -81,6 +81,11 @@ class LightControlConfig:
     retract_mm: float = 2.0  # before a repositioning mid-approach, back the cannula out this far (ΔR out)
     retract_step_mm: float = 0.25  # ... in steps of this
 
+    @property
+    def start_moves(self) -> bool:
+        """Does any first-frame option (``start_room_px``, ``start_shadow_sep_px``, ``start_rim_px``) ask for moves?"""
+        return self.start_room_px > 0.0 or self.start_shadow_sep_px > 0.0 or self.start_rim_px > 0.0
+
     def validate(self) -> "LightControlConfig":
         def chk(cond, name, allowed):
             if not cond:
@@ -308,7 +313,7 @@ def make_room(scene: Scene, tip_px, cfg: LightControlConfig, trocar_px=None) -> 
     target's :func:`shadow_separation` ``start_shadow_sep_px`` and its :func:`shadow_rim_room` ``start_rim_px``
     (with the shadows still separable): :func:`reposition`'s walks scored on those, without their fallback on
     separability alone. None when no walk gets there within ``max_steps`` frames (the light then stays)."""
-    if cfg.start_room_px <= 0.0 and cfg.start_shadow_sep_px <= 0.0 and cfg.start_rim_px <= 0.0:
+    if not cfg.start_moves:
         return None
     return _walk(scene, tip_px, replace(cfg, approach_room_px=cfg.start_room_px), trocar_px)[0]
 

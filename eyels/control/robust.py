@@ -448,8 +448,7 @@ class RobustController:
         the cannula's shadow hides under the cannula at arrival), or its shadow too close to the view's rim
         (:func:`eyels.light.shadow_rim_room`)? Why, or None."""
         lc = self.cfg.light
-        if (lc.start_room_px <= 0.0 and lc.start_shadow_sep_px <= 0.0 and lc.start_rim_px <= 0.0) or mem.room_tried \
-                or mem.light_moves or not self._moves_light():
+        if not lc.start_moves or mem.room_tried or mem.light_moves or not self._moves_light():
             return None
         if lc.start_room_px > 0.0:
             room = approach_room(obs.target, obs.light_tip, obs.size, lc)
