@@ -203,6 +203,7 @@ def test_every_config_composes():
     assert lrn.floating_features.stray_cannula_px == 0 and not lrn.features.get("stray_cannula_px")
     lc, lc0 = c.controller.robust.light_control, auto.controller.robust.light_control
     assert lc.start_rim_px > 0 and lc.walk_through_steps > 0 and lc0.start_rim_px == 0 and lc0.walk_through_steps == 0
+    assert c.controller.sample_patience > 0 and compose_config(["controller=servo"]).controller.sample_patience == 0
     from eyels.closed_loop import make_payload
 
     make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)

@@ -237,6 +237,29 @@ def test_repeated_retreats_without_samples_abort_as_degenerate_light():
     assert cmd.abort and "degenerate light" in cmd.abort
 
 
+@pytest.mark.parametrize("patience", [0, 10])
+@pytest.mark.parametrize("shadow", [None, (330.0, 300.0)])
+def test_frames_without_a_new_light_ray_sample_abort_as_degenerate_light(patience, shadow):
+    # the shadow seen and no new light-ray sample for sample_patience frames — a limit cycle of slide, shadow lost and
+    # search (benchmark 200 on exact masks: 490 cycles until the step budget ran out), or a slide held where the
+    # net's shadow tip lies across the light line (held-out 2028 episode 117: 1480 frames) — aborts as a degenerate
+    # light (the wrapper's light move); a new sample since, or the option off, does not
+    cfg = dataclasses.replace(CFG, sample_patience=patience)
+    mem = _shadow_probed_memory(last_gap=80.0, phase="slide", shadow_gone=0 if shadow else CFG.dropout_frames,
+                                unsampled=max(patience - 1, 0), unsampled_ref=None)
+    obs = _obs(tip=(255.0, 200.0), shadow=shadow)
+    cmd, m = decide(cfg, obs, mem)
+    if patience:
+        assert cmd.abort and "degenerate light" in cmd.abort and f"for {patience} frames" in cmd.abort
+    else:
+        assert cmd.abort is None and cmd.is_motion
+    fresh = dataclasses.replace(mem, samples=((0.0,) * 9,))  # a sample since the count's: it starts again
+    cmd, m = decide(cfg, obs, fresh)
+    assert cmd.abort is None and cmd.is_motion and m.unsampled == 0
+    with pytest.raises(ControlConfigError, match="sample_patience"):
+        dataclasses.replace(CFG, sample_patience=3).validate()
+
+
 def test_a_joint_that_does_not_move_aborts():
     v = tuple(rcm.tip_offset(JOINTS))
     mem = dataclasses.replace(_probed_memory(), prev=((255.0, 200.0), None, v, JOINTS), prev_dv=(0.3, 0.0, 0.0),

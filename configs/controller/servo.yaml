@@ -33,6 +33,7 @@ linear_unc_frac: 0.05      # uncertainty of a linear-only ray fit: this fraction
 widen_ratio: 1.0           # back up the light ray when its samples span less than this × the distance left
 max_widen: 2
 max_retreats: 3            # retreats without a new light-ray sample before giving up (degenerate light)
+sample_patience: 0         # frames with the shadow seen (outside the endgame) and no new light-ray sample before giving up as a degenerate light (light_control=auto moves the light; 0: never)
 lost_patience: 5           # frames without the cannula before giving up
 # perception noise (learned perception): expected keypoint noise std (px at 1024; widens the arrival
 # tolerance and the endgame's uncertainty), the α of the motion-compensated feature filter (1 = none),

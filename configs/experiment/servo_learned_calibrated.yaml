@@ -47,6 +47,11 @@
 #   cap; benchmark 176 and 405 stuck -> landed; on 400 held-out targets one landing lost, seed 2028 episode 190), its
 #   walks going on through up to 5 forbidden placements in a row (controller.robust.light_control.walk_through_steps:
 #   176's first four are).
+# - the shadow seen and no new light-ray sample for 200 frames outside the endgame, a degenerate light for this
+#   approach (controller.sample_patience: a slide held where the net's shadow tip lies across the light line, or a
+#   limit cycle of slide, shadow lost and search; the wrapper moves the light, and with its moves used up the episode
+#   ends lost with that reason instead of spending its step budget stuck; landings on the benchmark 500 went up to
+#   120 frames without a sample, so 60 changed five of them).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -83,6 +88,7 @@ controller:
   retinal_stub_px: 60.0
   retinal_across_px: 20.0
   retinal_cert_check: true
+  sample_patience: 200
   robust:
     light_control:
       start_room_px: 100.0

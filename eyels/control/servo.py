@@ -93,6 +93,11 @@ Imperfect perception and robots (measured, not configured):
   that gap is over 3 × ``occlusion_px``, is wrong and sets neither goal nor floor; the slide goes on, its descent
   bounded by the certificate. Three samples far from the end (benchmark episode 265, 78–107 px at 512) put the end
   3 mm above the retina; the tip, already below that fit's floor, landed there, 2.7 mm above the retina.
+  ``sample_patience`` — with the shadow seen, outside the endgame, this many frames in a row without a new light-ray
+  sample abort as a degenerate light (the robust wrapper's light move; ``lost`` once its moves are used up): a slide
+  held at its waypoint with the net's shadow tip 20 px (at 512) across the light line (held-out seed 2028, episode
+  117), or a limit cycle of ``slide``, ``hold`` and ``shadow_lost`` (benchmark 200 on exact masks) spent the whole step
+  budget. Landings went up to 120 frames (learned) and over 200 (exact masks, benchmark 154) without a sample.
 """
 
 from __future__ import annotations
@@ -192,6 +197,7 @@ class ServoConfig:
     floating_guard_patience: int = 0  # floating: the floor set aside after this many guarded frames, no sample
     endgame_samples: bool = False  # retinal: light-ray samples also in the endgame, where the shadow shows on the target
     retinal_cert_check: bool = False  # retinal: a light-ray fit whose end lies above the visible gap's certified retina is not used
+    sample_patience: int = 0  # frames with the shadow seen, outside the endgame, with no new light-ray sample (0: never)
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -211,6 +217,8 @@ class ServoConfig:
             v = getattr(self, k)
             check(0.0 < v <= 200.0, f"controller.{k}", v, "(0, 200] px at 1024 px")
         check(0.0 < self.tol_mm <= 0.5, "controller.tol_mm", self.tol_mm, "(0, 0.5] mm")
+        check(self.sample_patience == 0 or 10 <= self.sample_patience <= 10_000, "controller.sample_patience",
+              self.sample_patience, "0 (never) or [10, 10000] frames")
         check(0 <= self.floating_guard_patience <= 10_000, "controller.floating_guard_patience",
               self.floating_guard_patience, "[0, 10000] frames (0: never)")
         check(0.0 <= self.retinal_stub_px <= 200.0, "controller.retinal_stub_px", self.retinal_stub_px,
@@ -318,6 +326,8 @@ class ServoMemory:
     settle: int = 0  # still frames held in a row to average the noise
     guarded: int = 0  # slide frames the floor held since the last light-ray sample (floating_guard_patience:
     guard_ref: tuple | None = None  # ... that sample; a floating target's floor is set aside while the count is up)
+    unsampled: int = 0  # sample_patience: frames counted since the light-ray sample ...
+    unsampled_ref: tuple | None = None  # ... unsampled_ref (None: none yet)
     phase: str = "probe"
 
 
@@ -673,6 +683,17 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             s_mm = math.hypot(se_sh / k_z * float(np.linalg.norm(c)), se_tip * float(np.linalg.norm(p)))
             row = (*P, float(e_tip @ u_t), *o, 1.0 / k_z, s_mm, se_tip, float(in_endgame))
             mem = replace(mem, samples=(mem.samples + (row,))[-cfg.max_samples:])
+    if cfg.sample_patience and mem.shadow_seen and mem.phase != "endgame":
+        # the shadow seen, and frame after frame no new light-ray sample: a slide held off the ray (the net's shadow
+        # tip across the light line, held-out 2028 episode 117) or a limit cycle of slide, shadow lost and search
+        # (benchmark 200 on exact masks) — the shadow's way onto the target shadow is not seen in this light
+        last = mem.samples[-1] if mem.samples else None
+        n = mem.unsampled + 1 if last == mem.unsampled_ref else 0
+        mem = replace(mem, unsampled=n, unsampled_ref=last)
+        if n >= cfg.sample_patience:
+            return Command(abort=f"no new light-ray sample for {n} frames with the cannula shadow seen (degenerate "
+                                 "light for this approach: the shadow's way onto the target shadow is not seen)",
+                           phase="lost"), mem
     fit, unc = _ray_fit(cfg, th, mem.samples, careful, fit_tip if model_ok else None, target)
     goal = None
     floor = -math.inf
