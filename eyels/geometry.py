@@ -263,6 +263,13 @@ def intersect_lines_2d(a1: np.ndarray, d1: np.ndarray, a2: np.ndarray, d2: np.nd
     return np.asarray(a1, dtype=float) + t * d1
 
 
+def fov_rim_distance(p, size: int, radius_frac: float) -> float:
+    """Distance (px) from image point ``p`` in to the field-of-view circle (``radius_frac`` of the half frame about
+    the frame's centre) of a ``size`` px frame; negative outside it."""
+    c = (size - 1) / 2.0
+    return radius_frac * size / 2.0 - math.hypot(float(p[0]) - c, float(p[1]) - c)
+
+
 def ray_exit_distance(p: np.ndarray, u: np.ndarray, center: float, radius: float) -> float:
     """Distance (px) from image point p along unit u to the circle about (center, center); 0 outside it."""
     w = p - center

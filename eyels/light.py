@@ -256,8 +256,7 @@ def shadow_rim_room(target_px, target_shadow_px, size: int, cfg: LightControlCon
     of the half frame); None for a retinal target (the light does not move its shadow)."""
     if marks_retinal(target_px, target_shadow_px, size):
         return None
-    c = (size - 1) / 2.0
-    return cfg.fov_radius_frac * size / 2.0 - float(np.hypot(target_shadow_px[0] - c, target_shadow_px[1] - c))
+    return g.fov_rim_distance(target_shadow_px, size, cfg.fov_radius_frac)
 
 
 def _score(tip, target, light_tip, trocar, target_shadow, size: int, cfg: LightControlConfig) -> float:

@@ -48,6 +48,7 @@ import numpy as np
 
 from eyels.control.base import ControlConfigError, scale_px
 from eyels.control.command import HOLD, Command
+from eyels.geometry import fov_rim_distance
 from eyels.light import (LightControlConfig, approach_room, light_control_config_from, light_sine, shadow_rim_room,
                          shadow_separation)
 from eyels.perception.observation import Observation, without_stub_shadow
@@ -532,9 +533,7 @@ class RobustController:
     def _near_rim(self, p, step: float, size: int) -> bool:
         """Is image point ``p`` within two of its frame-to-frame ``step`` (px) plus the rim margin of the
         field-of-view rim?"""
-        c = (size - 1) / 2.0
-        d_rim = self.cfg.fov_radius_frac * size / 2.0 - math.hypot(p[0] - c, p[1] - c)
-        return d_rim <= 2.0 * step + scale_px(self.cfg.rim_margin_px, size)
+        return fov_rim_distance(p, size, self.cfg.fov_radius_frac) <= 2.0 * step + scale_px(self.cfg.rim_margin_px, size)
 
     def _emit(self, mem: RobustMemory, cmd: Command) -> tuple[Command, RobustMemory]:
         if self.cfg.temporal is not None:
