@@ -204,9 +204,14 @@ def test_every_config_composes():
     lc, lc0 = c.controller.robust.light_control, auto.controller.robust.light_control
     assert lc.start_rim_px > 0 and lc.walk_through_steps > 0 and lc0.start_rim_px == 0 and lc0.walk_through_steps == 0
     assert c.controller.sample_patience > 0 and compose_config(["controller=servo"]).controller.sample_patience == 0
+    servo0 = compose_config(["controller=servo"]).controller
+    # measured, not kept (exact masks: retinal contacts): both off in the experiment as in the defaults
+    assert c.controller.retinal_noise_floor_px == servo0.retinal_noise_floor_px == 0
+    assert c.controller.robust.temporal.jacobian == auto.controller.robust.temporal.jacobian == "joints"
     from eyels.closed_loop import make_payload
 
-    make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)
+    payload, _ = make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)
+    assert payload["controller"]["robust"]["temporal"]["jacobian"] == "joints"
     m = compose_config(["experiment=metric_learned"])
     assert m.controller.name == "metric" and m.perception._target_.endswith("LearnedPerception") and m.eval.benchmark
     assert m.controller.tip_source == "auto" and m.controller.offset_window > 1 and m.controller.offset_arm > 1

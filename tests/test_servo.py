@@ -13,7 +13,7 @@ from eyels import scene as S
 from eyels.closed_loop import EpisodeConfig, run_episode
 from eyels.control import ControlConfigError, make_controller
 from eyels.control import depth, jacobian, rcm
-from eyels.control.servo import ServoConfig, ServoMemory, decide, hidden_below_px, ray_exit_distance
+from eyels.control.servo import ServoConfig, ServoMemory, decide, hidden_below_px, noise_floor_px, ray_exit_distance
 from eyels.perception.observation import Observation
 from eyels.perception.oracle import OraclePerception
 from eyels.robot import RobotConfig, SimRobot
@@ -640,3 +640,12 @@ def test_retinal_cert_check_drops_a_light_ray_fit_ending_above_the_certified_ret
     cmd, out = decide(cfg, _obs(tip=tuple(tip), shadow=tuple(target), target=tuple(target), ts=tuple(target)), mem)
     assert (out.goal is None) is on
     assert (cmd.phase == "endgame") is not on
+
+
+def test_a_retinal_noise_floor_applies_to_retinal_targets_only():
+    cfg = ServoConfig(retinal_noise_floor_px=0.2).validate()
+    assert noise_floor_px(cfg, retinal=True) == 0.2 and noise_floor_px(cfg, retinal=False) == cfg.noise_floor_px
+    default = ServoConfig()
+    assert noise_floor_px(default, retinal=True) == noise_floor_px(default, retinal=False) == default.noise_floor_px
+    with pytest.raises(ControlConfigError, match="retinal_noise_floor_px"):
+        ServoConfig(retinal_noise_floor_px=-0.1).validate()

@@ -114,3 +114,36 @@ def test_config_validation_names_the_key():
     with pytest.raises(TemporalConfigError, match="history"):
         temporal_config_from({"history": 1.5})
     assert temporal_config_from({"history": 4, "smooth": False}) == TemporalConfig(history=4, smooth=False)
+
+
+def _descent_lag(jacobian: str) -> float:
+    """Mean |filtered − measured| (px) over descent steps along a light-ray-like direction, after lateral probing;
+    the image is an affine camera of the tip's offset (exactly linear in mm, not in the joints)."""
+    from eyels import geometry as g
+    from eyels.control import rcm
+    cfg = TemporalConfig(smooth=True, jacobian=jacobian)
+    M = np.array([[22.0, 0.0, 1.0], [0.0, -22.0, 0.5]])  # px per mm of the tip's offset
+    rng = np.random.default_rng(5)
+    q = (20.0, 5.0, 40.0)
+    st = FilterState()
+    lags = []
+    for k in range(60):
+        if k < 30:  # lateral probing moves
+            dv = np.append(rng.uniform(-0.3, 0.3, 2), 0.0)
+        else:  # descend along a steep ray: mostly down, a little sideways (0.5 mm steps)
+            dv = 0.5 * np.array([0.35, 0.2, -0.9]) / np.linalg.norm([0.35, 0.2, -0.9])
+        dr, dpol, daz = rcm.joint_step(q, dv)
+        q = (q[0] + dr, q[1] + daz, q[2] + dpol)
+        z = np.array([200.0, 300.0]) + M @ (q[0] * g.shaft_direction(q[1], q[2]))
+        out, st, _ = step(cfg, st, obs(tip=tuple(z), joints=q), cmd=(dr, dpol, daz))
+        if k >= 36:
+            lags.append(float(np.hypot(*(out.tip - z))))
+    return float(np.mean(lags))
+
+
+def test_tip_space_jacobian_follows_a_descent_the_joint_space_one_lags():
+    tip, joints = _descent_lag("tip"), _descent_lag("joints")
+    assert tip < 0.05
+    assert joints > 4.0 * tip
+    with pytest.raises(TemporalConfigError, match="jacobian"):
+        temporal_config_from({"jacobian": "pixels"})

@@ -49,6 +49,8 @@ broyden_min_step_mm: 0.01
 # Latency: the first move's delay is measured; later frames that cannot show the last move yet are
 # waited out (no decision, no Jacobian update). Actuation noise: measured from the executed steps.
 noise_floor_px: 0.6        # σ below this (px at 1024): the noise-free logic, unchanged
+retinal_noise_floor_px: 0.0  # ... for a retinal target (px at 1024; 0: noise_floor_px). σ is the tip's noise only; a
+                           # retinal target's floor rests on its shadow tip too (a net's: ~0.8 px std at 512 by the target)
 noise_sigmas: 3.0          # noise-aware tolerances: this many standard errors
 tip_model_min_n: 10        # frames before the tip's projective model is fitted
 tip_model_span_mm: 0.3     # ... and √n × the samples' spread in their least explored direction

@@ -52,6 +52,9 @@
 #   limit cycle of slide, shadow lost and search; the wrapper moves the light, and with its moves used up the episode
 #   ends lost with that reason instead of spending its step budget stuck; landings on the benchmark 500 went up to
 #   120 frames without a sample, so 60 changed five of them).
+# Measured and not set here (docs/RESULTS.md, 2026-12-23 #4): controller.robust.temporal.jacobian=tip with
+#   controller.retinal_noise_floor_px=0.2 (the filter without its lag): 495 / 0 / 0 / 5, floating 0.0296, retinal
+#   0.167 mm on the benchmark, but 5 retinal contacts on exact masks.
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:

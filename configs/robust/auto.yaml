@@ -31,6 +31,11 @@ temporal:                   # eyels.perception.temporal.TemporalConfig
   noise_adapt: 0.05         # rate of the measurement-noise estimate
   clip_sigma: 1.5           # the filtered keypoint stays within this many noise std of the measurement (0: off)
   smooth_shadow: true       # filter the shadow tip too (else it passes the gate raw)
+  jacobian: joints          # the image Jacobian the filter learns (RLS) is over: joints (Δr mm, Δazimuth, Δpolar deg)
+                            # | tip (the tip's offset from the trocar, mm, by the RCM kinematics). The joint-space one
+                            # under-predicts descents: the learned servo's filtered tip lagged the net's by 0.3 px on
+                            # average at its light-ray samples, up to 1.7 px at 512. tip was measured there and not
+                            # kept: without the lag, exact masks gave 5 retinal contacts in 500 (RESULTS, 2026-12-23 #4)
 degenerate:                 # eyels.control.robust.DegenerateConfig
   enabled: true
   min_sin: 0.25             # |sin| between the light line and the cannula's image line below this: degenerate

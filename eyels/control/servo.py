@@ -39,8 +39,10 @@ Imperfect perception and robots (measured, not configured):
   updated on it. Without latency nothing changes.
 - *Keypoint noise.* Every frame's (joint-measured tip offset, tip pixel) pair feeds a projective
   model of the tip's image (:mod:`eyels.control.projective`); its residuals give the keypoint noise
-  σ (≈ 0 for oracle keypoints). Above ``noise_floor_px`` servo is *noisy*: the tip and A come from the
-  model, the shadow and B from a locally weighted affine fit of the recent shadow samples, the
+  σ (≈ 0 for oracle keypoints). Above ``noise_floor_px`` (for a retinal target ``retinal_noise_floor_px``
+  when set: σ is the tip's noise alone, and a retinal target's floor rests on its shadow tip too) servo
+  is *noisy*: the tip and A come from the model, the shadow and B from a locally weighted affine fit of
+  the recent shadow samples, the
   tolerances widen to ``noise_sigmas`` standard errors, the robot holds still (``settle``) to average
   before each light-ray sample, and the ray's end is where the 3-D light ray (the samples) crosses the
   camera ray through the target (exact perspective, no extrapolation in d), with a propagated
@@ -160,6 +162,7 @@ class ServoConfig:
     # measured noise (keypoint noise σ from the tip's projective model, eyels.control.projective) and
     # latency (frames before a move shows in the joint readings and the image)
     noise_floor_px: float = 0.6  # σ below this (px at 1024): the noise-free logic, unchanged
+    retinal_noise_floor_px: float = 0.0  # ... for a retinal target (px at 1024; 0: noise_floor_px)
     noise_sigmas: float = 3.0  # noise-aware tolerances: this many standard errors of the estimates
     tip_model_min_n: int = 10  # frames before the tip's projective model is fitted
     tip_model_span_mm: float = 0.3  # ... and √n × the samples' spread (std, mm) in their least explored direction
@@ -242,6 +245,8 @@ class ServoConfig:
         check(0.0 <= self.broyden_min_step_mm <= 1.0, "controller.broyden_min_step_mm", self.broyden_min_step_mm,
               "[0, 1] mm")
         check(0.0 < self.noise_floor_px <= 20.0, "controller.noise_floor_px", self.noise_floor_px, "(0, 20] px at 1024")
+        check(0.0 <= self.retinal_noise_floor_px <= 20.0, "controller.retinal_noise_floor_px", self.retinal_noise_floor_px,
+              "[0, 20] px at 1024 (0: noise_floor_px)")
         check(1.0 <= self.noise_sigmas <= 10.0, "controller.noise_sigmas", self.noise_sigmas, "[1, 10]")
         check(8 <= self.tip_model_min_n <= self.max_tip_samples, "controller.tip_model_min_n", self.tip_model_min_n,
               "[8, max_tip_samples]")
@@ -465,6 +470,12 @@ def _two_fits_unc(cfg: ServoConfig, th: _Px, samples: tuple, careful: bool, fit,
     return max(unc, float(alt.end[2]) + alt_unc - float(fit.end[2]))
 
 
+def noise_floor_px(cfg: ServoConfig, retinal: bool) -> float:
+    """The keypoint σ (px at 1024) above which servo is noisy: ``retinal_noise_floor_px`` for a retinal target when
+    set, else ``noise_floor_px``. (σ measures the tip alone; a retinal target's floor rests on its shadow tip too.)"""
+    return cfg.retinal_noise_floor_px if retinal and cfg.retinal_noise_floor_px > 0.0 else cfg.noise_floor_px
+
+
 def _bounded(dv: np.ndarray, max_step: float) -> np.ndarray:
     n = float(np.linalg.norm(dv))
     return dv if n <= max_step else dv * (max_step / n)
@@ -537,7 +548,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     mem = _add_tip_sample(cfg, mem, v, tip_raw)
     fit_tip = _tip_fit(cfg, mem)
     sigma = max(scale_px(cfg.noise_px, obs.size), fit_tip.sigma_px if fit_tip is not None else 0.0)
-    noisy = sigma > scale_px(cfg.noise_floor_px, obs.size)
+    noisy = sigma > scale_px(noise_floor_px(cfg, marks_retinal(target, ts, obs.size, cfg.retinal_px)), obs.size)
     model_ok = fit_tip is not None and fit_tip.span_mm * math.sqrt(fit_tip.n) >= cfg.tip_model_span_mm
     use_model = noisy and model_ok
     act = math.sqrt(mem.act_sq / mem.act_n) if mem.act_n >= 6 else 0.0

@@ -19,7 +19,10 @@ a guess; the caller decides to hold. ``reacquire_frames`` rejected measurements 
 with each other become the new track — a persistent measurement is the truth, a one-frame jump is not.
 
 **Filter** (``smooth``, needs ``obs.joints``). Each keypoint's image Jacobian with respect to the
-joint readings (px per mm of r, per degree of azimuth and polar) is learned online by recursive least
+joint readings (px per mm of r, per degree of azimuth and polar) — or, with ``jacobian = "tip"``, to the
+tip's offset from the trocar (px per mm, the offset from the readings by the RCM kinematics: an image nearly
+affine in it, so one Jacobian serves lateral moves and descents alike, where the joint-space one learned on the
+first lateral moves under-predicts a descent) — is learned online by recursive least
 squares (forgetting ``forget``) from consecutive accepted measurements; the keypoint is then a scalar-
 covariance Kalman filter: predict x⁻ = x + J·Δq (Δq from the readings, so latency and actuation noise
 are measured, not assumed), P⁻ = P + (model_frac·|J·Δq|)² + 2R·Δqᵀ·P_J·Δq (J's own uncertainty),
@@ -69,6 +72,7 @@ class TemporalConfig:
     noise_adapt: float = 0.05  # rate of the measurement-noise estimate's updates
     clip_sigma: float = 1.5  # the filtered keypoint stays within this many noise std of the measurement (0: no clip)
     smooth_shadow: bool = True  # filter the shadow tip too (else it passes the gate raw)
+    jacobian: str = "joints"  # the image Jacobian over: joints (Δr mm, Δazimuth, Δpolar deg) | tip (the tip's offset, mm)
 
     def validate(self) -> "TemporalConfig":
         def chk(cond, name, allowed):
@@ -89,6 +93,7 @@ class TemporalConfig:
         chk(0.5 <= self.forget <= 1.0, "forget", "[0.5, 1]")
         chk(0.0 < self.noise_adapt <= 1.0, "noise_adapt", "(0, 1]")
         chk(0.0 <= self.clip_sigma <= 10.0, "clip_sigma", "[0, 10]")
+        chk(self.jacobian in ("joints", "tip"), "jacobian", "joints | tip")
         return self
 
 
@@ -101,6 +106,8 @@ def temporal_config_from(mapping: Mapping | None) -> TemporalConfig:
             if not isinstance(v, bool):
                 raise TemporalConfigError(f"temporal.{k} = {v!r}: expected true/false")
             out[k] = v
+        elif isinstance(known[k].default, str):
+            out[k] = str(v)
         elif isinstance(known[k].default, int):
             if isinstance(v, bool) or float(v) != int(v):
                 raise TemporalConfigError(f"temporal.{k} = {v!r}: expected an integer")
@@ -170,8 +177,12 @@ def frame_bounds_px(cfg: TemporalConfig, state: FilterState, obs: Observation) -
     return tip, tip * cfg.shadow_gain * max(1.0, ratio)
 
 
-def _dq(q, q0) -> np.ndarray:
-    """Joint difference (Δr mm, Δazimuth deg wrapped to (−180, 180], Δpolar deg)."""
+def _dq(cfg: TemporalConfig, q, q0) -> np.ndarray:
+    """The motion between two joint readings the image Jacobian is taken over: the joint difference
+    (Δr mm, Δazimuth deg wrapped to (−180, 180], Δpolar deg), or with ``jacobian = "tip"`` the tip's
+    displacement (mm, the trocar frame of the readings: RCM forward kinematics)."""
+    if cfg.jacobian == "tip":
+        return q[0] * g.shaft_direction(q[1], q[2]) - q0[0] * g.shaft_direction(q0[1], q0[2])
     return np.array([q[0] - q0[0], (q[1] - q0[1] + 180.0) % 360.0 - 180.0, q[2] - q0[2]])
 
 
@@ -187,7 +198,7 @@ def _gate(cfg: TemporalConfig, tr: KeypointTrack, z: tuple[float, float] | None,
     if tr.xy is not None:
         by_j = cfg.smooth and q is not None and tr.q_xy is not None and tr.J is not None
         if by_j:
-            dq = _dq(q, tr.q_xy)
+            dq = _dq(cfg, q, tr.q_xy)
             J, PJ = np.array(tr.J).reshape(2, 3), np.array(tr.PJ).reshape(3, 3)
             move = J @ dq
             pred = (tr.xy[0] + float(move[0]), tr.xy[1] + float(move[1]))
@@ -229,7 +240,7 @@ def _gate(cfg: TemporalConfig, tr: KeypointTrack, z: tuple[float, float] | None,
             R = (1.0 - cfg.noise_adapt) * R + cfg.noise_adapt * r_new
     J, PJ = tr.J, tr.PJ
     if cfg.smooth and q is not None and tr.z_prev is not None and tr.q_prev is not None:
-        dq = _dq(q, tr.q_prev)
+        dq = _dq(cfg, q, tr.q_prev)
         if float(dq @ dq) > 1e-12:  # recursive least squares on the raw increments
             Jm = np.zeros((2, 3)) if J is None else np.array(J).reshape(2, 3)
             Pm = np.eye(3) * _PJ0 if PJ is None else np.array(PJ).reshape(3, 3)
