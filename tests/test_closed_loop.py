@@ -203,8 +203,8 @@ def test_every_config_composes():
     assert lrn.floating_features.stray_cannula_px == 0 and not lrn.features.get("stray_cannula_px")
     lc, lc0 = c.controller.robust.light_control, auto.controller.robust.light_control
     assert lc.start_rim_px > 0 and lc.walk_through_steps > 0 and lc0.start_rim_px == 0 and lc0.walk_through_steps == 0
-    assert c.controller.sample_patience > 0 and compose_config(["controller=servo"]).controller.sample_patience == 0
     servo0 = compose_config(["controller=servo"]).controller
+    assert c.controller.sample_patience > 0 and servo0.sample_patience == 0
     # measured, not kept (exact masks: retinal contacts): both off in the experiment as in the defaults
     assert c.controller.retinal_noise_floor_px == servo0.retinal_noise_floor_px == 0
     assert c.controller.robust.temporal.jacobian == auto.controller.robust.temporal.jacobian == "joints"

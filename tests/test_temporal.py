@@ -119,7 +119,6 @@ def test_config_validation_names_the_key():
 def _descent_lag(jacobian: str) -> float:
     """Mean |filtered − measured| (px) over descent steps along a light-ray-like direction, after lateral probing;
     the image is an affine camera of the tip's offset (exactly linear in mm, not in the joints)."""
-    from eyels import geometry as g
     from eyels.control import rcm
     cfg = TemporalConfig(smooth=True, jacobian=jacobian)
     M = np.array([[22.0, 0.0, 1.0], [0.0, -22.0, 0.5]])  # px per mm of the tip's offset
@@ -134,7 +133,7 @@ def _descent_lag(jacobian: str) -> float:
             dv = 0.5 * np.array([0.35, 0.2, -0.9]) / np.linalg.norm([0.35, 0.2, -0.9])
         dr, dpol, daz = rcm.joint_step(q, dv)
         q = (q[0] + dr, q[1] + daz, q[2] + dpol)
-        z = np.array([200.0, 300.0]) + M @ (q[0] * g.shaft_direction(q[1], q[2]))
+        z = np.array([200.0, 300.0]) + M @ rcm.tip_offset(q)
         out, st, _ = step(cfg, st, obs(tip=tuple(z), joints=q), cmd=(dr, dpol, daz))
         if k >= 36:
             lags.append(float(np.hypot(*(out.tip - z))))

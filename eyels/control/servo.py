@@ -42,10 +42,9 @@ Imperfect perception and robots (measured, not configured):
   σ (≈ 0 for oracle keypoints). Above ``noise_floor_px`` (for a retinal target ``retinal_noise_floor_px``
   when set: σ is the tip's noise alone, and a retinal target's floor rests on its shadow tip too) servo
   is *noisy*: the tip and A come from the model, the shadow and B from a locally weighted affine fit of
-  the recent shadow samples, the
-  tolerances widen to ``noise_sigmas`` standard errors, the robot holds still (``settle``) to average
-  before each light-ray sample, and the ray's end is where the 3-D light ray (the samples) crosses the
-  camera ray through the target (exact perspective, no extrapolation in d), with a propagated
+  the recent shadow samples, the tolerances widen to ``noise_sigmas`` standard errors, the robot holds
+  still (``settle``) to average before each light-ray sample, and the ray's end is where the 3-D light
+  ray (the samples) crosses the camera ray through the target (exact perspective, no extrapolation in d), with a propagated
   uncertainty that raises the retinal floor. An end that stays too uncertain is never descended to
   (abort; a light ray nearly along the view direction is reported as a degenerate light). With σ above
   ``two_fits_sigma_px`` (learned keypoints sit near the noise floor, where servo can flip between the two
@@ -548,7 +547,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     mem = _add_tip_sample(cfg, mem, v, tip_raw)
     fit_tip = _tip_fit(cfg, mem)
     sigma = max(scale_px(cfg.noise_px, obs.size), fit_tip.sigma_px if fit_tip is not None else 0.0)
-    noisy = sigma > scale_px(noise_floor_px(cfg, marks_retinal(target, ts, obs.size, cfg.retinal_px)), obs.size)
+    retinal = marks_retinal(target, ts, obs.size, cfg.retinal_px)  # (hand marks: fixed for the episode)
+    noisy = sigma > scale_px(noise_floor_px(cfg, retinal), obs.size)
     model_ok = fit_tip is not None and fit_tip.span_mm * math.sqrt(fit_tip.n) >= cfg.tip_model_span_mm
     use_model = noisy and model_ok
     act = math.sqrt(mem.act_sq / mem.act_n) if mem.act_n >= 6 else 0.0
@@ -651,7 +651,6 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
     u = unit_2d(tip - light)  # the light line through the tip, pointing away from the light
     if u is None:
         return Command(abort="the light tip coincides with the cannula tip in the image", phase="lost"), mem
-    retinal = marks_retinal(target, ts, obs.size, cfg.retinal_px)
     # the across-line bound of a sample: the keypoints' inconsistency a target's shadow may show (0: on_ray_px)
     across_px = cfg.retinal_across_px if retinal else cfg.floating_across_px
     across = scale_px(across_px, obs.size) if across_px else on_ray_loose
