@@ -205,13 +205,16 @@ def test_every_config_composes():
     assert lc.start_rim_px > 0 and lc.walk_through_steps > 0 and lc0.start_rim_px == 0 and lc0.walk_through_steps == 0
     servo0 = compose_config(["controller=servo"]).controller
     assert c.controller.sample_patience > 0 and servo0.sample_patience == 0
-    # measured, not kept (exact masks: retinal contacts): both off in the experiment as in the defaults
+    # measured, not kept (exact masks: retinal contacts): off in the experiment as in the defaults
     assert c.controller.retinal_noise_floor_px == servo0.retinal_noise_floor_px == 0
-    assert c.controller.robust.temporal.jacobian == auto.controller.robust.temporal.jacobian == "joints"
+    # the tip-space filter Jacobian for floating targets only; the defaults keep the joint-space one for all
+    t, t0 = c.controller.robust.temporal, auto.controller.robust.temporal
+    assert (t.jacobian, t.retinal_jacobian) == ("tip", "joints") and (t0.jacobian, t0.retinal_jacobian) == ("joints", "same")
     from eyels.closed_loop import make_payload
 
     payload, _ = make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)
-    assert payload["controller"]["robust"]["temporal"]["jacobian"] == "joints"
+    assert payload["controller"]["robust"]["temporal"]["jacobian"] == "tip"
+    assert payload["controller"]["robust"]["temporal"]["retinal_jacobian"] == "joints"
     m = compose_config(["experiment=metric_learned"])
     assert m.controller.name == "metric" and m.perception._target_.endswith("LearnedPerception") and m.eval.benchmark
     assert m.controller.tip_source == "auto" and m.controller.offset_window > 1 and m.controller.offset_arm > 1

@@ -299,3 +299,22 @@ def test_a_shadow_beside_the_cannula_while_waiting_for_it_is_a_degenerate_light(
         cmd, m = ctl.decide(frame(12.0), m)
         cmds.append(cmd)
     assert [c.abort is None for c in cmds] == [True, True, False] and "beside the cannula" in cmds[-1].abort
+
+
+def test_the_wrapper_tells_the_filter_whether_the_hand_marks_are_retinal(monkeypatch):
+    """``temporal.retinal_jacobian``: the wrapper judges the target retinal from the hand marks (target and target
+    shadow within the inner controller's ``retinal_px``), as servo does; with ``same`` it does not ask."""
+    import eyels.control.robust as robust_mod
+
+    seen = []
+    real = robust_mod.filter_observation
+    monkeypatch.setattr(robust_mod, "filter_observation",
+                        lambda cfg, st, o, retinal=False: (seen.append(retinal), real(cfg, st, o, retinal))[1])
+    floating = obs()
+    retinal = replace(floating, target_shadow=floating.target + 0.2)  # 0.3 px apart: 0.6 at 1024
+    for tcfg, o, want in ((TemporalConfig(retinal_jacobian="joints", jacobian="tip"), retinal, True),
+                          (TemporalConfig(retinal_jacobian="joints", jacobian="tip"), floating, False),
+                          (TemporalConfig(jacobian="tip"), retinal, False)):
+        ctl = RobustController(Stub(), RobustConfig(temporal=tcfg))
+        ctl.decide(o, ctl.init_memory(o))
+        assert seen.pop() is want

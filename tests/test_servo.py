@@ -232,8 +232,16 @@ def test_shadow_pixels_next_to_the_tip_without_a_shadow_tip_retreat(seen):
 
 def test_repeated_retreats_without_samples_abort_as_degenerate_light():
     mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=10.0, phase="slide",
-                              retreats=CFG.max_retreats, retreat_samples=0, shadow_gone=CFG.dropout_frames)
+                              retreats=CFG.max_retreats, retreat_ref=None, shadow_gone=CFG.dropout_frames)
     cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
+    assert cmd.abort and "degenerate light" in cmd.abort
+    # a full sample window (max_samples): a new sample since the last retreat still restarts the count
+    rows = tuple((0.1 * i, 0.0, 5.0 - 0.1 * i, 0.0, 0.0, 0.0, 1.0, 0.05, 0.02, 0.5, 0.0)
+                 for i in range(CFG.max_samples + 1))
+    full = dataclasses.replace(mem, samples=rows[1:])
+    cmd, m = decide(CFG, _obs(tip=(255.0, 200.0)), dataclasses.replace(full, retreat_ref=rows[-2]))
+    assert not cmd.abort and cmd.phase == "retreat" and m.retreats == 1
+    cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), dataclasses.replace(full, retreat_ref=rows[-1]))
     assert cmd.abort and "degenerate light" in cmd.abort
 
 

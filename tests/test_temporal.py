@@ -116,11 +116,11 @@ def test_config_validation_names_the_key():
     assert temporal_config_from({"history": 4, "smooth": False}) == TemporalConfig(history=4, smooth=False)
 
 
-def _descent_lag(jacobian: str) -> float:
+def _descent_lag(jacobian: str, retinal_jacobian: str = "same", retinal: bool = False) -> float:
     """Mean |filtered − measured| (px) over descent steps along a light-ray-like direction, after lateral probing;
     the image is an affine camera of the tip's offset (exactly linear in mm, not in the joints)."""
     from eyels.control import rcm
-    cfg = TemporalConfig(smooth=True, jacobian=jacobian)
+    cfg = TemporalConfig(smooth=True, jacobian=jacobian, retinal_jacobian=retinal_jacobian)
     M = np.array([[22.0, 0.0, 1.0], [0.0, -22.0, 0.5]])  # px per mm of the tip's offset
     rng = np.random.default_rng(5)
     q = (20.0, 5.0, 40.0)
@@ -134,7 +134,8 @@ def _descent_lag(jacobian: str) -> float:
         dr, dpol, daz = rcm.joint_step(q, dv)
         q = (q[0] + dr, q[1] + daz, q[2] + dpol)
         z = np.array([200.0, 300.0]) + M @ rcm.tip_offset(q)
-        out, st, _ = step(cfg, st, obs(tip=tuple(z), joints=q), cmd=(dr, dpol, daz))
+        out, st, _ = filter_observation(cfg, st, obs(tip=tuple(z), joints=q), retinal)
+        st = record_command(cfg, st, dr, dpol, daz)
         if k >= 36:
             lags.append(float(np.hypot(*(out.tip - z))))
     return float(np.mean(lags))
@@ -146,3 +147,13 @@ def test_tip_space_jacobian_follows_a_descent_the_joint_space_one_lags():
     assert joints > 4.0 * tip
     with pytest.raises(TemporalConfigError, match="jacobian"):
         temporal_config_from({"jacobian": "pixels"})
+
+
+def test_retinal_jacobian_applies_to_retinal_targets_only():
+    tip, joints = _descent_lag("tip"), _descent_lag("joints")
+    assert _descent_lag("tip", "joints", retinal=True) == pytest.approx(joints)  # a retinal target: its own choice
+    assert _descent_lag("tip", "joints", retinal=False) == pytest.approx(tip)  # a floating one: jacobian
+    assert _descent_lag("joints", "tip", retinal=True) == pytest.approx(tip)
+    assert _descent_lag("tip", "same", retinal=True) == pytest.approx(tip)  # same: jacobian for both
+    with pytest.raises(TemporalConfigError, match="retinal_jacobian"):
+        temporal_config_from({"retinal_jacobian": "retina"})

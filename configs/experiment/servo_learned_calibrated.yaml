@@ -52,9 +52,13 @@
 #   limit cycle of slide, shadow lost and search; the wrapper moves the light, and with its moves used up the episode
 #   ends lost with that reason instead of spending its step budget stuck; landings on the benchmark 500 went up to
 #   120 frames without a sample, so 60 changed five of them).
-# Measured and not set here (docs/RESULTS.md, 2026-12-23 #4): controller.robust.temporal.jacobian=tip with
-#   controller.retinal_noise_floor_px=0.2 (the filter without its lag): 495 / 0 / 0 / 5, floating 0.0296, retinal
-#   0.167 mm on the benchmark, but 5 retinal contacts on exact masks.
+# - for a floating target, the keypoint filter's image Jacobian learned over the tip's offset from the trocar, not the
+#   joints (controller.robust.temporal.jacobian: tip, retinal_jacobian: joints): the joint-space one under-predicts a
+#   descent and its filtered tip lagged the net's by 0.3 px (up to 1.7 px at 512); benchmark floating |dz| 0.0301 ->
+#   0.0296 mm, every retinal row as before (docs/RESULTS.md, 2026-12-23 #5).
+# Measured and not set here (docs/RESULTS.md, 2026-12-23 #4): the tip-space Jacobian for retinal targets too, with
+#   controller.retinal_noise_floor_px=0.2: 495 / 0 / 0 / 5, retinal 0.167 mm on the benchmark, but 5 retinal contacts
+#   on exact masks (the lag's inflated noise estimate had been the retinal floor's margin).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
 #   python -m eyels.closed_loop experiment=servo_learned_calibrated eval.num_targets=500
 defaults:
@@ -93,6 +97,9 @@ controller:
   retinal_cert_check: true
   sample_patience: 200
   robust:
+    temporal:
+      jacobian: tip
+      retinal_jacobian: joints
     light_control:
       start_room_px: 100.0
       start_rim_px: 50.0

@@ -36,6 +36,9 @@ temporal:                   # eyels.perception.temporal.TemporalConfig
                             # under-predicts descents: the learned servo's filtered tip lagged the net's by 0.3 px on
                             # average at its light-ray samples, up to 1.7 px at 512. tip was measured there and not
                             # kept: without the lag, exact masks gave 5 retinal contacts in 500 (RESULTS, 2026-12-23 #4)
+  retinal_jacobian: same    # for a retinal target (the hand marks within the controller's retinal_px): same (as jacobian)
+                            # | joints | tip. experiment=servo_learned_calibrated: tip for floating targets, joints for
+                            # retinal ones (their floor's margin needs the lag's inflated noise estimate; RESULTS, 2026-12-23 #5)
 degenerate:                 # eyels.control.robust.DegenerateConfig
   enabled: true
   min_sin: 0.25             # |sin| between the light line and the cannula's image line below this: degenerate

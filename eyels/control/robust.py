@@ -51,7 +51,7 @@ from eyels.control.command import HOLD, Command
 from eyels.geometry import fov_rim_distance
 from eyels.light import (LightControlConfig, approach_room, light_control_config_from, light_sine, shadow_rim_room,
                          shadow_separation)
-from eyels.perception.observation import Observation, without_stub_shadow
+from eyels.perception.observation import Observation, marks_retinal, without_stub_shadow
 from eyels.perception.temporal import (FilterState, TemporalConfig, filter_observation, record_command,
                                        temporal_config_from)
 
@@ -385,7 +385,9 @@ class RobustController:
             obs = without_stub_shadow(obs)  # servo, metric: not visible, as they see it themselves
         obs, mem = self._far_stub(obs, mem)
         if cfg.temporal is not None:
-            obs, filt, events = filter_observation(cfg.temporal, mem.filt, obs)
+            retinal = cfg.temporal.retinal_jacobian != "same" and marks_retinal(
+                obs.target, obs.target_shadow, obs.size, getattr(getattr(self.inner, "cfg", None), "retinal_px", 1.0))
+            obs, filt, events = filter_observation(cfg.temporal, mem.filt, obs, retinal)
             mem = replace(mem, filt=filt, rejections=mem.rejections + len(events))
         mem = replace(mem, frames=mem.frames + 1)
         if mem.retract_left > 0 and self._retract_ok(obs, mem):  # light control: back out, then recover()

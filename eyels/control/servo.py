@@ -313,8 +313,8 @@ class ServoMemory:
     probes_b_issued: int = 0
     filt: tuple | None = None  # motion-compensated filtered (tip px, shadow px or None)
     shadow_gone: int = 0  # frames since the shadow was last visible
-    retreats: int = 0  # retreats in a row without a new light-ray sample
-    retreat_samples: int = -1
+    retreats: int = 0  # retreats in a row without a new light-ray sample: since the sample ...
+    retreat_ref: tuple | None = None  # ... retreat_ref (None: none yet)
     shadow_lost_frames: int = 0
     stalled_frames: int = 0
     tip_samples: tuple = ()  # (v mm ×3, tip px ×2) of every frame: the tip's projective model
@@ -861,8 +861,10 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         # last seen close to the tip, or its pixels next to the tip now: hidden under (merged with) the cannula,
         # so low — back up along the camera ray until it shows
         if mem.phase != "retreat":
-            n_ret = mem.retreats + 1 if len(mem.samples) == mem.retreat_samples else 1
-            mem = replace(mem, retreats=n_ret, retreat_samples=len(mem.samples))
+            # by the last sample, not their count: that stops changing at max_samples
+            last = mem.samples[-1] if mem.samples else None
+            n_ret = mem.retreats + 1 if last == mem.retreat_ref else 1
+            mem = replace(mem, retreats=n_ret, retreat_ref=last)
             if n_ret > cfg.max_retreats:
                 return Command(abort=f"the cannula shadow hid under the cannula {n_ret} times without a usable "
                                      "light-ray sample (degenerate light: light, tip and shadow aligned with the "

@@ -22,7 +22,7 @@ with each other become the new track — a persistent measurement is the truth, 
 joint readings (px per mm of r, per degree of azimuth and polar) — or, with ``jacobian = "tip"``, to the
 tip's offset from the trocar (px per mm, the offset from the readings by the RCM kinematics: an image nearly
 affine in it, so one Jacobian serves lateral moves and descents alike, where the joint-space one learned on the
-first lateral moves under-predicts a descent) — is learned online by recursive least
+first lateral moves under-predicts a descent; ``retinal_jacobian`` may choose differently for a retinal target) — is learned online by recursive least
 squares (forgetting ``forget``) from consecutive accepted measurements; the keypoint is then a scalar-
 covariance Kalman filter: predict x⁻ = x + J·Δq (Δq from the readings, so latency and actuation noise
 are measured, not assumed), P⁻ = P + (model_frac·|J·Δq|)² + 2R·Δqᵀ·P_J·Δq (J's own uncertainty),
@@ -73,6 +73,7 @@ class TemporalConfig:
     clip_sigma: float = 1.5  # the filtered keypoint stays within this many noise std of the measurement (0: no clip)
     smooth_shadow: bool = True  # filter the shadow tip too (else it passes the gate raw)
     jacobian: str = "joints"  # the image Jacobian over: joints (Δr mm, Δazimuth, Δpolar deg) | tip (the tip's offset, mm)
+    retinal_jacobian: str = "same"  # for a retinal target (the caller says which): same (as jacobian) | joints | tip
 
     def validate(self) -> "TemporalConfig":
         def chk(cond, name, allowed):
@@ -94,6 +95,7 @@ class TemporalConfig:
         chk(0.0 < self.noise_adapt <= 1.0, "noise_adapt", "(0, 1]")
         chk(0.0 <= self.clip_sigma <= 10.0, "clip_sigma", "[0, 10]")
         chk(self.jacobian in ("joints", "tip"), "jacobian", "joints | tip")
+        chk(self.retinal_jacobian in ("same", "joints", "tip"), "retinal_jacobian", "same | joints | tip")
         return self
 
 
@@ -261,13 +263,16 @@ def _pt(p) -> tuple[float, float] | None:
     return None if p is None else (float(p[0]), float(p[1]))
 
 
-def filter_observation(cfg: TemporalConfig, state: FilterState,
-                       obs: Observation) -> tuple[Observation, FilterState, dict]:
-    """Gate (and with ``smooth`` filter) the tip and shadow-tip keypoints of ``obs``.
+def filter_observation(cfg: TemporalConfig, state: FilterState, obs: Observation,
+                       retinal: bool = False) -> tuple[Observation, FilterState, dict]:
+    """Gate (and with ``smooth`` filter) the tip and shadow-tip keypoints of ``obs``; ``retinal`` (the
+    target is retinal, from the hand marks; fixed for an episode) selects ``retinal_jacobian``.
 
     Returns the filtered Observation (a rejected keypoint and its direction become ``None``; the
     reasons go to ``info["gate"]``), the new state and ``{"tip"|"shadow": message}`` for rejections.
     """
+    if retinal and cfg.retinal_jacobian != "same":
+        cfg = replace(cfg, jacobian=cfg.retinal_jacobian)
     b_tip, b_sh = frame_bounds_px(cfg, state, obs)
     s = g.px_scale(obs.size)
     slack, r0 = cfg.slack_px * s, (cfg.meas_px * s) ** 2
