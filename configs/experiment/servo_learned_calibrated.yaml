@@ -55,7 +55,8 @@
 # - for a floating target, the keypoint filter's image Jacobian learned over the tip's offset from the trocar, not the
 #   joints (controller.robust.temporal.jacobian: tip, retinal_jacobian: joints): the joint-space one under-predicts a
 #   descent and its filtered tip lagged the net's by 0.3 px (up to 1.7 px at 512); benchmark floating |dz| 0.0301 ->
-#   0.0296 mm, every retinal row as before (docs/RESULTS.md, 2026-12-23 #5).
+#   0.0296 mm, every retinal row as before; on 800 held-out targets two more landings, floating |dz| no better
+#   (0.0295 -> 0.0312 mm, within the noise; docs/RESULTS.md, 2026-12-23 #5).
 # Measured and not set here (docs/RESULTS.md, 2026-12-23 #4): the tip-space Jacobian for retinal targets too, with
 #   controller.retinal_noise_floor_px=0.2: 495 / 0 / 0 / 5, retinal 0.167 mm on the benchmark, but 5 retinal contacts
 #   on exact masks (the lag's inflated noise estimate had been the retinal floor's margin).

@@ -6,7 +6,9 @@
 1. **Gate** the tip and shadow-tip keypoints (:mod:`eyels.perception.temporal`): a jump larger than
    the last commands can explain is treated as missing this frame; so is, for controllers without their own
    retina guard (paper), a stub shadow tip far from the tip right after the shadow lay at the tip
-   (``shadow_guard_stub_px``: the gap follows the height, which one frame cannot change that much).
+   (``shadow_guard_stub_px``: the gap follows the height, which one frame cannot change that much). The filter
+   is told whether the hand marks make the target retinal (the inner controller's ``retinal_px``), for
+   ``temporal.retinal_jacobian``.
 2. **Hold** (no motion at all) while the cannula is missing, or while the cannula shadow is missing
    and the inner controller *needs* it now (:func:`needs_shadow`); after ``hold_patience`` frames in a
    row: abort, outcome ``lost``, with the reason. The inner controller does not see a held frame.
