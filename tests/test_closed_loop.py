@@ -210,6 +210,8 @@ def test_every_config_composes():
     # the tip-space filter Jacobian for floating targets only; the defaults keep the joint-space one for all
     t, t0 = c.controller.robust.temporal, auto.controller.robust.temporal
     assert (t.jacobian, t.retinal_jacobian) == ("tip", "joints") and (t0.jacobian, t0.retinal_jacobian) == ("joints", "same")
+    # a needed keypoint held longer before the episode is lost (held-out 2027: two landings more)
+    assert c.controller.robust.hold_patience == 24 and auto.controller.robust.hold_patience == 8
     from eyels.closed_loop import make_payload
 
     payload, _ = make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)

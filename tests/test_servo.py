@@ -216,6 +216,30 @@ def test_shadow_lost_close_to_the_tip_retreats_upwards():
     assert dv[2] > 0.0
 
 
+@pytest.mark.parametrize("frac", [0.0, 0.25])
+def test_a_retreats_sideways_part_is_bounded_by_its_rise(frac):
+    # a tip Jacobian gone wrong (its image "moves" 130 px per mm of rise: a false tip that stays put while the
+    # estimate drifts) asks for a retreat 0.8 mm sideways per 0.25 mm up; with retreat_lateral_frac the sideways
+    # part is at most frac x the rise (the camera ray is near the vertical), without it the Jacobian's answer stands
+    cfg = dataclasses.replace(CFG, retreat_lateral_frac=frac).validate()
+    A = np.array([[41.0, 0.0, 120.0], [0.0, -41.0, 60.0]])
+    mem = dataclasses.replace(_probed_memory(), A=tuple(A.ravel()), shadow_seen=True, last_gap=10.0, phase="slide",
+                              shadow_gone=CFG.dropout_frames)
+    cmd, _ = decide(cfg, _obs(tip=(255.0, 200.0)), mem)
+    assert cmd.phase == "retreat"
+    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
+        - rcm.tip_offset(JOINTS)
+    rise = 0.5 * CFG.max_step_mm
+    assert dv[2] == pytest.approx(rise, rel=1e-6)
+    side = float(np.hypot(dv[0], dv[1]))
+    if frac:
+        assert side == pytest.approx(frac * rise, rel=1e-6)
+    else:
+        assert side > 3.0 * rise
+    with pytest.raises(ControlConfigError, match="retreat_lateral_frac"):
+        ServoConfig(retreat_lateral_frac=-0.1).validate()
+
+
 @pytest.mark.parametrize("seen", [True, False])
 def test_shadow_pixels_next_to_the_tip_without_a_shadow_tip_retreat(seen):
     # learned perception: the shadow's pixels merge with the cannula's (no shadow tip) 10 px from the tip —

@@ -34,6 +34,7 @@ widen_ratio: 1.0           # back up the light ray when its samples span less th
 max_widen: 2
 max_retreats: 3            # retreats without a new light-ray sample before giving up (degenerate light)
 sample_patience: 0         # frames with the shadow seen (outside the endgame) and no new light-ray sample before giving up as a degenerate light (light_control=auto moves the light; 0: never)
+retreat_lateral_frac: 0.25  # a retreat (up the camera ray) moves sideways at most this x its rise (0: no bound); on 1926 oracle rows as before, under 2 px noise + 1 frame latency one more landing (docs/RESULTS.md)
 lost_patience: 5           # frames without the cannula before giving up
 # perception noise (learned perception): expected keypoint noise std (px at 1024; widens the arrival
 # tolerance and the endgame's uncertainty), the α of the motion-compensated feature filter (1 = none),

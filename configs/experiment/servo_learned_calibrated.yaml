@@ -57,6 +57,10 @@
 #   descent and its filtered tip lagged the net's by 0.3 px (up to 1.7 px at 512); benchmark floating |dz| 0.0301 ->
 #   0.0296 mm, every retinal row as before; on 800 held-out targets two more landings, floating |dz| no better
 #   (0.0295 -> 0.0312 mm, within the noise; docs/RESULTS.md, 2026-12-23 #5).
+# - a needed keypoint held for up to 24 frames instead of 8 before the episode is lost (controller.robust.hold_patience:
+#   the net loses the cannula's tip for a few frames at a pose and finds it again in the next frames' sensor noise;
+#   held-out 2027 episodes 147 and 186 lost -> landed; a hold is no motion, and only episodes that were lost after 8
+#   held frames change; docs/RESULTS.md, 2026-12-24).
 # Measured and not set here (docs/RESULTS.md, 2026-12-23 #4): the tip-space Jacobian for retinal targets too, with
 #   controller.retinal_noise_floor_px=0.2: 495 / 0 / 0 / 5, retinal 0.167 mm on the benchmark, but 5 retinal contacts
 #   on exact masks (the lag's inflated noise estimate had been the retinal floor's margin).
@@ -98,6 +102,7 @@ controller:
   retinal_cert_check: true
   sample_patience: 200
   robust:
+    hold_patience: 24
     temporal:
       jacobian: tip
       retinal_jacobian: joints

@@ -4,7 +4,7 @@
 # enabled: auto = on for every perception but the oracle (so oracle results do not change), and on
 # whenever light_control=auto. Pixel values at 1024 px.
 enabled: auto
-hold_patience: 8            # frames a needed keypoint may stay missing (held, no motion) before outcome lost
+hold_patience: 8            # frames a needed keypoint may stay missing (held, no motion) before outcome lost (experiment=servo_learned_calibrated: 24)
 fov_radius_frac: 0.95       # the field-of-view circle, radius / half frame
 rim_margin_px: 16.0         # a shadow last seen this close to the rim (+ 2× its last motion) may have left the field (px at 1024)
 shadow_guard_px: 40.0       # shadow pixels this close to the tip while its tip is unmeasured: no descent, back out (px at 1024; 0: off)

@@ -28,7 +28,8 @@ Safety, by priority: (1) the retina guard — never below the extrapolated retin
 ``k_max`` while the shadow shows (``k_max`` bounds the gap's px per mm of height), d_exit / ``k_max``
 before it first shows (d_exit = distance from the tip to the field-of-view rim along the light line:
 a shadow nearer than that would be visible); (2) no descent while low and off the target's ray;
-(3) every step ≤ ``max_step_mm``; a joint that stops following commands (a limit) aborts.
+(3) every step ≤ ``max_step_mm``; a joint that stops following commands (a limit) aborts; a retreat's
+sideways part ≤ ``retreat_lateral_frac`` × its rise (below).
 Pixel thresholds are given at 1024 px and scaled by :func:`eyels.control.base.scale_px`.
 
 Imperfect perception and robots (measured, not configured):
@@ -99,6 +100,12 @@ Imperfect perception and robots (measured, not configured):
   held at its waypoint with the net's shadow tip 20 px (at 512) across the light line (held-out seed 2028, episode
   117), or a limit cycle of ``slide``, ``hold`` and ``shadow_lost`` (benchmark 200 on exact masks) spent the whole step
   budget. Landings went up to 120 frames (learned) and over 200 (exact masks, benchmark 154) without a sample.
+  ``retreat_lateral_frac`` — a retreat rises 0.5 ``max_step_mm`` up the camera ray, its sideways part from A (the
+  tip's image kept still), and that part is at most this fraction of the rise (0.25; 0: no bound). The vertical is the
+  microscope's axis (the paper's assumption 3), so a camera ray leaves it by a few percent; more is a tip Jacobian
+  gone wrong. With four light moves (``light_control.max_moves=4``) benchmark episode 393's net tip stayed within
+  13 px (at 512; the true tip's 6 mm are 270 px) while seven retreats in 12 frames walked the tip sideways and out of
+  the eye (a contact).
 """
 
 from __future__ import annotations
@@ -200,6 +207,7 @@ class ServoConfig:
     endgame_samples: bool = False  # retinal: light-ray samples also in the endgame, where the shadow shows on the target
     retinal_cert_check: bool = False  # retinal: a light-ray fit whose end lies above the visible gap's certified retina is not used
     sample_patience: int = 0  # frames with the shadow seen, outside the endgame, with no new light-ray sample (0: never)
+    retreat_lateral_frac: float = 0.25  # a retreat's horizontal part at most this × its rise (the camera ray is near vertical; 0: no bound)
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -221,6 +229,8 @@ class ServoConfig:
         check(0.0 < self.tol_mm <= 0.5, "controller.tol_mm", self.tol_mm, "(0, 0.5] mm")
         check(self.sample_patience == 0 or 10 <= self.sample_patience <= 10_000, "controller.sample_patience",
               self.sample_patience, "0 (never) or [10, 10000] frames")
+        check(0.0 <= self.retreat_lateral_frac <= 10.0, "controller.retreat_lateral_frac", self.retreat_lateral_frac,
+              "[0, 10] (0: no bound)")
         check(0 <= self.floating_guard_patience <= 10_000, "controller.floating_guard_patience",
               self.floating_guard_patience, "[0, 10000] frames (0: never)")
         check(0.0 <= self.retinal_stub_px <= 200.0, "controller.retinal_stub_px", self.retinal_stub_px,
@@ -869,8 +879,14 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
                 return Command(abort=f"the cannula shadow hid under the cannula {n_ret} times without a usable "
                                      "light-ray sample (degenerate light: light, tip and shadow aligned with the "
                                      "shaft)", phase="lost"), mem
-        dxy = _lateral(A, np.zeros(2), 0.5 * cfg.max_step_mm)
-        return _move(mem, joints, tip_raw, sh_raw, v, np.array([dxy[0], dxy[1], 0.5 * cfg.max_step_mm]), "retreat")
+        rise = 0.5 * cfg.max_step_mm
+        dxy = _lateral(A, np.zeros(2), rise)
+        if cfg.retreat_lateral_frac > 0.0:
+            # the vertical is the microscope's axis (the paper's assumption 3): a camera ray leaves it by a few percent,
+            # and a larger sideways part is a tip Jacobian gone wrong (a net's tip that stood still: benchmark 393 with
+            # four light moves, 6 mm sideways and out of the eye)
+            dxy = _bounded(dxy, cfg.retreat_lateral_frac * rise)
+        return _move(mem, joints, tip_raw, sh_raw, v, np.array([dxy[0], dxy[1], rise]), "retreat")
     if mem.blind_descent_mm >= cfg.max_blind_descent_mm:
         h_cert = 0.0
     if not mem.shadow_seen and float(np.hypot(*(tip - light))) < scale_px(cfg.near_light_px, obs.size):
