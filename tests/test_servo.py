@@ -173,6 +173,12 @@ def test_first_three_frames_probe_down_then_sideways():
     assert v2[2] == pytest.approx(v1[2], abs=1e-9) and abs(v2[0] - v1[0]) == pytest.approx(CFG.probe_mm)
 
 
+def _tip_step(cmd) -> np.ndarray:
+    """The tip's displacement (mm, trocar frame) that ``cmd`` makes from ``JOINTS``."""
+    return rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
+        - rcm.tip_offset(JOINTS)
+
+
 def _probed_memory() -> ServoMemory:
     """A memory whose tip Jacobian is known (≈ an orthographic microscope, 41 px/mm)."""
     A = np.array([[41.0, 0.0, 0.5], [0.0, -41.0, 0.1]])
@@ -190,13 +196,11 @@ def test_enabling_shadow_descends_only_as_far_as_certified():
     # light line (or hide under the cannula), so a bounded descent is certified
     cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0)), _probed_memory())
     assert cmd.phase == "enable_shadow"
-    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
-        - rcm.tip_offset(JOINTS)
+    dv = _tip_step(cmd)
     assert -CFG.max_step_mm - 1e-9 <= dv[2] < 0.0
     # at the rim the certificate vanishes: no descent
     cmd, _ = decide(CFG, _obs(tip=(255.0, 495.0), light=(255.0, 100.0)), _probed_memory())
-    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
-        - rcm.tip_offset(JOINTS)
+    dv = _tip_step(cmd)
     assert dv[2] >= -1e-12
 
 
@@ -211,8 +215,7 @@ def test_shadow_lost_close_to_the_tip_retreats_upwards():
                               shadow_gone=CFG.dropout_frames)
     cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
     assert cmd.phase == "retreat"
-    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
-        - rcm.tip_offset(JOINTS)
+    dv = _tip_step(cmd)
     assert dv[2] > 0.0
 
 
@@ -227,8 +230,7 @@ def test_a_retreats_sideways_part_is_bounded_by_its_rise(frac):
                               shadow_gone=CFG.dropout_frames)
     cmd, _ = decide(cfg, _obs(tip=(255.0, 200.0)), mem)
     assert cmd.phase == "retreat"
-    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
-        - rcm.tip_offset(JOINTS)
+    dv = _tip_step(cmd)
     rise = 0.5 * CFG.max_step_mm
     assert dv[2] == pytest.approx(rise, rel=1e-6)
     side = float(np.hypot(dv[0], dv[1]))
@@ -313,7 +315,7 @@ def test_endgame_never_goes_below_the_floor():
     mem = dataclasses.replace(_probed_memory(), shadow_seen=True, near_end=True, samples=samples, phase="slide")
     cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0), target=(255.0, 200.0), ts=(255.0, 200.0)), mem)
     assert cmd.phase == "endgame" and mem.phase == "endgame"
-    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) - v
+    dv = _tip_step(cmd)
     floor = end[2] + CFG.min_clearance_mm
     assert v[2] + dv[2] >= floor - 1e-9 and dv[2] < 0.0
     assert mem.goal[2] == pytest.approx(end[2] + CFG.standoff_mm, abs=1e-3)
@@ -336,7 +338,7 @@ def test_a_light_ray_fit_too_uncertain_to_guard_licenses_no_descent():
     shadow = target + 20.0 * u_t  # beyond the target shadow along the light line: the servo wants to descend
     cmd, _ = decide(cfg, _obs(tip=(255.0, 288.0), shadow=tuple(shadow), target=tuple(target), ts=tuple(target)), mem)
     assert cmd.phase == "slide"
-    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) - v
+    dv = _tip_step(cmd)
     tip, light = np.array([255.0, 288.0]), np.array([297.0, 25.0])
     gap = float((shadow - tip) @ ((tip - light) / np.linalg.norm(tip - light)))  # ≈ 11 px
     h_cert = gap / (cfg.k_max_px_per_mm * 512 / 1024)
@@ -415,8 +417,7 @@ def test_probe_missing_axes_keeps_moves_that_do_not_span_yet(on):
     cmd, mem = decide(cfg, _obs(tip=(200.0, 200.0), shadow=(240.0, 260.0)), mem)
     assert cmd.phase == "probe_shadow" and mem.B is None
     assert len(mem.probes_b) == (3 if on else 0)
-    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
-        - rcm.tip_offset(JOINTS)
+    dv = _tip_step(cmd)
     assert bool(abs(dv[1]) > 0.1) is on and bool(abs(dv[2]) > 0.1) is (not on)
 
 
@@ -517,7 +518,7 @@ def test_floating_guard_patience_sets_aside_a_floor_the_shadow_keeps_asking_to_p
         phases.append(cmd.phase)
     assert phases[:2] == ["guard", "guard"]
     assert phases[2:] == (["slide", "slide"] if patience else ["guard", "guard"])
-    dv = rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) - v
+    dv = _tip_step(cmd)
     assert (dv[2] < 0.0) if patience else (dv[2] > 0.0)  # set aside: down, as the shadow asks; held: up to the floor
     # a retinal target's floor is never set aside
     ts_r = target + np.array([0.0, 0.3])

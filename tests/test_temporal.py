@@ -22,8 +22,8 @@ def obs(tip=(100.0, 200.0), shadow=(150.0, 260.0), joints=(10.0, 0.0, 40.0)):
                        light_tip=np.array([300.0, 20.0]), trocar=np.array([-240.0, 255.5]), joints=joints)
 
 
-def step(cfg, state, o, cmd=(0.0, 0.0, 0.0)):
-    out, state, ev = filter_observation(cfg, state, o)
+def step(cfg, state, o, cmd=(0.0, 0.0, 0.0), retinal=False):
+    out, state, ev = filter_observation(cfg, state, o, retinal)
     return out, record_command(cfg, state, *cmd), ev
 
 
@@ -134,8 +134,7 @@ def _descent_lag(jacobian: str, retinal_jacobian: str = "same", retinal: bool = 
         dr, dpol, daz = rcm.joint_step(q, dv)
         q = (q[0] + dr, q[1] + daz, q[2] + dpol)
         z = np.array([200.0, 300.0]) + M @ rcm.tip_offset(q)
-        out, st, _ = filter_observation(cfg, st, obs(tip=tuple(z), joints=q), retinal)
-        st = record_command(cfg, st, dr, dpol, daz)
+        out, st, _ = step(cfg, st, obs(tip=tuple(z), joints=q), cmd=(dr, dpol, daz), retinal=retinal)
         if k >= 36:
             lags.append(float(np.hypot(*(out.tip - z))))
     return float(np.mean(lags))
