@@ -205,6 +205,8 @@ def test_every_config_composes():
     assert lc.start_rim_px > 0 and lc.walk_through_steps > 0 and lc0.start_rim_px == 0 and lc0.walk_through_steps == 0
     servo0 = compose_config(["controller=servo"]).controller
     assert c.controller.sample_patience > 0 and servo0.sample_patience == 0
+    # the retinal floor's uncertainty grows with the fit's extrapolation (benchmark 513's contact)
+    assert c.controller.extrap_unc_frac > 0 and servo0.extrap_unc_frac == 0
     # measured, not kept (exact masks: retinal contacts): off in the experiment as in the defaults
     assert c.controller.retinal_noise_floor_px == servo0.retinal_noise_floor_px == 0
     # the tip-space filter Jacobian for floating targets only; the defaults keep the joint-space one for all

@@ -13,7 +13,8 @@ from eyels import scene as S
 from eyels.closed_loop import EpisodeConfig, run_episode
 from eyels.control import ControlConfigError, make_controller
 from eyels.control import depth, jacobian, rcm
-from eyels.control.servo import ServoConfig, ServoMemory, decide, hidden_below_px, noise_floor_px, ray_exit_distance
+from eyels.control.servo import (ServoConfig, ServoMemory, decide, extrapolation_unc, hidden_below_px, noise_floor_px,
+                                 ray_exit_distance)
 from eyels.perception.observation import Observation
 from eyels.perception.oracle import OraclePerception
 from eyels.robot import RobotConfig, SimRobot
@@ -632,18 +633,24 @@ def test_retinal_floor_lies_above_both_light_ray_fits_with_measured_noise():
     assert _two_fits_unc(cfg, th, samples, False, plain, unc_p, sigma=0.5) == unc_p
 
 
+def _retinal_endgame():
+    """A retinal target's endgame: a light-ray fit ending 0.3 mm below the tip, from samples 24–60 px (0.96–2.4 mm
+    above that end); (end, samples, memory, target px, the light line's unit direction)."""
+    v = rcm.tip_offset(JOINTS)
+    end, w1 = v - np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
+    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (-60.0, -45.0, -32.0, -24.0))
+    mem = _shadow_probed_memory(near_end=True, samples=samples, phase="endgame")
+    target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
+    return end, samples, mem, target, (target - light) / np.linalg.norm(target - light)
+
+
 @pytest.mark.parametrize("on", [False, True])
 def test_endgame_samples_take_the_shadow_beyond_the_target_as_a_sample_at_the_end(on):
     """Endgame, retinal target, the tip's image on the target and its shadow 14 px beyond it along the light line:
     with ``endgame_samples`` a light-ray sample at d = 0 (flagged as the endgame's) whose offset lies along the
     camera ray; without it none. A shadow off the light line gives none either way."""
     cfg = dataclasses.replace(CFG, endgame_samples=on)
-    v = rcm.tip_offset(JOINTS)
-    end, w1 = v - np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
-    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (-60.0, -45.0, -32.0, -24.0))
-    mem = _shadow_probed_memory(near_end=True, samples=samples, phase="endgame")
-    target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
-    u_t = (target - light) / np.linalg.norm(target - light)
+    end, samples, mem, target, u_t = _retinal_endgame()
     _, out = decide(cfg, _obs(tip=tuple(target), shadow=tuple(target + 14.0 * u_t), target=tuple(target),
                               ts=tuple(target)), mem)
     assert len(out.samples) == len(samples) + (1 if on else 0)
@@ -682,3 +689,35 @@ def test_a_retinal_noise_floor_applies_to_retinal_targets_only():
     assert noise_floor_px(default, retinal=True) == noise_floor_px(default, retinal=False) == default.noise_floor_px
     with pytest.raises(ControlConfigError, match="retinal_noise_floor_px"):
         ServoConfig(retinal_noise_floor_px=-0.1).validate()
+
+
+def test_extrapolation_unc_is_a_fraction_of_the_extrapolated_height_ramped_by_the_nearest_sample():
+    """``extrapolation_unc``: ``extrap_unc_frac`` × the height below the lowest sample (1 mm here: the samples
+    descend 0.01 mm per px, the nearest 100 px from the end, a 50 px span: no ramp), a quarter of it with the
+    nearest sample at 1/8 of a 100 px span (2 · 12.5 / 100), and 0 when off."""
+    end, w1 = np.array([0.0, 0.0, -10.0]), np.array([0.0, 0.0, 0.01])
+    far = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (100.0, 125.0, 150.0))
+    near = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (12.5, 60.0, 112.5))
+    on = dataclasses.replace(CFG, extrap_unc_frac=0.15)
+    for samples, want in ((far, 0.15 * 1.0), (near, 0.15 * 0.125 * 0.25)):
+        S_ = np.array(samples)
+        fit = depth.fit_ray_end(S_[:, :3], S_[:, 3], quadratic_min_n=10**9)
+        assert extrapolation_unc(on, samples, fit) == pytest.approx(want, rel=1e-6)
+        assert extrapolation_unc(CFG, samples, fit) == 0.0
+    with pytest.raises(ControlConfigError, match="extrap_unc_frac"):
+        dataclasses.replace(CFG, extrap_unc_frac=1.5).validate()
+
+
+def test_extrap_unc_frac_raises_the_retinal_goal_above_a_long_extrapolation():
+    """A retinal target in the endgame, its light-ray fit ending 0.3 mm below the tip from samples 0.96–2.4 mm
+    above that end: with ``extrap_unc_frac`` 0.15 the floor (and the goal on it) lies at least 0.15 × 0.96 mm plus
+    the clearance above the end — higher than the linear fit's own 5 % give without it (benchmark episode 513:
+    a fit 0.19 mm too low from samples 1.8–3.4 mm above the retina)."""
+    end, samples, mem, target, u_t = _retinal_endgame()
+    obs = _obs(tip=tuple(target), shadow=tuple(target + 14.0 * u_t), target=tuple(target), ts=tuple(target))
+    goals = {}
+    for frac in (0.0, 0.15):
+        _, out = decide(dataclasses.replace(CFG, extrap_unc_frac=frac), obs, mem)
+        goals[frac] = np.array(out.goal)
+    assert goals[0.15][2] >= end[2] + CFG.min_clearance_mm + 0.15 * 0.96 - 1e-6
+    assert goals[0.15][2] > goals[0.0][2] + 0.05

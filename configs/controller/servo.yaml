@@ -79,6 +79,7 @@ retinal_across_px: 0.0     # retinal, with along_line_samples: a sample's across
 floating_across_px: 0.0     # floating, with along_line_samples: a sample's across-line bound, and the near-end radius (px at 1024; 0: on_ray_px)
 floating_guard_patience: 0  # floating: the slide's floor set aside after this many guarded frames since the last sample (0: never)
 endgame_samples: false      # retinal: light-ray samples also in the endgame (the shadow still seen beyond the target shadow); in servo_learned_calibrated on 500: retinal 0.2211 -> 0.2074 mm, one landing fewer (docs/RESULTS.md)
+extrap_unc_frac: 0.0        # retinal: the floor's uncertainty at least this x the height the light-ray fit extrapolates below its lowest sample (0: off; 0.15 in experiment=servo_learned_calibrated)
 retinal_cert_check: false     # retinal: a light-ray fit ending above the retina the visible gap certifies (gap / k_max below the tip, gap > 3 x occlusion_px) is not used
 dead_reckoning: true       # a lost shadow: descend only within the last visible certificate less the descent since
 second_opinion: true       # retinal floor also above the light ray × camera ray end, when that is higher

@@ -61,6 +61,11 @@
 #   the net loses the cannula's tip for a few frames at a pose and finds it again in the next frames' sensor noise;
 #   held-out 2027 episodes 147 and 186 lost -> landed; a hold is no motion, and only episodes that were lost after 8
 #   held frames change; docs/RESULTS.md, 2026-12-24).
+# - for a retinal target, the floor's uncertainty at least 0.15 x the height the light-ray fit extrapolates below its
+#   lowest sample, less where its nearest sample lies within half the samples' span of the end
+#   (controller.extrap_unc_frac: the end's error grows with that height, its low 5 % at -0.09 to -0.12 of it on the
+#   benchmark's retinal landings, beyond the 5 % of linear_unc_frac; benchmark 513 made a contact with a fit 0.19 mm too
+#   low from samples 1.8-3.4 mm above the retina; docs/RESULTS.md, 2026-12-24 #2).
 # Measured and not set here (docs/RESULTS.md, 2026-12-23 #4): the tip-space Jacobian for retinal targets too, with
 #   controller.retinal_noise_floor_px=0.2: 495 / 0 / 0 / 5, retinal 0.167 mm on the benchmark, but 5 retinal contacts
 #   on exact masks (the lag's inflated noise estimate had been the retinal floor's margin).
@@ -100,6 +105,7 @@ controller:
   retinal_stub_px: 60.0
   retinal_across_px: 20.0
   retinal_cert_check: true
+  extrap_unc_frac: 0.15
   sample_patience: 200
   robust:
     hold_patience: 24

@@ -106,6 +106,13 @@ Imperfect perception and robots (measured, not configured):
   gone wrong. With four light moves (``light_control.max_moves=4``) benchmark episode 393's net tip stayed within
   13 px (at 512; the true tip's 6 mm are 270 px) while seven retreats in 12 frames walked the tip sideways and out of
   the eye (a contact).
+  ``extrap_unc_frac`` — for a retinal target, the floor's uncertainty at least this fraction of the height the
+  light-ray fit extrapolates below its lowest sample (0: off), less where the nearest sample lies within half the
+  samples' span of the end (:func:`extrapolation_unc`). With learned keypoints the end's error grows with that
+  height (benchmark, the last fits of 883 retinal landings, linear: error / height's low 5 % at −0.09, −0.10 to −0.12
+  with the nearest sample over half the span from the end), beyond the 5 % that ``linear_unc_frac`` gives a linear
+  fit: benchmark episode 513's 9 samples lay 1.8–3.4 mm above the retina, its fit ended 0.19 mm too low and its
+  floor's uncertainty was 0.10 mm (a contact).
 """
 
 from __future__ import annotations
@@ -208,6 +215,7 @@ class ServoConfig:
     retinal_cert_check: bool = False  # retinal: a light-ray fit whose end lies above the visible gap's certified retina is not used
     sample_patience: int = 0  # frames with the shadow seen, outside the endgame, with no new light-ray sample (0: never)
     retreat_lateral_frac: float = 0.25  # a retreat's horizontal part at most this × its rise (the camera ray is near vertical; 0: no bound)
+    extrap_unc_frac: float = 0.0  # retinal floor: uncertainty at least this × the height the fit extrapolates below its lowest sample (0: off)
 
     def validate(self) -> "ServoConfig":
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
@@ -229,6 +237,7 @@ class ServoConfig:
         check(0.0 < self.tol_mm <= 0.5, "controller.tol_mm", self.tol_mm, "(0, 0.5] mm")
         check(self.sample_patience == 0 or 10 <= self.sample_patience <= 10_000, "controller.sample_patience",
               self.sample_patience, "0 (never) or [10, 10000] frames")
+        check(0.0 <= self.extrap_unc_frac <= 1.0, "controller.extrap_unc_frac", self.extrap_unc_frac, "[0, 1] (0: off)")
         check(0.0 <= self.retreat_lateral_frac <= 10.0, "controller.retreat_lateral_frac", self.retreat_lateral_frac,
               "[0, 10] (0: no bound)")
         check(0 <= self.floating_guard_patience <= 10_000, "controller.floating_guard_patience",
@@ -393,6 +402,11 @@ def _mat(t) -> np.ndarray | None:
     return None if t is None else np.array(t, dtype=float).reshape(2, 3)
 
 
+def _along_ray(S: np.ndarray) -> np.ndarray:
+    """The light-ray samples (rows of ``S``) taken along the ray, not in the endgame (the 11th column's flag)."""
+    return S[:, 10] == 0.0 if S.shape[1] > 10 else np.ones(len(S), bool)
+
+
 def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip_fit=None,
              target=None) -> tuple[depth.RayFit | None, float]:
     """The light ray's fitted end and an uncertainty of its height (mm): the linear and quadratic
@@ -413,7 +427,7 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
     fit = depth.fit_ray_end(S[:, :3], S[:, 3], w, **qkw, **kw)
     # usable only if the samples spread along the ray and its end lies below them (the ray descends to the goal)
     # (the endgame's samples, ``endgame_samples``, lie at the end itself, d ≈ 0: not counted in that test)
-    along_ray = S[:, 10] == 0.0 if S.shape[1] > 10 else np.ones(len(S), bool)
+    along_ray = _along_ray(S)
     if not along_ray.any():  # (only endgame samples left in the window: judge the end by them all)
         along_ray = np.ones(len(S), bool)
     if fit is None or fit.span_px < 0.25 * dmax or fit.end[2] >= (S[:, 2] - fit.beta * S[:, 6])[along_ray].min():
@@ -460,6 +474,22 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
         # ends higher than the d-extrapolation, the extrapolation may be too low (a long, steep ray)
         unc = max(unc, float(res[0][2] - fit.end[2]))
     return fit, unc
+
+
+def extrapolation_unc(cfg: ServoConfig, samples: tuple, fit: depth.RayFit) -> float:
+    """The retinal floor's least uncertainty (mm) for ``fit``: ``extrap_unc_frac`` × the height it extrapolates
+    below its lowest light-ray sample (on the ray: z − β·o_z), scaled down where the nearest sample lies within half
+    the samples' span of the end (× min(1, 2·d_near / span), d in px: a fit that nearly reaches its end is hardly
+    extrapolated). Endgame samples (the 11th column) are left out; 0 when off or when the end lies above them."""
+    if cfg.extrap_unc_frac <= 0.0:
+        return 0.0
+    S = np.array(samples)
+    along_ray = _along_ray(S)
+    if not along_ray.any():
+        return 0.0
+    height = float((S[along_ray, 2] - fit.beta * S[along_ray, 6]).min() - fit.end[2])
+    ramp = min(1.0, 2.0 * float(np.abs(S[along_ray, 3]).min()) / max(fit.span_px, 1e-9))
+    return cfg.extrap_unc_frac * max(height, 0.0) * ramp
 
 
 def _two_fits_unc(cfg: ServoConfig, th: _Px, samples: tuple, careful: bool, fit, unc: float, sigma: float,
@@ -723,6 +753,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         if retinal:
             unc_floor = _two_fits_unc(cfg, th, mem.samples, careful, fit, unc, sigma,
                                       fit_tip if model_ok else None, target)
+            unc_floor = max(unc_floor, extrapolation_unc(cfg, mem.samples, fit))
             floor = float(fit.end[2]) + cfg.min_clearance_mm + unc_floor
         else:
             floor = float(fit.end[2]) - cfg.standoff_mm
