@@ -207,6 +207,8 @@ def test_every_config_composes():
     assert c.controller.sample_patience > 0 and servo0.sample_patience == 0
     # the retinal floor's uncertainty grows with the fit's extrapolation (benchmark 513's contact)
     assert c.controller.extrap_unc_frac > 0 and servo0.extrap_unc_frac == 0
+    # tight light-ray samples with exact keypoints (robustness light (−1, 2, −3) scene 203): the default, not for the net
+    assert servo0.tight_samples and not c.controller.tight_samples
     # measured, not kept (exact masks: retinal contacts): off in the experiment as in the defaults
     assert c.controller.retinal_noise_floor_px == servo0.retinal_noise_floor_px == 0
     # the tip-space filter Jacobian for floating targets only; the defaults keep the joint-space one for all

@@ -721,3 +721,21 @@ def test_extrap_unc_frac_raises_the_retinal_goal_above_a_long_extrapolation():
         goals[frac] = np.array(out.goal)
     assert goals[0.15][2] >= end[2] + CFG.min_clearance_mm + 0.15 * 0.96 - 1e-6
     assert goals[0.15][2] > goals[0.0][2] + 0.05
+
+
+@pytest.mark.parametrize("tight", [False, True])
+def test_tight_samples_keep_a_low_lights_light_ray_samples_on_the_ray(tight):
+    """Benchmark scene 203 under the robustness sweep's light (−1, 2, −3): B is probed near the light's height,
+    the loose threshold samples a slide that trails the target shadow by 4.4 px and the fit ends 0.17 mm below the
+    retina (a contact); with the tight one (the default) the samples wait for the shadow and it lands."""
+    from eyels.robustness import light_scene
+
+    assert CFG.tight_samples
+    scene = light_scene(_benchmark_scene(203), "light_4", 203, S.SceneConfig())
+    res = run_episode(scene, make_controller({"name": "servo", "tight_samples": tight}), OraclePerception(),
+                      EpisodeConfig(max_steps=300), np.random.default_rng(0))
+    if tight:
+        assert res.outcome == "success", res.reason
+        assert abs(res.metrics["clearance"] - CFG.standoff_mm) < 0.05
+    else:
+        assert res.outcome == "contact", res.reason

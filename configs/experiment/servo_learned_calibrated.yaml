@@ -66,6 +66,9 @@
 #   (controller.extrap_unc_frac: the end's error grows with that height, its low 5 % at -0.09 to -0.12 of it on the
 #   benchmark's retinal landings, beyond the 5 % of linear_unc_frac; benchmark 513 made a contact with a fit 0.19 mm too
 #   low from samples 1.8-3.4 mm above the retina; docs/RESULTS.md, 2026-12-24 #2).
+# - the servo default tight_samples (on since 2026-12-24 #3, for exact keypoints) kept off: with the net's keypoints
+#   on the benchmark 500 it changed 294 rows, the same 497 / 0 / 0 / 3, floating |dz| 0.0296 -> 0.0310 mm, retinal
+#   0.1910 -> 0.1912 mm, median steps 38 -> 40 (docs/RESULTS.md, 2026-12-24 #3).
 # Measured and not set here (docs/RESULTS.md, 2026-12-23 #4): the tip-space Jacobian for retinal targets too, with
 #   controller.retinal_noise_floor_px=0.2: 495 / 0 / 0 / 5, retinal 0.167 mm on the benchmark, but 5 retinal contacts
 #   on exact masks (the lag's inflated noise estimate had been the retinal floor's margin).
@@ -106,6 +109,7 @@ controller:
   retinal_across_px: 20.0
   retinal_cert_check: true
   extrap_unc_frac: 0.15
+  tight_samples: false
   sample_patience: 200
   robust:
     hold_patience: 24
