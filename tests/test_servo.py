@@ -739,3 +739,23 @@ def test_tight_samples_keep_a_low_lights_light_ray_samples_on_the_ray(tight):
         assert abs(res.metrics["clearance"] - CFG.standoff_mm) < 0.05
     else:
         assert res.outcome == "contact", res.reason
+
+
+def test_tight_samples_bound_the_shadows_along_line_error_only():
+    """With exact keypoints tight_samples bounds a sample's along-line shadow error by sample_px (2 px at 512, the
+    depth error) and leaves its across-line part to on_ray_px (6 px): the net's keypoints, judged exact below the noise
+    floor, lie a few px across the line (a stalled demo otherwise)."""
+    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
+    u = (target - light) / np.linalg.norm(target - light)
+    across, ts_r = np.array([-u[1], u[0]]), target + np.array([0.0, 0.3])
+    tip = target + 0.3 * (light - target)
+    mem = _shadow_probed_memory()
+
+    def new_samples(cfg, offset) -> int:
+        obs = _obs(tip=tuple(tip), shadow=tuple(ts_r + offset), ts=tuple(ts_r))
+        return len(decide(cfg, obs, mem)[1].samples) - len(mem.samples)
+
+    loose = dataclasses.replace(CFG, tight_samples=False)
+    assert new_samples(CFG, 4.0 * across) == 1 and new_samples(loose, 4.0 * across) == 1
+    assert new_samples(CFG, 4.0 * u) == 0 and new_samples(loose, 4.0 * u) == 1
+    assert new_samples(CFG, 1.0 * u) == 1

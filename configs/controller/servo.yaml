@@ -69,7 +69,7 @@ rough_frac: 0.03           # measured actuation noise above this: careful sample
 rough_sample_px: 8.0       # ... within this of the target shadow (px at 1024)
 sample_floor_mm: 0.005     # careful: a light-ray sample's smallest std (mm)
 correction_unc: 0.3        # careful: relative error of the samples' off-ray corrections
-tight_samples: true        # the tight sample threshold (sample_px) also without noise; false: on_ray_px (robustness light (-1, 2, -3) episode 203: a contact; docs/RESULTS.md, 2026-12-24 #3)
+tight_samples: true        # the tight sample threshold (sample_px, along the light line) also without noise; false: on_ray_px (robustness light (-1, 2, -3) episode 203: a contact; docs/RESULTS.md, 2026-12-24 #3)
 floating_endgame: false    # floating: a shadow lost on the light ray (on the target shadow) ends on the joints (endgame) at any tip-shadow gap
 along_line_samples: false  # true: the tight sample (and arrival) threshold on the shadow's along-line error only; across the line within on_ray_px
 probe_missing_axes: false  # true: shadow probes keep the moves that showed the shadow and probe the axes they miss

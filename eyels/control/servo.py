@@ -114,14 +114,17 @@ Imperfect perception and robots (measured, not configured):
   fit: benchmark episode 513's 9 samples lay 1.8–3.4 mm above the retina, its fit ended 0.19 mm too low and its
   floor's uncertainty was 0.10 mm (a contact).
   ``tight_samples`` (on) — a light-ray sample, and progress along the ray, need the shadow within ``sample_px`` of
-  the target shadow also with exact keypoints (as they always do with noise), not ``on_ray_px``. A sample's offset
+  the target shadow along the light line also with exact keypoints (across it ``on_ray_px`` holds, as with
+  ``along_line_samples``; with noise the tight threshold applies anyway). A sample's offset
   f3 is moved onto the ray by f3 / k_z along the camera ray, k_z from the shadow's Jacobian B; a light close above the
   tip's start (the robustness sweep's (−1, 2, −3), benchmark scene 203) has B probed where the shadow's gain is
   several times the one near the retina, the slide then trails the target shadow by a steady 4.4 px (at 512), its
   samples lie up to 0.36 mm off the ray with corrections of a quarter of that, and β, refitted with the ray, is not
   identifiable from a constant offset: the quadratic fit (rms 0.0003 mm) ended 0.17 mm below the retina (a contact;
   the same samples moved onto the true ray end within 0.002 mm). With the tight threshold the slide waits until the
-  shadow is on the target shadow, and the samples need almost no correction.
+  shadow is on the target shadow, and the samples need almost no correction. Along the line only: the across-line
+  bound too stalled floating targets with the net's keypoints (servo's defaults, ``experiment=demo``: 6 → 4 of 8
+  landings), whose shadow tip lies a few px across the line where its noise estimate is below the floor.
 """
 
 from __future__ import annotations
@@ -198,7 +201,7 @@ class ServoConfig:
     settle_max_frames: int = 8  # ... for at most this many frames
     sample_px: float = 4.0  # noisy: a light-ray sample needs |shadow − target shadow| below this (px at 1024) ...
     noisy_max_unc_mm: float = 1.0  # noisy: the endgame needs the ray end this certain (else back up the ray)
-    tight_samples: bool = True  # light-ray samples (and progress along the ray) only within sample_px, also without noise
+    tight_samples: bool = True  # light-ray samples (and progress along the ray) only within sample_px along the light line, also without noise
     correction_unc: float = 0.3  # careful: relative error of the samples' off-ray corrections (in the end's uncertainty)
     near_light_px: float = 100.0  # enabling shadow: no blind descent with the tip's image this close to the light's
     shadow_gap_px: float = 40.0  # no shadow tip but shadow pixels this close to the tip (obs.info, learned perception): low
@@ -667,7 +670,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             sh = pred_s + a * (sh_raw - pred_s)
     mem = replace(mem, filt=(tuple(tip), None if sh is None else tuple(sh)))
     settle_px = on_ray_loose = th.on_ray
-    along = cfg.along_line_samples and (careful or cfg.tight_samples)  # (only where the tight threshold applies)
+    # (only where the tight threshold applies; with exact keypoints, tight_samples bounds the along-line error alone)
+    along = (cfg.along_line_samples and careful) or (cfg.tight_samples and not careful)
     if careful or cfg.tight_samples:
         samp = cfg.sample_px if noisy or not careful else cfg.rough_sample_px
         th = replace(th, on_ray=min(th.on_ray, max(scale_px(samp, obs.size), cfg.noise_sigmas * se_sh)))
