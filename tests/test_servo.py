@@ -468,15 +468,21 @@ def test_a_retinal_targets_rim_stub_counts_by_the_target_shadow_away_from_the_ti
         dataclasses.replace(CFG, retinal_stub_px=-1.0).validate()
 
 
+def _light_line():
+    """The default frame's light line at its target (260, 280): (the unit direction from the light, the unit across
+    it, a retinal target shadow 0.3 px off the target, a tip on the line 30 % of the way back to the light), px."""
+    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
+    u = (target - light) / np.linalg.norm(target - light)
+    return u, np.array([-u[1], u[0]]), target + np.array([0.0, 0.3]), target + 0.3 * (light - target)
+
+
 def _across_line_frames() -> tuple[Observation, Observation]:
     """A segmenter's keypoints with the shadow on the light line's depth but 7 px (at 512) across it, beyond
     on_ray_px (6 px): (a floating target's frame with the tip on the target, a retinal target's frame with the tip
     on the light line short of it)."""
-    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
-    u = (target - light) / np.linalg.norm(target - light)
-    across, ts_r = np.array([-u[1], u[0]]), target + np.array([0.0, 0.3])
-    floating = _obs(tip=tuple(target), shadow=tuple(np.array([300.0, 330.0]) + 7.0 * across))
-    retinal = _obs(tip=tuple(target + 0.3 * (light - target)), shadow=tuple(ts_r + 7.0 * across), ts=tuple(ts_r))
+    _, across, ts_r, tip = _light_line()
+    floating = _obs(tip=(260.0, 280.0), shadow=tuple(np.array([300.0, 330.0]) + 7.0 * across))
+    retinal = _obs(tip=tuple(tip), shadow=tuple(ts_r + 7.0 * across), ts=tuple(ts_r))
     return floating, retinal
 
 
@@ -633,12 +639,18 @@ def test_retinal_floor_lies_above_both_light_ray_fits_with_measured_noise():
     assert _two_fits_unc(cfg, th, samples, False, plain, unc_p, sigma=0.5) == unc_p
 
 
+def _ray_samples(end, w1, ds) -> tuple:
+    """Exact light-ray sample rows along end + d·w1 (mm) at image distances ``ds`` (px): no offset, 0.02 mm std,
+    taken along the ray (not in the endgame)."""
+    return tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in ds)
+
+
 def _retinal_endgame():
     """A retinal target's endgame: a light-ray fit ending 0.3 mm below the tip, from samples 24–60 px (0.96–2.4 mm
     above that end); (end, samples, memory, target px, the light line's unit direction)."""
     v = rcm.tip_offset(JOINTS)
     end, w1 = v - np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
-    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (-60.0, -45.0, -32.0, -24.0))
+    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0))
     mem = _shadow_probed_memory(near_end=True, samples=samples, phase="endgame")
     target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
     return end, samples, mem, target, (target - light) / np.linalg.norm(target - light)
@@ -672,7 +684,7 @@ def test_retinal_cert_check_drops_a_light_ray_fit_ending_above_the_certified_ret
     cfg = dataclasses.replace(CFG, retinal_cert_check=on)
     v = rcm.tip_offset(JOINTS)
     end, w1 = v - np.array([0.0, 0.0, 0.1]), np.array([0.01, 0.0, -0.002])
-    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (-60.0, -45.0, -32.0, -24.0))
+    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0))
     mem = _shadow_probed_memory(samples=samples, phase="slide")
     target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
     u_t = (target - light) / np.linalg.norm(target - light)
@@ -696,8 +708,8 @@ def test_extrapolation_unc_is_a_fraction_of_the_extrapolated_height_ramped_by_th
     descend 0.01 mm per px, the nearest 100 px from the end, a 50 px span: no ramp), a quarter of it with the
     nearest sample at 1/8 of a 100 px span (2 · 12.5 / 100), and 0 when off."""
     end, w1 = np.array([0.0, 0.0, -10.0]), np.array([0.0, 0.0, 0.01])
-    far = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (100.0, 125.0, 150.0))
-    near = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in (12.5, 60.0, 112.5))
+    far = _ray_samples(end, w1, (100.0, 125.0, 150.0))
+    near = _ray_samples(end, w1, (12.5, 60.0, 112.5))
     on = dataclasses.replace(CFG, extrap_unc_frac=0.15)
     for samples, want in ((far, 0.15 * 1.0), (near, 0.15 * 0.125 * 0.25)):
         S_ = np.array(samples)
@@ -745,10 +757,7 @@ def test_tight_samples_bound_the_shadows_along_line_error_only():
     """With exact keypoints tight_samples bounds a sample's along-line shadow error by sample_px (2 px at 512, the
     depth error) and leaves its across-line part to on_ray_px (6 px): the net's keypoints, judged exact below the noise
     floor, lie a few px across the line (a stalled demo otherwise)."""
-    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
-    u = (target - light) / np.linalg.norm(target - light)
-    across, ts_r = np.array([-u[1], u[0]]), target + np.array([0.0, 0.3])
-    tip = target + 0.3 * (light - target)
+    u, across, ts_r, tip = _light_line()
     mem = _shadow_probed_memory()
 
     def new_samples(cfg, offset) -> int:
