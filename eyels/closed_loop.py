@@ -27,7 +27,7 @@ from eyels.control import make_controller
 from eyels.control.base import fast_replace
 from eyels.control.command import Command
 from eyels.control.trocar import TrocarEstimateError, probe_trocar
-from eyels.metrics import final_metrics, shaft_clearance_f, summarize, tip_clearance_f
+from eyels.metrics import by_rim_distance, final_metrics, shaft_clearance_f, summarize, tip_clearance_f
 from eyels.robot import RobotConfig, SimRobot, robot_config_from
 from eyels.scene import BENCHMARK_SEED, BENCHMARK_SIZE, Scene, episode_rng, sample_scene, scene_config_from
 from eyels.config_keys import known_fields
@@ -468,6 +468,7 @@ def run(cfg, out_dir: str | Path | None = None) -> dict:
     # the speed is that of the episodes run now, not of those read back from the resume store
     new_steps = sum(int(r["steps"]) + int(r["probe_steps"]) for r in rows if r["episode"] not in resumed)
     summary = summarize(rows)
+    summary["by_rim_mm"] = by_rim_distance(rows, scenes)
     summary.update({
         "wall_s": wall, "steps_per_s": new_steps / wall if wall > 0 and new_steps else None,
         "total_steps": total_steps, "resumed_episodes": len(resumed),

@@ -23,6 +23,8 @@ KINDS = ("floating", "retinal")
 PAPER_TABLE_III = {"floating": {"target": 0.0127, "retina": 2.6161}, "retinal": {"target": 0.3473, "retina": 0.3628}}
 #: The paper's outcome report (§IV-A-2): one failure and three stuck cases of 1926 targets.
 PAPER_OUTCOMES = {"n": 1926, "failure": 1, "stuck": 3}
+#: Bin edges (mm) of a target's distance inside the view's rim for :func:`by_rim_distance`.
+RIM_BINS_MM = (0.0, 0.5, 1.0, 2.0, math.inf)
 
 
 def tip_clearance_f(x: float, y: float, z: float, radius: float = g.EYE_RADIUS_MM) -> float:
@@ -85,4 +87,37 @@ def summarize(rows: Iterable[dict]) -> dict:
         d.update(_stats([r for r in sel if r["outcome"] == "success"]))
         d["over_all_episodes"] = _stats(sel)
         out[group] = d
+    return out
+
+
+def rim_distance_mm(target_xyz, visible_radius: float = g.VISIBLE_RADIUS_MM) -> float:
+    """How far inside the rim of the visible disk a target lies, in x-y (mm): ``visible_radius`` − |(x, y)|."""
+    return float(visible_radius) - math.hypot(float(target_xyz[0]), float(target_xyz[1]))
+
+
+def by_rim_distance(rows: Iterable[dict], scenes: Iterable[dict], bins: Sequence[float] = RIM_BINS_MM) -> list[dict]:
+    """Outcome counts by the target's distance inside the view's rim (:func:`rim_distance_mm`).
+
+    ``scenes``: the run's scene records (``{"episode": k, "scene": Scene.to_dict()}``, as in episodes.jsonl),
+    matched to ``rows`` by episode. One dict per bin [lo, hi) mm with ``lo``, ``hi`` (None for an open last bin:
+    summary.json stays strict JSON), ``n`` and each outcome's count: a perception that fails by the rim shows here.
+    """
+    edges = [float(b) for b in bins]
+    if len(edges) < 2 or any(b >= a for a, b in zip(edges[1:], edges[:-1])):
+        raise ValueError(f"rim bins {list(bins)}: need at least two increasing edges (mm)")
+    where = {}
+    for rec in scenes:
+        sc = rec["scene"]
+        where[int(rec["episode"])] = rim_distance_mm(sc["target"]["xyz"], sc.get("visible_radius", g.VISIBLE_RADIUS_MM))
+    out = [{"lo": lo, "hi": None if math.isinf(hi) else hi, "n": 0, **dict.fromkeys(OUTCOMES, 0)}
+           for lo, hi in zip(edges[:-1], edges[1:])]
+    for r in rows:
+        k = int(r["episode"])
+        if k not in where:
+            raise ValueError(f"episode {k} has a result row but no scene record: pass the run's episodes.jsonl records")
+        for b in out:
+            if b["lo"] <= where[k] < (math.inf if b["hi"] is None else b["hi"]):
+                b["n"] += 1
+                b[r["outcome"]] += 1
+                break
     return out

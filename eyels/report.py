@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 from eyels.io import write_json, write_text
-from eyels.metrics import OUTCOMES, PAPER_OUTCOMES, PAPER_TABLE_III
+from eyels.metrics import OUTCOMES, PAPER_OUTCOMES, PAPER_TABLE_III, by_rim_distance
 
 
 def results_csv(rows: list[dict]) -> str:
@@ -57,6 +57,18 @@ def _speed_line(summary: dict) -> str:
             f"{summary['steps_per_s']:.0f} steps/s{note}")
 
 
+def rim_table_md(by_rim: list[dict]) -> list[str]:
+    """The lines of the outcomes-by-rim-distance table (:func:`eyels.metrics.by_rim_distance`)."""
+    lines = ["Outcomes by the target's distance inside the view's rim (x-y, mm):", "",
+             "| rim distance (mm) | n | " + " | ".join(OUTCOMES) + " | success rate |",
+             "|---|---|" + "---|" * len(OUTCOMES) + "---|"]
+    for b in by_rim:
+        span = f"≥ {b['lo']:g}" if b["hi"] is None else f"{b['lo']:g}–{b['hi']:g}"
+        rate = f"{100.0 * b['success'] / b['n']:.1f} %" if b["n"] else "—"
+        lines.append(f"| {span} | {b['n']} | " + " | ".join(str(b[o]) for o in OUTCOMES) + f" | {rate} |")
+    return lines
+
+
 def table_md(summary: dict) -> str:
     """Table III's layout with the paper's numbers beside ours, plus |dz| spread and outcome counts."""
     fl, rt, al = summary["floating"], summary["retinal"], summary["all"]
@@ -90,6 +102,8 @@ def table_md(summary: dict) -> str:
     for name, d in (("floating", fl), ("retinal", rt), ("all", al)):
         lines.append(f"| {name} | {d['n']} | " + " | ".join(str(d[o]) for o in OUTCOMES)
                      + f" | {fmt(d['mean_dxy'], 3)} | {fmt(d['median_steps'], 0)} |")
+    if summary.get("by_rim_mm"):
+        lines += ["", *rim_table_md(summary["by_rim_mm"])]
     ao = al["over_all_episodes"]
     lines += [
         "",
@@ -113,3 +127,27 @@ def write_outputs(out_dir: Path, rows: list[dict], scenes: list[dict], summary: 
     write_json(out_dir / "summary.json", summary)
     write_text(out_dir / "episodes.jsonl", "".join(json.dumps(s) + "\n" for s in scenes))
     write_text(out_dir / "table.md", table_md(summary))
+
+
+def rim_report(run_dir: str | Path) -> str:
+    """The outcomes-by-rim-distance table of a finished run directory (its results.csv and episodes.jsonl)."""
+    d = Path(run_dir)
+    for name in ("results.csv", "episodes.jsonl"):
+        if not (d / name).is_file():
+            raise FileNotFoundError(f"{d / name} not found: pass a closed-loop run's out_dir")
+    rows = read_results_csv(d / "results.csv")
+    scenes = [json.loads(line) for line in (d / "episodes.jsonl").read_text().splitlines() if line.strip()]
+    return "\n".join([f"{d}:", "", *rim_table_md(by_rim_distance(rows, scenes))])
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) < 2 or sys.argv[1] in ("-h", "--help"):
+        print("python -m eyels.report RUN_DIR [RUN_DIR ...]: outcomes by the target's distance inside the view's rim")
+        raise SystemExit(0 if len(sys.argv) >= 2 else 2)
+    for arg in sys.argv[1:]:
+        try:
+            print(rim_report(arg) + "\n")
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"eyels.report: {e}")

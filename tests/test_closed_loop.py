@@ -17,7 +17,8 @@ from eyels.closed_loop import (RESULT_COLUMNS, ClosedLoopConfigError, EpisodeCon
                                run_episode, run_rng)
 from eyels.control import make_controller
 from eyels.control.command import Command
-from eyels.metrics import shaft_clearance_f, tip_clearance_f
+from eyels.metrics import by_rim_distance, rim_distance_mm, shaft_clearance_f, tip_clearance_f
+from eyels.report import rim_report
 from eyels.perception.oracle import OraclePerception
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
@@ -58,6 +59,39 @@ def test_smoke_run_writes_every_output(smoke):
     assert "mean \\|dz\\|" in table and "p95" in table
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 4 and json.loads(lines[2])["episode"] == 2
+
+
+def test_outcomes_by_rim_distance_count_each_episode_in_its_bin(smoke):
+    out, summary = smoke
+    bins = summary["by_rim_mm"]
+    assert sum(b["n"] for b in bins) == 4 == sum(b[o] for b in bins for o in ("success", "stuck", "contact", "lost"))
+    assert all(b["success"] <= b["n"] for b in bins) and bins[-1]["hi"] is None
+    assert "Infinity" not in (out / "summary.json").read_text()  # strict JSON
+    scenes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    for rec in scenes:  # each scene in the bin its target's x-y distance to the 6 mm rim says
+        d = rim_distance_mm(rec["scene"]["target"]["xyz"], rec["scene"]["visible_radius"])
+        x, y = rec["scene"]["target"]["xyz"][:2]
+        assert d == pytest.approx(6.0 - float(np.hypot(x, y)))
+    assert "Outcomes by the target's distance inside the view's rim" in (out / "table.md").read_text()
+    assert "| 0–0.5 |" in rim_report(out) and "| ≥ 2 |" in rim_report(out)
+
+
+def test_by_rim_distance_bins_and_bad_input():
+    def scene(k, x):
+        return {"episode": k, "scene": {"target": {"xyz": [x, 0.0, -10.0]}, "visible_radius": 6.0}}
+
+    rows = [{"episode": 0, "outcome": "success"}, {"episode": 1, "outcome": "lost"},
+            {"episode": 2, "outcome": "success"}, {"episode": 3, "outcome": "stuck"}]
+    scenes = [scene(0, 5.8), scene(1, 5.9), scene(2, 5.2), scene(3, 0.0)]  # 0.2, 0.1, 0.8 and 6 mm inside the rim
+    b = by_rim_distance(rows, scenes)
+    assert [(x["n"], x["success"], x["lost"], x["stuck"]) for x in b] == [(2, 1, 1, 0), (1, 1, 0, 0), (0, 0, 0, 0),
+                                                                          (1, 0, 0, 1)]
+    with pytest.raises(ValueError, match="episode 3 has a result row but no scene record"):
+        by_rim_distance(rows, scenes[:3])
+    with pytest.raises(ValueError, match="increasing edges"):
+        by_rim_distance(rows, scenes, bins=(0.0, 2.0, 1.0))
+    with pytest.raises(FileNotFoundError, match="results.csv"):
+        rim_report("/nonexistent/run")
 
 
 def test_row_metrics_are_consistent(smoke):
