@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from eyels.perception.features import (CANNULA, CANNULA_SHADOW, TARGET, TARGET_SHADOW, FeatureConfig,
-                                       _line_from_stub, boundary_points, claim_for_cannula_shadow, claim_stray_cannula,
+                                       _axis_from_trocar, _line_from_stub, _shaft_line, boundary_points, claim_for_cannula_shadow, claim_stray_cannula,
                                        extract_features, extract_line, fit_circle, largest_component,
                                        observation_from_features, shadow_behind_cover, target_shadow_region)
 from eyels.perception.marks import HandMarks
@@ -492,3 +492,46 @@ def test_gt_masks_within_1px_with_the_neck_trim(rendered):
            and (f := extract_features(fs.masks[k], fs.keypoints[k][5, :2], fov=tuple(float(v) for v in fs.fov[k]),
                                       cfg=cfg)).tip is not None]
     assert len(err) >= 30 and max(err) < 1.0
+
+
+@pytest.mark.parametrize("ang", [10.0, 135.0, 250.0])
+def test_a_cannula_cut_by_the_light_probe_keeps_its_tip_past_the_probe(ang):
+    tip, hw, gap = np.array([300.0, 256.0]), 12.0, 22.0
+    d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
+    n = np.array([-d[1], d[0]])
+    m = capsule(512, tip, ang, hw, 260)
+    yy, xx = np.mgrid[0:512, 0:512]
+    s = (xx - tip[0]) * d[0] + (yy - tip[1]) * d[1]
+    probe = (s > -2.0 * hw - gap) & (s < -2.0 * hw)  # a band across the shaft, 2 half-widths behind the tip
+    cut = m & ~probe
+    labels = np.where(cut, CANNULA, 0)
+    trocar = _trocar(tip, ang)
+    off = extract_features(labels, trocar, blobs=False)
+    assert off.tip is None or np.linalg.norm(off.tip.tip - tip) > 20.0  # the tip placed at the probe's edge, or none
+    on = extract_features(labels, trocar, cfg=FeatureConfig(occluded_tip_px=80.0), blobs=False)
+    assert on.tip is not None and np.linalg.norm(on.tip.tip - tip) < 1.0 and on.tip.direction @ d > 0.999
+    # a piece off the shaft's line, or past a wider gap than the option allows, is not the shaft's continuation
+    aside = np.where(m & ~probe & (s < -2.0 * hw) | capsule(512, tip + 3.0 * hw * n, ang, hw, 2.0 * hw), CANNULA, 0)
+    side = extract_features(aside, trocar, cfg=FeatureConfig(occluded_tip_px=80.0), blobs=False)
+    assert side.tip is None or np.linalg.norm(side.tip.tip - tip) > 20.0
+    far = extract_features(labels, trocar, cfg=FeatureConfig(occluded_tip_px=15.0), blobs=False)
+    assert far.tip is None or np.linalg.norm(far.tip.tip - tip) > 20.0
+    # an uncut cannula: the option changes nothing
+    whole = np.where(m, CANNULA, 0)
+    np.testing.assert_allclose(extract_features(whole, trocar, cfg=FeatureConfig(occluded_tip_px=80.0), blobs=False).tip.tip,
+                               extract_features(whole, trocar, blobs=False).tip.tip, atol=1e-12)
+    with pytest.raises(ValueError, match="occluded_tip_px"):
+        FeatureConfig(occluded_tip_px=-1.0).validate()
+
+
+@pytest.mark.parametrize("ang", [0.0, 12.0, 26.565, 44.6, 45.0, 135.0, 243.435, 315.0])
+@pytest.mark.parametrize("hw", [6.5, 12.0])
+def test_the_shaft_half_width_along_pixel_diagonals(ang, hw):
+    # (half the median slice's pixel count was 8.5 for 12 at 45°: the slices hold one or two pixel diagonals)
+    tip = np.array([300.3, 256.2])
+    rows, cols = np.nonzero(capsule(512, tip, ang, hw, 260))
+    xy = np.stack([cols, rows], 1).astype(float)
+    shaft = _shaft_line(xy, _axis_from_trocar(xy, _trocar(tip, ang)))
+    assert shaft is not None and abs(shaft[2] - hw) < 0.4
+    d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
+    assert shaft[1] @ d > math.cos(math.radians(0.5))

@@ -105,6 +105,7 @@ class FeatureConfig:
     shaft_cap_min_arc_deg: float = 90.0  # ... the cap's agreeing boundary points must span this much arc
     shaft_width_tol: float = 0.2  # ... also retried when the cap's radius and the shaft's half-width differ by this fraction
     stray_cannula_px: float = 0.0  # cannula pixels off the cannula's largest component, at least this far from it (px at 1024) and touching the cannula shadow, are cannula shadow: the net calls the shadow's dark ring around a bright target cannula (0: off)
+    occluded_tip_px: float = 0.0  # the cannula cut by an occluder in front of it (the light probe): cannula pixels beyond the largest component's front, within its shaft's half-width of the shaft's centre line and starting within this gap of the front (px at 1024), carry the tip (:func:`tip_past_occluder`; 0: off)
     cannula_neck_frac: float = 0.0  # the cannula's pixels beyond its last cross-section this fraction of the shaft's width wide (plus the cap's taper) are dropped: a thin neck the net grows from the cap into the target's shadow (0: off)
 
     def validate(self) -> "FeatureConfig":
@@ -123,6 +124,8 @@ class FeatureConfig:
             raise ValueError(f"features.shaft_width_tol = {self.shaft_width_tol}; allowed: (0, 1] (a fraction of the shaft's half-width)")
         if not 0.0 <= float(self.stray_cannula_px) <= 1024.0:
             raise ValueError(f"features.stray_cannula_px = {self.stray_cannula_px}; allowed: [0, 1024] px at 1024 (0: off)")
+        if not 0.0 <= float(self.occluded_tip_px) <= 1024.0:
+            raise ValueError(f"features.occluded_tip_px = {self.occluded_tip_px}; allowed: [0, 1024] px at 1024 (0: off)")
         if not 0.0 <= float(self.cannula_neck_frac) < 1.0:
             raise ValueError(f"features.cannula_neck_frac = {self.cannula_neck_frac}; allowed: [0, 1) (0: off)")
         if not 10.0 <= float(self.shaft_cap_min_arc_deg) <= 180.0:
@@ -183,12 +186,10 @@ def largest_component_px(mask: np.ndarray, min_area: float) -> tuple[np.ndarray,
     order): on a 512-px frame this is several times cheaper than whole-frame passes.
     """
     mask = np.asarray(mask)
-    box = mask_bbox(mask)
-    if box is None:
+    found = box_components(mask)
+    if found is None:
         return None
-    y0, y1, x0, x1 = box
-    m = np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=np.uint8)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    (y0, x0), n, lab, stats = found
     if n <= 1:
         return None
     k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
@@ -196,9 +197,21 @@ def largest_component_px(mask: np.ndarray, min_area: float) -> tuple[np.ndarray,
         return None
     crop = lab == k
     out = np.zeros(mask.shape, bool)
-    out[y0:y1, x0:x1] = crop
+    out[y0:y0 + crop.shape[0], x0:x0 + crop.shape[1]] = crop
     r, c = np.nonzero(crop)
     return out, r + y0, c + x0
+
+
+def box_components(mask: np.ndarray) -> tuple[tuple[int, int], int, np.ndarray, np.ndarray] | None:
+    """The 8-connected components of a boolean mask, labelled within its bounding box: ((y0, x0) of the box, the
+    label count with the background's, the box's label image, cv2's per-label stats); None for an empty mask."""
+    box = mask_bbox(mask)
+    if box is None:
+        return None
+    y0, y1, x0, x1 = box
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=np.uint8),
+                                                        connectivity=8)
+    return (y0, x0), n, lab, stats
 
 
 def blob_centroid(mask: np.ndarray, min_area: float) -> np.ndarray | None:
@@ -464,9 +477,11 @@ def _shaft_line(xy: np.ndarray, axis: tuple[np.ndarray, np.ndarray, np.ndarray]
                 ) -> tuple[np.ndarray, np.ndarray, float] | None:
     """A straight shaft's centre line (point, unit direction towards the tip) and half-width (px), from its
     stretch 4–12 rough half-widths behind the front, away from the cap (where a segmenter may merge the tip
-    with its shadow); the half-width is the median over 1-px slices across the line of half their pixel
-    count. ``xy``: the component's pixels (col, row), ``axis``: their :func:`_axis_from_trocar`. ``None`` for a
-    component too short to have that stretch."""
+    with its shadow); the half-width is the median over 1-px slices across the line of half their extent
+    across it (pixel centres, plus half a pixel each side). ``xy``: the component's pixels (col, row), ``axis``:
+    their :func:`_axis_from_trocar`. ``None`` for a component too short to have that stretch. (Not half the
+    slices' pixel counts: along a pixel diagonal, 45° ± 1°, the slices hold alternately one and two rows of
+    pixels, and that median was 30 % short.)"""
     c, u, s = axis
     front = float(s.max())
     r0 = max(len(xy) / max(front - float(s.min()), 1.0) / 2.0, 1.0)
@@ -475,9 +490,63 @@ def _shaft_line(xy: np.ndarray, axis: tuple[np.ndarray, np.ndarray, np.ndarray]
         return None
     c_b, u_b = _pca(xy[shaft])
     u = u_b if u_b @ u > 0 else -u_b
-    t = (xy[shaft] - c_b) @ u
-    counts = np.bincount(np.floor(t - t.min()).astype(int))
-    return c_b, u, max(float(np.median(counts[counts > 0])) / 2.0, 1.0)
+    d = xy[shaft] - c_b
+    t, q = d @ u, d @ np.array([-u[1], u[0]])
+    b = np.floor(t - t.min()).astype(int)
+    lo, hi = np.full(b.max() + 1, np.inf), np.full(b.max() + 1, -np.inf)
+    np.minimum.at(lo, b, q)
+    np.maximum.at(hi, b, q)
+    seen = np.isfinite(lo)
+    return c_b, u, max(float(np.median(hi[seen] - lo[seen])) / 2.0 + 0.5, 1.0)
+
+
+def tip_past_occluder(can: np.ndarray, found, trocar: np.ndarray, fov, cfg: FeatureConfig,
+                      scale: float) -> LineFeature | None:
+    """The cannula's tip on a piece of it seen past an occluder in front of it (the light probe crossing the shaft).
+
+    ``found``: ``can``'s largest component as :func:`largest_component_px` gives it. Other cannula pieces of at
+    least r² px (r: the shaft's half-width) lying beyond its front, within r + 2 px (at 1024) of the shaft's centre
+    line and starting within ``cfg.occluded_tip_px`` (at 1024) of the front, are the shaft's continuation; the tip
+    is placed on the centre line by the cap of the joined mask (:func:`_cap_on_shaft`), the gap in front of the
+    pieces counting as occluder (its edges are no cap). None when there is no such piece or no cap on it.
+    """
+    comp, rows, cols = found
+    xy = np.stack([cols, rows], 1).astype(float)
+    shaft = _shaft_line(xy, _axis_from_trocar(xy, trocar))
+    if shaft is None:
+        return None
+    c_b, u, r = shaft
+    n = np.array([-u[1], u[0]])
+    front = float(((xy - c_b) @ u).max())
+    found = box_components(can & ~comp)
+    if found is None:
+        return None
+    (y0, x0), k, lab, stats = found
+    reach, gap = r + max(2.0 * scale, 1.0), cfg.occluded_tip_px * scale
+    pieces, start = [], math.inf
+    for i in range(1, k):
+        if stats[i, cv2.CC_STAT_AREA] < r * r:
+            continue
+        pr, pc = np.nonzero(lab == i)
+        p = np.stack([pc + x0, pr + y0], 1).astype(float)
+        t, q = (p - c_b) @ u, (p - c_b) @ n
+        if float(np.abs(q).max()) <= reach and front < float(t.min()) <= front + gap:
+            pieces.append(p)
+            start = min(start, float(t.min()))
+    if not pieces:
+        return None
+    joined = comp.copy()
+    for p in pieces:
+        joined[p[:, 1].astype(int), p[:, 0].astype(int)] = True
+    jxy = np.concatenate([xy, *pieces])
+    # the gap between the front and the pieces, across the shaft: what hides the cannula there is no cap edge
+    by0, by1, bx0, bx1 = _box_around(c_b + 0.5 * (front + start) * u, int(0.5 * (start - front) + 2 * r + 4), can.shape)
+    gy, gx = np.mgrid[by0:by1, bx0:bx1]
+    d = np.stack([gx - c_b[0], gy - c_b[1]], -1)
+    occ = np.zeros(can.shape, bool)
+    occ[by0:by1, bx0:bx1] = ((d @ u > front - 1.0) & (d @ u < start + 1.0) & (np.abs(d @ n) <= reach + 1.0)
+                             & ~joined[by0:by1, bx0:bx1])
+    return _cap_on_shaft(joined, jxy, shaft, occ, fov, cfg, scale)
 
 
 def _cap_on_shaft(comp: np.ndarray, xy: np.ndarray, shaft: tuple[np.ndarray, np.ndarray, float],
@@ -855,7 +924,11 @@ def extract_features(labels: np.ndarray, trocar: np.ndarray, fov: tuple[float, f
             return None
         return lambda y0, y1, x0, x1: class_margin(logits[y0:y1, x0:x1], c)
 
-    tip = extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale, score=score(CANNULA), neck_frac=cfg.cannula_neck_frac)
+    can_comp = largest_component_px(can, cfg.min_line_area * scale * scale)
+    tip = None if can_comp is None else extract_line(can, trocar, fov=fov, cfg=cfg, scale=scale, score=score(CANNULA),
+                                                     neck_frac=cfg.cannula_neck_frac, component=can_comp)
+    if cfg.occluded_tip_px > 0.0 and can_comp is not None:
+        tip = tip_past_occluder(can, can_comp, trocar, fov, cfg, scale) or tip
     occ = can if shadow_occluder is None else can | shadow_occluder
     shadow = labels == CANNULA_SHADOW
     sh_comp = largest_component_px(shadow, cfg.min_line_area * scale * scale)  # (one labelling for all three)

@@ -17,8 +17,8 @@ import numpy as np
 
 from eyels import geometry as g
 from eyels.config_keys import known_fields
-from eyels.perception.features import (CANNULA_SHADOW, TARGET, FeatureConfig, claim_for_cannula_shadow,
-                                       extract_features, mask_bbox, observation_from_features,
+from eyels.perception.features import (CANNULA_SHADOW, TARGET, FeatureConfig, box_components,
+                                       claim_for_cannula_shadow, extract_features, observation_from_features,
                                        target_shadow_region)
 from eyels.perception.marks import hand_marks
 from eyels.perception.observation import Observation, marks_retinal
@@ -229,13 +229,10 @@ def shadow_gap_px(labels: np.ndarray, feats, min_px: int = 20) -> float | None:
     mislabelled pixel beside the tip held the paper's guard backing out until the cannula left the view."""
     if feats.tip is None or feats.shadow is not None:
         return None
-    m = labels == CANNULA_SHADOW
-    box = mask_bbox(m)
-    if box is None:
+    found = box_components(labels == CANNULA_SHADOW)
+    if found is None:
         return None
-    y0, y1, x0, x1 = box
-    _, lab, stats, _ = cv2.connectedComponentsWithStats(np.ascontiguousarray(m[y0:y1, x0:x1], dtype=np.uint8),
-                                                        connectivity=8)
+    (y0, x0), _, lab, stats = found
     big = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_px) + 1
     if big.size == 0:
         return None
