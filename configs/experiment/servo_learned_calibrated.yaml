@@ -10,7 +10,9 @@
 #   keypoints' inconsistency, up to on_ray_px, is no depth error),
 # - a floating target's shadow lost on the light ray ends on the joints (controller.floating_endgame),
 # - the cannula's tip, where the net merges it with its shadow, placed on the shaft's centre line with the shaft's
-#   width (perception.features.shaft_cap_fit),
+#   width (perception.features.shaft_cap_fit; the width from the slices' extent across the line since 2026-12-24 #4:
+#   their pixel counts made it 30 % short along a pixel diagonal — benchmark 500 floating |dz| 0.0296 -> 0.0288 mm,
+#   retinal 0.1910 -> 0.1889 mm, the same outcomes),
 # - shadow probes that keep the moves which showed the shadow and probe the axes they miss
 #   (controller.probe_missing_axes),
 # - a floating target's rim-stub shadow tip counted as seen (controller.floating_stub_shadow; retinal: never),
@@ -69,7 +71,9 @@
 # - the servo default tight_samples (on since 2026-12-24 #3, for exact keypoints) kept off: with the net's keypoints
 #   on the benchmark 500 it changed 294 rows, the same 497 / 0 / 0 / 3, floating |dz| 0.0296 -> 0.0310 mm, retinal
 #   0.1910 -> 0.1912 mm, median steps 38 -> 40 (docs/RESULTS.md, 2026-12-24 #3).
-# Measured and not set here (docs/RESULTS.md, 2026-12-23 #4): the tip-space Jacobian for retinal targets too, with
+# Measured and not set here: the cannula's tip found past the light probe where the probe crosses the shaft
+#   (perception.features.occluded_tip_px=80, 2026-12-24 #4): it changes benchmark 370 only, on exact masks 393 only,
+#   both still lost (the probe cuts the cannula's shadow too). And (docs/RESULTS.md, 2026-12-23 #4): the tip-space Jacobian for retinal targets too, with
 #   controller.retinal_noise_floor_px=0.2: 495 / 0 / 0 / 5, retinal 0.167 mm on the benchmark, but 5 retinal contacts
 #   on exact masks (the lag's inflated noise estimate had been the retinal floor's margin).
 # Each is off in the defaults: measured on servo only (docs/RESULTS.md).
