@@ -18,7 +18,9 @@ target, and the approach room: :func:`approach_room`) until all clear their thre
 and ``cannula_clearance_mm`` from the cannula's shaft, the target's shadow inside the field of view,
 the target's shadow, the shadows of the points ``approach_mm`` above the retina at the target and
 below the cannula tip (visible too: a controller descending until the shadow shows must see it) and
-(where visible) the cannula tip's own, all inside the light cone (``lit_margin_deg`` in). The caller then re-takes the hand marks on the new scene
+(where visible) the cannula tip's own, all inside the light cone (``lit_margin_deg`` in), and, with ``probe_clear_px``,
+the light probe's image (:func:`probe_image_distance`) that far from the target mark: a probe crossing the target's
+neighbourhood cuts the arriving cannula and its shadow in two. The caller then re-takes the hand marks on the new scene
 (:func:`eyels.perception.marks.hand_marks`, through ``perception.reset``) and goes on.
 
 :func:`make_room` (``start_room_px`` > 0, asked for by the wrapper on the first frame, before the cannula moves):
@@ -76,6 +78,7 @@ class LightControlConfig:
     start_shadow_sep_px: float = 0.0  # auto: ... and, for a floating target, for this much image between it and its shadow (px at 1024; 0: never)
     start_rim_px: float = 0.0  # auto: ... and, for a floating target, for its shadow this far inside the view's rim (px at 1024; 0: never)
     walk_through_steps: int = 0  # a walk goes on through this many forbidden placements in a row (0: it ends at the first)
+    probe_clear_px: float = 0.0  # a placement needs the light probe's image (its trocar's mark to its tip's) this far from the target mark (px at 1024; 0: no bound)
     lit_margin_deg: float = 5.0  # the target's and the tip's shadows this far inside the light cone
     approach_mm: float = 1.0  # shadows of the points this far above the target / below the tip: visible and lit
     retract_mm: float = 2.0  # before a repositioning mid-approach, back the cannula out this far (ΔR out)
@@ -108,6 +111,7 @@ class LightControlConfig:
         chk(0.0 <= self.start_rim_px <= 300.0, "start_rim_px", "[0, 300] px at 1024")
         chk(isinstance(self.walk_through_steps, int) and 0 <= self.walk_through_steps <= 100, "walk_through_steps",
             "integer [0, 100]")
+        chk(0.0 <= self.probe_clear_px <= 500.0, "probe_clear_px", "[0, 500] px at 1024")
         chk(0.0 <= self.lit_margin_deg <= 45.0, "lit_margin_deg", "[0, 45] deg")
         chk(0.0 <= self.approach_mm <= 10.0, "approach_mm", "[0, 10] mm")
         chk(0.0 <= self.retract_mm <= 5.0, "retract_mm", "[0, 5] mm")
@@ -209,6 +213,9 @@ def _feasible(scene: Scene, light: LightProbe, cfg: LightControlConfig) -> tuple
     ts = np.asarray(marks.target_shadow, float)
     if math.hypot(ts[0] - cam.center, ts[1] - cam.center) > fov:
         return False, None
+    if cfg.probe_clear_px > 0.0 and probe_image_distance(marks.target, marks.light_tip, g.project(cam, np.asarray(
+            light.trocar, float))) < cfg.probe_clear_px * g.px_scale(cam.size):
+        return False, None
     t = np.asarray(scene.target.xyz, float)
     ts3 = t if scene.target.kind == "retinal" else g.shadow_point(L, t, R)
     cos_lit = math.cos(math.radians(max(light.half_angle_deg - cfg.lit_margin_deg, 1.0)))
@@ -230,6 +237,15 @@ def _feasible(scene: Scene, light: LightProbe, cfg: LightControlConfig) -> tuple
         if float(v @ np.asarray(light.axis)) < cos_lit * float(np.linalg.norm(v)):
             return False, None
     return True, marks
+
+
+def probe_image_distance(p, light_tip_px, light_trocar_px) -> float:
+    """Image distance (px) from ``p`` to the light probe's image, the segment from its trocar's mark to its tip's
+    (a straight shaft images onto the segment between its ends' images)."""
+    p, a, b = (np.asarray(v, float) for v in (p, light_trocar_px, light_tip_px))
+    ab = b - a
+    t = float(np.clip((p - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0))
+    return float(np.hypot(*(p - (a + t * ab))))
 
 
 def approach_room(target_px, light_tip_px, size: int, cfg: LightControlConfig) -> float:

@@ -10,7 +10,7 @@ from eyels.closed_loop import EpisodeConfig, build_perception, compose_config, m
 from eyels.control import make_controller
 from eyels.light import (LightControlConfig, LightControlConfigError, aim_point, degenerate_scene, degenerate_set,
                          light_control_config_from, light_joints, light_sine, make_room, reposition, separability,
-                         approach_room, shadow_rim_room, shadow_separation)
+                         approach_room, probe_image_distance, shadow_rim_room, shadow_separation)
 from eyels.perception.marks import hand_marks
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
@@ -232,3 +232,30 @@ def test_light_control_never_moves_a_calibrated_light():
     res = run_episode(scene, ctl, build_perception(payload["perception"], payload["render"]), EpisodeConfig(300),
                       run_rng(1926, k), episode=k)
     assert res.extra["light_moves"] == 0 and res.scene.light == scene.light
+
+
+def test_probe_image_distance():
+    assert probe_image_distance((5.0, 3.0), (10.0, 0.0), (0.0, 0.0)) == pytest.approx(3.0)  # beside the shaft
+    assert probe_image_distance((13.0, 4.0), (10.0, 0.0), (0.0, 0.0)) == pytest.approx(5.0)  # past the tip
+    assert probe_image_distance((-3.0, 4.0), (10.0, 0.0), (0.0, 0.0)) == pytest.approx(5.0)  # behind the trocar
+    assert probe_image_distance((1.0, 1.0), (0.0, 0.0), (0.0, 0.0)) == pytest.approx(2 ** 0.5)  # a point probe
+
+
+def test_the_light_walks_keep_the_probe_off_the_target_with_probe_clear_px():
+    # benchmark target 393 (retinal, by the view's top rim): the walk for approach room puts the light probe's image
+    # 25 px (at 512) from the target, where it later cuts the cannula and its shadow in two
+    scene, tip, size, _ = _benchmark_start(393)
+
+    def probe_px(move):
+        m = hand_marks(move.scene)
+        return probe_image_distance(m.target, m.light_tip, g.project(scene.camera, np.asarray(scene.light.trocar)))
+
+    base = LightControlConfig(mode="auto", start_room_px=100.0, walk_through_steps=5)
+    need = 60.0 * g.px_scale(size)
+    loose, clear = make_room(scene, tip, base), make_room(scene, tip, replace(base, probe_clear_px=60.0))
+    assert loose is not None and probe_px(loose) < need
+    assert clear is not None and probe_px(clear) >= need
+    m2 = hand_marks(clear.scene)
+    assert approach_room(m2.target, m2.light_tip, size, base) >= 100.0 * g.px_scale(size)
+    with pytest.raises(LightControlConfigError, match="probe_clear_px"):
+        light_control_config_from({"probe_clear_px": -1.0})

@@ -16,6 +16,7 @@ start_room_px: 0.0          # auto: at the first frame, move the light if that r
 start_shadow_sep_px: 0.0    # auto: ... and, for a floating target, if its image lies closer than this to its shadow's (px at 1024; 0: never)
 start_rim_px: 0.0           # auto: ... and, for a floating target, if its shadow lies closer than this to the view's rim (px at 1024; 0: never)
 walk_through_steps: 0       # a walk goes on through this many forbidden light placements in a row (0: it ends at the first)
+probe_clear_px: 0.0         # a placement needs the light probe's image (its trocar's mark to its tip's) this far from the target mark (px at 1024; 0: no bound)
 lit_margin_deg: 5.0         # the target's and the tip's shadows this far inside the light cone
 approach_mm: 1.0            # shadows of the points this far above the target / the retina below the tip: visible, lit
 retract_mm: 2.0             # mid-approach: back the cannula out this far (ΔR out) before moving the light;
