@@ -237,6 +237,8 @@ def test_every_config_composes():
     assert lrn.floating_features.stray_cannula_px == 0 and not lrn.features.get("stray_cannula_px")
     lc, lc0 = c.controller.robust.light_control, auto.controller.robust.light_control
     assert lc.start_rim_px > 0 and lc.walk_through_steps > 0 and lc0.start_rim_px == 0 and lc0.walk_through_steps == 0
+    assert lc.probe_clear_px == 60.0 and lc0.probe_clear_px == 0.0
+    assert not c.perception.features.get("occluded_tip_px")  # measured, not set (docs/RESULTS.md, 2026-12-24 #4)
     servo0 = compose_config(["controller=servo"]).controller
     assert c.controller.sample_patience > 0 and servo0.sample_patience == 0
     # the retinal floor's uncertainty grows with the fit's extrapolation (benchmark 513's contact)

@@ -71,6 +71,10 @@
 # - the servo default tight_samples (on since 2026-12-24 #3, for exact keypoints) kept off: with the net's keypoints
 #   on the benchmark 500 it changed 294 rows, the same 497 / 0 / 0 / 3, floating |dz| 0.0296 -> 0.0310 mm, retinal
 #   0.1910 -> 0.1912 mm, median steps 38 -> 40 (docs/RESULTS.md, 2026-12-24 #3).
+# - the light's placements kept with the light probe's image 60 px (at 1024) or more from the target mark
+#   (controller.robust.light_control.probe_clear_px: benchmark 393's walk for approach room put it 25 px at 512 from
+#   the retinal target, over the cannula's tip and its shadow, and the episode was lost; it lands now: benchmark 500
+#   497 -> 498, docs/RESULTS.md, 2026-12-24 #4).
 # Measured and not set here: the cannula's tip found past the light probe where the probe crosses the shaft
 #   (perception.features.occluded_tip_px=80, 2026-12-24 #4): it changes benchmark 370 only, on exact masks 393 only,
 #   both still lost (the probe cuts the cannula's shadow too). And (docs/RESULTS.md, 2026-12-23 #4): the tip-space Jacobian for retinal targets too, with
@@ -124,3 +128,4 @@ controller:
       start_room_px: 100.0
       start_rim_px: 50.0
       walk_through_steps: 5
+      probe_clear_px: 60.0
