@@ -203,7 +203,7 @@ def step_pose(pose: Pose, d_r_mm: float = 0.0, d_polar_deg: float = 0.0, d_azimu
 
 
 def segment_points_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Distance from points p (..., 3) to the segment a–b, mm."""
+    """Distance from points p (..., D) to the segment a–b (any dimension: mm in 3-D, px in the image)."""
     a = np.asarray(a, dtype=float)
     ab = np.asarray(b, dtype=float) - a
     ap = np.asarray(p, dtype=float) - a

@@ -242,10 +242,7 @@ def _feasible(scene: Scene, light: LightProbe, cfg: LightControlConfig) -> tuple
 def probe_image_distance(p, light_tip_px, light_trocar_px) -> float:
     """Image distance (px) from ``p`` to the light probe's image, the segment from its trocar's mark to its tip's
     (a straight shaft images onto the segment between its ends' images)."""
-    p, a, b = (np.asarray(v, float) for v in (p, light_trocar_px, light_tip_px))
-    ab = b - a
-    t = float(np.clip((p - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0))
-    return float(np.hypot(*(p - (a + t * ab))))
+    return float(g.segment_points_distance(light_trocar_px, light_tip_px, p))
 
 
 def approach_room(target_px, light_tip_px, size: int, cfg: LightControlConfig) -> float:

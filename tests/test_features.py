@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from eyels.perception.features import (CANNULA, CANNULA_SHADOW, TARGET, TARGET_SHADOW, FeatureConfig,
-                                       _axis_from_trocar, _line_from_stub, _shaft_line, boundary_points, claim_for_cannula_shadow, claim_stray_cannula,
+                                       _axis_from_trocar, _line_from_stub, _shaft_line, boundary_points,
+                                       claim_for_cannula_shadow, claim_stray_cannula,
                                        extract_features, extract_line, fit_circle, largest_component,
                                        observation_from_features, shadow_behind_cover, target_shadow_region)
 from eyels.perception.marks import HandMarks
@@ -518,8 +519,8 @@ def test_a_cannula_cut_by_the_light_probe_keeps_its_tip_past_the_probe(ang):
     assert far.tip is None or np.linalg.norm(far.tip.tip - tip) > 20.0
     # an uncut cannula: the option changes nothing
     whole = np.where(m, CANNULA, 0)
-    np.testing.assert_allclose(extract_features(whole, trocar, cfg=FeatureConfig(occluded_tip_px=80.0), blobs=False).tip.tip,
-                               extract_features(whole, trocar, blobs=False).tip.tip, atol=1e-12)
+    with_option = extract_features(whole, trocar, cfg=FeatureConfig(occluded_tip_px=80.0), blobs=False)
+    np.testing.assert_allclose(with_option.tip.tip, extract_features(whole, trocar, blobs=False).tip.tip, atol=1e-12)
     with pytest.raises(ValueError, match="occluded_tip_px"):
         FeatureConfig(occluded_tip_px=-1.0).validate()
 

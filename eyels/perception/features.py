@@ -511,6 +511,9 @@ def tip_past_occluder(can: np.ndarray, found, trocar: np.ndarray, fov, cfg: Feat
     pieces counting as occluder (its edges are no cap). None when there is no such piece or no cap on it.
     """
     comp, rows, cols = found
+    others = box_components(can & ~comp)  # (no other cannula pixels, the common case: no shaft fit needed)
+    if others is None:
+        return None
     xy = np.stack([cols, rows], 1).astype(float)
     shaft = _shaft_line(xy, _axis_from_trocar(xy, trocar))
     if shaft is None:
@@ -518,10 +521,7 @@ def tip_past_occluder(can: np.ndarray, found, trocar: np.ndarray, fov, cfg: Feat
     c_b, u, r = shaft
     n = np.array([-u[1], u[0]])
     front = float(((xy - c_b) @ u).max())
-    found = box_components(can & ~comp)
-    if found is None:
-        return None
-    (y0, x0), k, lab, stats = found
+    (y0, x0), k, lab, stats = others
     reach, gap = r + max(2.0 * scale, 1.0), cfg.occluded_tip_px * scale
     pieces, start = [], math.inf
     for i in range(1, k):
