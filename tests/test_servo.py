@@ -96,6 +96,30 @@ def test_fit_ray_end_recovers_the_end_of_a_curved_path_and_the_offset_scale():
     assert depth.fit_ray_end(P[:1], d[:1]) is None
 
 
+def test_fit_ray_end_in_perspective_recovers_a_straight_line_seen_by_a_pinhole():
+    # a light ray's samples 1-4 mm above its end, seen by a camera 112 mm above the end (the benchmark's microscope)
+    Z, f = 112.0, 4474.0
+    end = np.array([1.0, -2.0, -11.0])
+    u = np.array([0.5, 0.3, 1.0]) / np.linalg.norm([0.5, 0.3, 1.0])
+    cam_z = end[2] + Z
+
+    def img(p):
+        return f * p[:2] / (cam_z - p[2])
+
+    P = end + np.linspace(1.0, 4.0, 8)[:, None] * u
+    v = img(P[-1]) - img(end)
+    d = -np.array([(img(p) - img(end)) @ v for p in P]) / np.linalg.norm(v)
+    exact = depth.fit_ray_end(P, d, quadratic_min_n=10**9, perspective_mm=Z)
+    np.testing.assert_allclose(exact.end, end, atol=1e-6)
+    assert not exact.quadratic and exact.gamma == pytest.approx(float(exact.w1[2]) / Z, rel=1e-4)
+    np.testing.assert_allclose(exact.at(float(d[3])), P[3], atol=1e-6)
+    affine = depth.fit_ray_end(P, d, quadratic_min_n=10**9)
+    assert abs(affine.end[2] - end[2]) > 0.02  # the perspective bends the line: the affine end is 0.035 mm off
+    assert abs(depth.fit_ray_end(P, d, quadratic_min_n=10**9, perspective_mm=2 * Z).end[2] - end[2]) > 0.01
+    with pytest.raises(ControlConfigError, match="retinal_perspective_mm"):
+        ServoConfig(retinal_perspective_mm=5.0).validate()
+
+
 def test_ray_exit_and_hidden_below():
     c, r = 255.5, 243.2
     assert ray_exit_distance(np.array([c, c]), np.array([1.0, 0.0]), c, r) == pytest.approx(r)
@@ -733,6 +757,33 @@ def test_extrap_unc_frac_raises_the_retinal_goal_above_a_long_extrapolation():
         goals[frac] = np.array(out.goal)
     assert goals[0.15][2] >= end[2] + CFG.min_clearance_mm + 0.15 * 0.96 - 1e-6
     assert goals[0.15][2] > goals[0.0][2] + 0.05
+
+
+def test_retinal_perspective_mm_fits_a_retinal_targets_light_ray_in_perspective():
+    """Light-ray samples on a line seen from 112 mm above its end (d = its image distance, w1_z·d / 112 of bend):
+    with ``retinal_perspective_mm`` = 112 a retinal target's fit ends on the end (the free d² term, fitted once the
+    samples cover the way, does not), and a floating target's fit keeps the d² term."""
+    from eyels.control.servo import _ray_fit, _thresholds
+
+    end, samples, mem, target, u_t = _retinal_endgame()
+    w1 = np.array([0.01, 0.0, -0.04])
+    ds = np.array([-60.0, -50.0, -40.0, -32.0, -24.0, -18.0, -12.0])
+    bent = tuple((*(end + d / (1.0 + w1[2] * d / 112.0) * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in ds)
+    th = _thresholds(CFG, 512)
+    persp, _ = _ray_fit(CFG, th, bent, perspective_mm=112.0)
+    plain, _ = _ray_fit(CFG, th, bent)
+    assert not persp.quadratic and plain.quadratic
+    np.testing.assert_allclose(persp.end, end, atol=1e-6)
+    assert abs(plain.end[2] - end[2]) > 1e-4
+    mem = dataclasses.replace(mem, samples=bent)
+    cfg = dataclasses.replace(CFG, retinal_perspective_mm=112.0)
+    goals = {}
+    for name, c in (("on", cfg), ("off", CFG)):
+        for kind, ts in (("retinal", target), ("floating", target + 40.0 * u_t)):
+            _, out = decide(c, _obs(tip=tuple(target), shadow=None, target=tuple(target), ts=tuple(ts)), mem)
+            goals[name, kind] = None if out.goal is None else np.array(out.goal)
+    assert goals["on", "floating"] is not None and np.array_equal(goals["on", "floating"], goals["off", "floating"])
+    assert goals["on", "retinal"] is not None and not np.array_equal(goals["on", "retinal"], goals["off", "retinal"])
 
 
 @pytest.mark.parametrize("tight", [False, True])

@@ -75,6 +75,11 @@
 #   (controller.robust.light_control.probe_clear_px: benchmark 393's walk for approach room put it 25 px at 512 from
 #   the retinal target, over the cannula's tip and its shadow, and the episode was lost; it lands now: benchmark 500
 #   497 -> 498, docs/RESULTS.md, 2026-12-24 #4).
+# Measured and not set here (docs/RESULTS.md, 2026-12-24 #5): a retinal target's light-ray fits in the microscope's exact
+#   perspective (controller.retinal_perspective_mm=112, with controller.endgame_samples=true and
+#   controller.extrap_unc_frac=0.09): benchmark 500 retinal 0.1906 -> 0.1473 mm but 497 landings (283 lost), and on all
+#   1926 a contact (1906: its d^2 second fit's disagreement had been the floor's margin; with that fit kept for the
+#   floor, 0.1863 mm on the 500).
 # Measured and not set here: the cannula's tip found past the light probe where the probe crosses the shaft
 #   (perception.features.occluded_tip_px=80, 2026-12-24 #4): it changes benchmark 370 only, on exact masks 393 only,
 #   both still lost (the probe cuts the cannula's shadow too). And (docs/RESULTS.md, 2026-12-23 #4): the tip-space Jacobian for retinal targets too, with

@@ -5,12 +5,18 @@ each frame gives a sample: the tip's position from the joint readings (mm, troca
 distance d to the target (px). Along a straight 3-D line seen by a distant camera, position is affine
 in d (a d² term absorbs the perspective), so the fit's value at d = 0 is the target itself — also
 where the shadow has long hidden under the cannula (a retinal target's always does).
+
+The perspective is known in form: a straight 3-D line P(s) = E + s·u, seen by a pinhole camera ``Z`` mm above E,
+images at d = A·s / (Z − s·u_z) from E's image, so exactly P(d) = E + w1·d / (1 + w1_z·d / Z) (one line's 6 numbers
+and the camera's distance, no free d² term). With ``perspective_mm`` = Z the fit uses that model: as few unknowns as
+the affine one, without its bias (the height h climbed, relative h / Z, bends the line; extrapolated over the hidden
+last stretch it shifts the end).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -35,14 +41,15 @@ class RayFit:
     end_se: np.ndarray | None = None  # standard errors of ``end`` (mm) from the residuals
     end_se_noise: np.ndarray | None = None  # ... propagated from known per-sample stds (``sample_sigma``)
     sin_cross: float | None = None  # when the end is a light ray × camera ray crossing: the sine of their angle
+    gamma: float = 0.0  # the perspective model's w1_z / Z (1/px; 0: affine or free d² term)
 
     def at(self, d: float) -> np.ndarray:
-        return self.end + d * self.w1 + d * d * self.w2
+        return self.end + d / (1.0 + self.gamma * d) * self.w1 + d * d * self.w2
 
 
 def fit_ray_end(points, d, weights=None, quadratic_min_n: int = 4, quadratic_min_span_px: float = 20.0,
                 offsets=None, beta_prior: float = 0.0, beta_prior_weight: float = 0.0,
-                sample_sigma=None) -> RayFit | None:
+                sample_sigma=None, perspective_mm: float = 0.0, iterations: int = 5) -> RayFit | None:
     """Fit tip positions ``points`` (n×3, mm) against their image distance ``d`` (px) to the goal.
 
     Along the light ray through a target, the tip's 3-D position is an affine function of its image
@@ -53,8 +60,24 @@ def fit_ray_end(points, d, weights=None, quadratic_min_n: int = 4, quadratic_min
     measured shadow error): the model is points = end + d·w1 + d²·w2 + β·offsets, β fitted with a
     ridge towards ``beta_prior`` of weight ``beta_prior_weight``. ``sample_sigma`` (n,, mm, optional):
     each sample's noise std (every coordinate), propagated through the weighted fit to ``end_se_noise``.
+    ``perspective_mm`` > 0: the camera's distance above the end (mm), and the exact perspective model
+    P = end + w1·d / (1 + γ·d), γ = w1_z / ``perspective_mm``, instead of the d² term: affine fits in d / (1 + γ·d),
+    γ from the last one's w1, ``iterations`` times (the correction is h / Z, a few percent: it settles in two).
     None with fewer than 2 samples or no spread in d.
     """
+    if perspective_mm > 0.0:
+        dd = np.asarray(d, dtype=float)
+        gamma, fit = 0.0, None
+        for _ in range(max(int(iterations), 1)):
+            den = 1.0 + gamma * dd
+            if dd.size and float(den.min()) <= 0.1:  # (a line climbing past a tenth of the camera distance: not in the eye)
+                return None
+            fit = fit_ray_end(points, dd / den, weights, 10**9, quadratic_min_span_px, offsets, beta_prior,
+                              beta_prior_weight, sample_sigma)
+            if fit is None:
+                return None
+            used, gamma = gamma, float(fit.w1[2]) / perspective_mm
+        return replace(fit, span_px=float(dd.max() - dd.min()), gamma=used)
     P = np.asarray(points, dtype=float)
     d = np.asarray(d, dtype=float)
     if P.ndim != 2 or P.shape[1] != 3 or d.shape != (P.shape[0],):

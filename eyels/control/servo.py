@@ -113,6 +113,18 @@ Imperfect perception and robots (measured, not configured):
   with the nearest sample over half the span from the end), beyond the 5 % that ``linear_unc_frac`` gives a linear
   fit: benchmark episode 513's 9 samples lay 1.8–3.4 mm above the retina, its fit ended 0.19 mm too low and its
   floor's uncertainty was 0.10 mm (a contact).
+  ``retinal_perspective_mm`` — for a retinal target, every light-ray fit in the exact perspective of a straight line
+  seen by a pinhole this far (mm) above its end, P(d) = end + w1·d / (1 + w1_z·d / Z) (:func:`depth.fit_ray_end`),
+  instead of the free d² term once the samples cover 60 % of the way: as many unknowns as an affine fit, and no third
+  3-vector to extrapolate the keypoints' noise with. On the net's last fits of 131 benchmark retinal episodes the end's
+  mean |error| went 0.128 → 0.077 mm (an affine fit: 0.089), and it hardly depends on Z (60–300 mm: 0.076–0.083).
+  The uncertainty is then a linear fit's (``linear_unc_frac`` of the extrapolated height, ``unc_sigmas`` standard
+  errors). Z is the microscope's working distance, an instrument constant (the scene's camera is 100 mm above the
+  eye's centre, 112 mm above the retina). Floating targets keep the d² term (with the model their |dz| was worse).
+  Measured and not set (``experiment=servo_learned_calibrated`` with 112, docs/RESULTS.md 2026-12-24 #5): benchmark
+  500 retinal 0.1906 → 0.1597 mm, but on all 1926 a contact (episode 1906): the other light-ray fit's d² term, whose
+  disagreement with the affine one had been the floor's margin there, is gone too; with that fit kept for the floor
+  1906 lands, and the 500's retinal figure is 0.1863 mm (with ``endgame_samples`` and ``extrap_unc_frac`` 0.09 too).
   ``tight_samples`` (on) — a light-ray sample, and progress along the ray, need the shadow within ``sample_px`` of
   the target shadow along the light line also with exact keypoints (across it ``on_ray_px`` holds, as with
   ``along_line_samples``; with noise the tight threshold applies anyway). A sample's offset
@@ -173,6 +185,7 @@ class ServoConfig:
     beta_prior_weight: float = 1e-4  # ridge (mm² per (mm/px)² of β) holding the refitted 1/k_z near B's value
     unc_sigmas: float = 3.0  # ... and at least this many standard errors of the fitted end (noise)
     linear_unc_frac: float = 0.05  # uncertainty of a linear-only ray fit: this fraction of the extrapolated height
+    retinal_perspective_mm: float = 0.0  # retinal: light-ray fits in the exact perspective of a line, the microscope this far (mm) above the end (0: a free d² term)
     widen_ratio: float = 1.0  # back up the light ray when its samples span less than this × the distance left
     max_widen: int = 2  # ... at most this many times
     max_retreats: int = 3  # retreats without progress before giving up (degenerate light)
@@ -250,6 +263,8 @@ class ServoConfig:
         check(self.sample_patience == 0 or 10 <= self.sample_patience <= 10_000, "controller.sample_patience",
               self.sample_patience, "0 (never) or [10, 10000] frames")
         check(0.0 <= self.extrap_unc_frac <= 1.0, "controller.extrap_unc_frac", self.extrap_unc_frac, "[0, 1] (0: off)")
+        check(self.retinal_perspective_mm == 0.0 or 20.0 <= self.retinal_perspective_mm <= 5000.0,
+              "controller.retinal_perspective_mm", self.retinal_perspective_mm, "0 (off) or [20, 5000] mm")
         check(0.0 <= self.retreat_lateral_frac <= 10.0, "controller.retreat_lateral_frac", self.retreat_lateral_frac,
               "[0, 10] (0: no bound)")
         check(0 <= self.floating_guard_patience <= 10_000, "controller.floating_guard_patience",
@@ -420,13 +435,15 @@ def _along_ray(S: np.ndarray) -> np.ndarray:
 
 
 def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip_fit=None,
-             target=None) -> tuple[depth.RayFit | None, float]:
+             target=None, perspective_mm: float = 0.0) -> tuple[depth.RayFit | None, float]:
     """The light ray's fitted end and an uncertainty of its height (mm): the linear and quadratic
     models' disagreement, or ``linear_unc_frac`` of the extrapolated height for a linear fit alone,
     and at least ``unc_sigmas`` standard errors of the end (the samples' noise). ``noisy``: a linear
     fit only (a d² term fitted to noisy samples extrapolates their noise), and with the tip's projective
     model ``tip_fit`` the end is where the 3-D light ray (the samples as points) meets the camera ray
-    through ``target`` (exact perspective, no extrapolation in d), with its propagated uncertainty."""
+    through ``target`` (exact perspective, no extrapolation in d), with its propagated uncertainty.
+    ``perspective_mm`` > 0: every fit in the exact perspective of a straight line seen from that far above its end
+    (:func:`eyels.control.depth.fit_ray_end`), no d² term, and the uncertainty as a linear fit's."""
     if len(samples) < 2:
         return None, math.inf
     S = np.array(samples)
@@ -435,7 +452,10 @@ def _ray_fit(cfg: ServoConfig, th: _Px, samples: tuple, noisy: bool = False, tip
     beta0 = float(np.mean(S[:, 7]))
     kw = dict(offsets=S[:, 4:7], beta_prior=beta0, beta_prior_weight=cfg.beta_prior_weight)
     # the d² term only once the samples cover most of the way to the end (else it extrapolates wildly)
-    qkw = dict(quadratic_min_n=10**9) if noisy else dict(quadratic_min_span_px=max(th.wfit, 0.6 * dmax))
+    if perspective_mm > 0.0:  # the exact image of a straight line: no d² term to extrapolate the noise with
+        qkw = dict(quadratic_min_n=10**9, perspective_mm=perspective_mm)
+    else:
+        qkw = dict(quadratic_min_n=10**9) if noisy else dict(quadratic_min_span_px=max(th.wfit, 0.6 * dmax))
     fit = depth.fit_ray_end(S[:, :3], S[:, 3], w, **qkw, **kw)
     # usable only if the samples spread along the ray and its end lies below them (the ray descends to the goal)
     # (the endgame's samples, ``endgame_samples``, lie at the end itself, d ≈ 0: not counted in that test)
@@ -505,7 +525,7 @@ def extrapolation_unc(cfg: ServoConfig, samples: tuple, fit: depth.RayFit) -> fl
 
 
 def _two_fits_unc(cfg: ServoConfig, th: _Px, samples: tuple, careful: bool, fit, unc: float, sigma: float,
-                  tip_fit=None, target=None) -> float:
+                  tip_fit=None, target=None, perspective_mm: float = 0.0) -> float:
     """The height uncertainty (mm) the retinal floor adds to ``fit``'s end: ``unc``, or — with measured
     keypoint noise ``sigma`` (px) above ``two_fits_sigma_px`` and not above ``two_fits_max_sigma_px`` — enough
     to lie above the other light-ray fit too (its end + its uncertainty). The careful (linear) and the plain
@@ -515,7 +535,7 @@ def _two_fits_unc(cfg: ServoConfig, th: _Px, samples: tuple, careful: bool, fit,
     if (fit is None or not cfg.floor_two_fits or sigma <= scale_px(cfg.two_fits_sigma_px, th.size)
             or sigma > scale_px(cfg.two_fits_max_sigma_px, th.size)):
         return unc
-    alt, alt_unc = _ray_fit(cfg, th, samples, not careful, tip_fit, target)
+    alt, alt_unc = _ray_fit(cfg, th, samples, not careful, tip_fit, target, perspective_mm)
     if alt is None or not math.isfinite(alt_unc) or 0.0 < cfg.two_fits_max_alt_unc_mm < alt_unc:
         return unc
     return max(unc, float(alt.end[2]) + alt_unc - float(fit.end[2]))
@@ -757,7 +777,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
             return Command(abort=f"no new light-ray sample for {n} frames with the cannula shadow seen (degenerate "
                                  "light for this approach: the shadow's way onto the target shadow is not seen)",
                            phase="lost"), mem
-    fit, unc = _ray_fit(cfg, th, mem.samples, careful, fit_tip if model_ok else None, target)
+    persp = cfg.retinal_perspective_mm if retinal else 0.0
+    fit, unc = _ray_fit(cfg, th, mem.samples, careful, fit_tip if model_ok else None, target, persp)
     goal = None
     floor = -math.inf
     unc_bad = careful and unc > cfg.noisy_max_unc_mm  # noisy: too few samples yet for the fit to guard or aim
@@ -765,7 +786,7 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
         # retinal: never below the ray's end + min clearance + its uncertainty; floating: not far below the goal
         if retinal:
             unc_floor = _two_fits_unc(cfg, th, mem.samples, careful, fit, unc, sigma,
-                                      fit_tip if model_ok else None, target)
+                                      fit_tip if model_ok else None, target, persp)
             unc_floor = max(unc_floor, extrapolation_unc(cfg, mem.samples, fit))
             floor = float(fit.end[2]) + cfg.min_clearance_mm + unc_floor
         else:
