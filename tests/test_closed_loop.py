@@ -245,6 +245,8 @@ def test_every_config_composes():
     assert c.controller.extrap_unc_frac > 0 and servo0.extrap_unc_frac == 0
     # retinal light-ray fits in the microscope's perspective: measured, not set (a contact on all 1926, 2026-12-24 #5)
     assert c.controller.retinal_perspective_mm == servo0.retinal_perspective_mm == 0.0 and not c.controller.endgame_samples
+    # a floating endgame's shadow seen beyond the target shadow lowers the goal (2026-12-24 #6): the experiment only
+    assert c.controller.floating_endgame_shadow_px == 12.0 and servo0.floating_endgame_shadow_px == 0.0
     # tight light-ray samples with exact keypoints (robustness light (−1, 2, −3) scene 203): the default, not for the net
     assert servo0.tight_samples and not c.controller.tight_samples
     # measured, not kept (exact masks: retinal contacts): off in the experiment as in the defaults

@@ -699,6 +699,40 @@ def test_endgame_samples_take_the_shadow_beyond_the_target_as_a_sample_at_the_en
     assert len(off.samples) == len(samples)
 
 
+def _floating_endgame():
+    """A floating target's endgame on a light-ray fit ending 0.3 mm below the tip (``_retinal_endgame``'s), its
+    target shadow 60 px beyond the target along the light line; (fit end, memory, target, target shadow, u_t)."""
+    end, _, mem, target, u_t = _retinal_endgame()
+    return end, mem, target, target + 60.0 * u_t, u_t
+
+
+def test_a_floating_endgame_shadow_seen_beyond_the_target_shadow_lowers_the_goal():
+    """Floating endgame, the tip's image on the target: a shadow 20 px (at 512) beyond the target shadow along the
+    light line puts the goal 20 / k_z below the tip (k_z from the shadow's Jacobian: 0.6 mm here, below the fit's
+    0.3), and the next frame without a shadow keeps it; off, or with the shadow short of the target shadow, or a stub,
+    the goal stays the fit's end."""
+    on = dataclasses.replace(CFG, floating_endgame_shadow_px=12.0)
+    end, mem, target, ts, u_t = _floating_endgame()
+    v = rcm.tip_offset(JOINTS)
+    beyond = _obs(tip=tuple(target), shadow=tuple(ts + 20.0 * u_t), target=tuple(target), ts=tuple(ts))
+    _, out = decide(on, beyond, mem)
+    k_z = 20.0 / (v[2] - out.goal[2])
+    assert out.endgame_goal_z == pytest.approx(out.goal[2]) and out.goal[2] < end[2] - 0.1
+    assert 20.0 < k_z < 60.0  # (B's k_z along the camera ray: a plausible px per mm)
+    _, later = decide(on, _obs(tip=tuple(target), shadow=None, target=tuple(target), ts=tuple(ts)), out)
+    assert later.goal[2] == pytest.approx(out.goal[2])
+    _, off = decide(CFG, beyond, mem)
+    assert off.goal[2] == pytest.approx(end[2]) and off.endgame_goal_z is None
+    short = _obs(tip=tuple(target), shadow=tuple(ts - 20.0 * u_t), target=tuple(target), ts=tuple(ts))
+    _, s_out = decide(on, short, mem)
+    assert s_out.goal[2] == pytest.approx(end[2]) and s_out.endgame_goal_z is None
+    stub = dataclasses.replace(beyond, info={"shadow_stub_kind": "light_line_cap"})
+    _, st_out = decide(on, stub, mem)
+    assert st_out.goal[2] == pytest.approx(end[2])
+    with pytest.raises(ControlConfigError, match="floating_endgame_shadow_px"):
+        dataclasses.replace(CFG, floating_endgame_shadow_px=-1.0).validate()
+
+
 @pytest.mark.parametrize("on", [False, True])
 def test_retinal_cert_check_drops_a_light_ray_fit_ending_above_the_certified_retina(on):
     """A retinal target, a light-ray fit whose end lies 0.1 mm below the tip while the shadow shows 60 px from the

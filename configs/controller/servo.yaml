@@ -78,6 +78,7 @@ retinal_stub_px: 0.0       # > 0: for a retinal target too, within this of the t
 retinal_across_px: 0.0     # retinal, with along_line_samples: a sample's across-line bound (px at 1024; 0: on_ray_px)
 floating_across_px: 0.0     # floating, with along_line_samples: a sample's across-line bound, and the near-end radius (px at 1024; 0: on_ray_px)
 floating_guard_patience: 0  # floating: the slide's floor set aside after this many guarded frames since the last sample (0: never)
+floating_endgame_shadow_px: 0.0  # floating endgame: its shadow seen this far (px at 1024) or more beyond the target shadow along the light line, the tip on the target, lowers the goal to v_z - f3 / k_z (never raises it; 0: off; 12 in servo_learned_calibrated, docs/RESULTS.md)
 endgame_samples: false      # retinal: light-ray samples also in the endgame (the shadow still seen beyond the target shadow); in servo_learned_calibrated on 500: retinal 0.2211 -> 0.2074 mm, one landing fewer (2026-12-22 #3); with retinal_perspective_mm 0.1597 -> 0.1546 mm, the same outcomes (2026-12-24 #5; neither set there, docs/RESULTS.md)
 extrap_unc_frac: 0.0        # retinal: the floor's uncertainty at least this x the height the light-ray fit extrapolates below its lowest sample (0: off; 0.15 in experiment=servo_learned_calibrated)
 retinal_perspective_mm: 0.0 # retinal: light-ray fits in the exact perspective of a straight line, the microscope this far (mm) above the end, instead of a free d^2 term (0: off)

@@ -75,6 +75,12 @@
 #   (controller.robust.light_control.probe_clear_px: benchmark 393's walk for approach room put it 25 px at 512 from
 #   the retinal target, over the cannula's tip and its shadow, and the episode was lost; it lands now: benchmark 500
 #   497 -> 498, docs/RESULTS.md, 2026-12-24 #4).
+# - for a floating target, in the endgame (descending on the joints to the light-ray fit's end), its shadow's full cap
+#   seen 12 px (at 1024) or more beyond the target shadow along the light line, the tip's image on the target, lowers
+#   the goal to where the shadow says the target is (controller.floating_endgame_shadow_px; never raised: a shadow
+#   short of the target shadow there was the net's cap merged with it more often than a low tip): benchmark floating
+#   |dz| 0.0288 -> 0.0275 mm on the 500, 0.0316 -> 0.0306 on all 1926, 0.0310 -> 0.0301 on 800 held out, 25 landings
+#   changed, 21 nearer the target (docs/RESULTS.md, 2026-12-24 #6).
 # Measured and not set here (docs/RESULTS.md, 2026-12-24 #5): a retinal target's light-ray fits in the microscope's exact
 #   perspective (controller.retinal_perspective_mm=112, with controller.endgame_samples=true and
 #   controller.extrap_unc_frac=0.09): benchmark 500 retinal 0.1906 -> 0.1473 mm but 497 landings (283 lost), and on all
@@ -122,6 +128,7 @@ controller:
   retinal_across_px: 20.0
   retinal_cert_check: true
   extrap_unc_frac: 0.15
+  floating_endgame_shadow_px: 12.0
   tight_samples: false
   sample_patience: 200
   robust:

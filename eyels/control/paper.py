@@ -41,6 +41,7 @@ from functools import lru_cache
 from eyels.control.base import check, config_from_mapping, scale_px
 from eyels.control.base import fast_replace as replace
 from eyels.control.command import Command
+from eyels.geometry import segment_points_distance
 from eyels.perception.observation import Observation
 
 #: Image rows grow with −y (DESIGN §2), so the frame is a mirrored top view: a positive azimuth step
@@ -170,14 +171,6 @@ def _dist(a, b) -> float:
     return math.hypot(a[0] - b[0], a[1] - b[1])
 
 
-def _point_segment_dist(p, a, b) -> float:
-    """Distance (px) from image point p to the segment a–b."""
-    abx, aby = b[0] - a[0], b[1] - a[1]
-    n2 = abx * abx + aby * aby
-    s = 0.0 if n2 == 0.0 else min(max(((p[0] - a[0]) * abx + (p[1] - a[1]) * aby) / n2, 0.0), 1.0)
-    return math.hypot(p[0] - a[0] - s * abx, p[1] - a[1] - s * aby)
-
-
 def decide(cfg: PaperConfig, obs: Observation, mem: PaperMemory) -> tuple[Command, PaperMemory]:
     """One frame of the paper's controller: the pure function behind :class:`PaperController`."""
     th = _thresholds(cfg, obs.size)
@@ -226,7 +219,7 @@ def decide(cfg: PaperConfig, obs: Observation, mem: PaperMemory) -> tuple[Comman
         return _hold(cfg, replace(mem, phase="shadow_align", shadow_seen=True, esp=None),
                      "p_esp undefined (shadow line parallel to l_lp->t)")
     d_c_cs = _dist(tip, cs)
-    gap = _point_segment_dist(cs, trocar, tip)
+    gap = float(segment_points_distance(trocar, tip, cs))  # px
     mem = replace(mem, phase="shadow_align", shadow_seen=True, esp=esp, lost_frames=0, last_shadow_gap_px=gap,
                   enable_ref_px=None)
     d_ts_esp = _dist(ts, esp)

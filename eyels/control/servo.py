@@ -84,6 +84,13 @@ Imperfect perception and robots (measured, not configured):
   ``floating_guard_patience`` — for a floating target, the slide's floor (the light-ray fit's end less the standoff)
   is set aside after this many guarded frames without a new light-ray sample, until the next one: the shadow kept
   asking to descend past a fit whose end lay 0.5 mm too high (episode 69). A retinal target's floor always holds.
+  ``floating_endgame_shadow_px`` — for a floating target, in the endgame (descending on the joints to the light-ray
+  fit's end, the tip's image on the target): a shadow seen this far (px at 1024) or more beyond the target shadow
+  along the light line, its full cap (no stub), says the tip is still f3 / k_z above the target along the camera
+  ray, and lowers the goal there; kept for the rest of the endgame (the shadow hides again by the target shadow).
+  Never raised and never from a stub: on the benchmark 500 (the net) raising it moved 209, 357, 210, 230 and 341
+  0.1–0.4 mm off, and a stub 29 px off the truth put 227 0.6 mm low; as it is, at 12 px, six floating landings of
+  the 500 change, all nearer the target (docs/RESULTS.md, 2026-12-24 #6).
   ``endgame_samples`` — for a retinal target, light-ray samples also in the endgame: with the tip's image on the target
   (within ``on_ray_px``) and its shadow seen beyond the target shadow along the light line (across it within
   ``on_ray_px``), the frame is a sample at d ≈ 0 whose offset f3 / k_z lies along the camera ray; β, fitted with the
@@ -236,6 +243,7 @@ class ServoConfig:
     retinal_across_px: float = 0.0  # retinal: along_line_samples' across-line bound (px at 1024; 0: on_ray_px)
     floating_across_px: float = 0.0  # floating: along_line_samples' across-line bound, near-end radius (px at 1024)
     floating_guard_patience: int = 0  # floating: the floor set aside after this many guarded frames, no sample
+    floating_endgame_shadow_px: float = 0.0  # floating endgame: a shadow this far beyond the target shadow lowers the goal (px at 1024; 0: off)
     endgame_samples: bool = False  # retinal: light-ray samples also in the endgame, where the shadow shows on the target
     retinal_cert_check: bool = False  # retinal: a light-ray fit whose end lies above the visible gap's certified retina is not used
     sample_patience: int = 0  # frames with the shadow seen, outside the endgame, with no new light-ray sample (0: never)
@@ -262,6 +270,8 @@ class ServoConfig:
         check(0.0 < self.tol_mm <= 0.5, "controller.tol_mm", self.tol_mm, "(0, 0.5] mm")
         check(self.sample_patience == 0 or 10 <= self.sample_patience <= 10_000, "controller.sample_patience",
               self.sample_patience, "0 (never) or [10, 10000] frames")
+        check(0.0 <= self.floating_endgame_shadow_px <= 200.0, "controller.floating_endgame_shadow_px",
+              self.floating_endgame_shadow_px, "[0, 200] px at 1024 (0: off)")
         check(0.0 <= self.extrap_unc_frac <= 1.0, "controller.extrap_unc_frac", self.extrap_unc_frac, "[0, 1] (0: off)")
         check(self.retinal_perspective_mm == 0.0 or 20.0 <= self.retinal_perspective_mm <= 5000.0,
               "controller.retinal_perspective_mm", self.retinal_perspective_mm, "0 (off) or [20, 5000] mm")
@@ -353,6 +363,7 @@ class ServoMemory:
     k_local: float | None = None  # measured d(gap)/dz (px per mm) from a vertical move with the shadow visible
     blind_descent_mm: float = 0.0
     goal: tuple | None = None
+    endgame_goal_z: float | None = None  # floating: the endgame's goal height lowered by its shadow (mm; None: the fit's)
     lost_frames: int = 0
     widen: int = 0
     idle_frames: int = 0
@@ -843,6 +854,8 @@ def decide(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Comman
                 f"degenerate light: the light ray meets the microscope's view ray at {math.degrees(math.asin(sin)):.1f}°; ")
             return Command(abort=f"{why}the light ray's end is too uncertain (±{unc:.2f} mm after {mem.widen} passes; "
                                  f"keypoint σ = {sigma:.1f} px, actuation noise {act:.2f})", phase="lost"), mem
+        if not retinal and cfg.floating_endgame_shadow_px > 0.0 and goal is not None:
+            goal, mem = _shadow_lowered_goal(cfg, obs, mem, sh, ts, u_t, e_tip, frame, v, goal, on_ray_loose, across)
         return _endgame(cfg, th, mem, joints, tip_raw, sh_raw, v, e_tip, goal, floor, retinal)
 
     # --- shadow visible: probe it, then the two-task servo along the light ray
@@ -1055,6 +1068,31 @@ def _endgame(cfg: ServoConfig, th: _Px, mem: ServoMemory, joints, tip, sh, v, e_
         return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
     dv = np.array([dxy[0], dxy[1], dz])
     return _move(mem, joints, tip, sh, v, _bounded(dv, cfg.max_step_mm), "endgame")
+
+
+def _shadow_lowered_goal(cfg: ServoConfig, obs: Observation, mem: ServoMemory, sh, ts: np.ndarray, u_t: np.ndarray,
+                         e_tip: np.ndarray, frame, v: np.ndarray, goal: np.ndarray, on_tip_px: float,
+                         across_px: float) -> tuple[np.ndarray, ServoMemory]:
+    """A floating target's endgame goal (mm), lowered where its shadow says the tip is still above it
+    (``floating_endgame_shadow_px``): with the tip's image on the target (within ``on_tip_px``) and its shadow's
+    full cap (no stub) seen ``floating_endgame_shadow_px`` or more beyond the target shadow along the light line
+    (across it within ``across_px``), the tip lies f3 / k_z above the target along the camera ray, so the goal's
+    height becomes v_z − f3 / k_z when that is lower. Kept for the rest of the endgame (``endgame_goal_z``, the
+    latest such frame's: the nearest the target), as the shadow hides again by the target shadow. Never raised: a
+    shadow seen short of the target shadow there is, on the benchmark, the net's cap merged with the target shadow
+    more often than a low tip."""
+    if (sh is not None and frame is not None and float(np.hypot(*e_tip)) <= on_tip_px
+            and not obs.info.get("shadow_stub_kind")):
+        e_sh = sh - ts
+        f3 = float(e_sh @ u_t)
+        z_new = float(v[2]) - f3 / frame[3]
+        if (f3 >= scale_px(cfg.floating_endgame_shadow_px, obs.size) and abs(float(e_sh @ _perp(u_t))) <= across_px
+                and z_new < float(goal[2])):
+            mem = replace(mem, endgame_goal_z=z_new)  # (the latest such frame: the nearest the target)
+    if mem.endgame_goal_z is not None:
+        goal = np.array([goal[0], goal[1], mem.endgame_goal_z])
+        mem = replace(mem, goal=tuple(goal))
+    return goal, mem
 
 
 def _lateral(A: np.ndarray, e_tip: np.ndarray, dz: float) -> np.ndarray:
