@@ -1086,8 +1086,8 @@ def _shadow_lowered_goal(cfg: ServoConfig, obs: Observation, mem: ServoMemory, s
         e_sh = sh - ts
         f3 = float(e_sh @ u_t)
         z_new = float(v[2]) - f3 / frame[3]
-        if (f3 >= scale_px(cfg.floating_endgame_shadow_px, obs.size) and abs(float(e_sh @ _perp(u_t))) <= across_px
-                and z_new < float(goal[2])):
+        if (f3 >= scale_px(cfg.floating_endgame_shadow_px, obs.size) and z_new < float(goal[2])
+                and _on_ray(e_sh, u_t, math.inf, across_px, along_only=True)):  # (across the line: as endgame_samples)
             mem = replace(mem, endgame_goal_z=z_new)  # (the latest such frame: the nearest the target)
     if mem.endgame_goal_z is not None:
         goal = np.array([goal[0], goal[1], mem.endgame_goal_z])
