@@ -271,6 +271,23 @@ def test_every_config_composes():
     make_payload(m)
 
 
+def test_the_demo_is_the_calibrated_experiment_on_its_own_targets():
+    """make demo runs experiment=servo_learned_calibrated on 8 random targets of seed 7 (not the benchmark set);
+    experiment=demo_servo_defaults the same targets on servo's own defaults."""
+    from omegaconf import OmegaConf
+
+    d, c = compose_config(["experiment=demo"]), compose_config(["experiment=servo_learned_calibrated"])
+    assert (d.eval.num_targets, d.eval.seed, d.eval.benchmark, d.eval.max_steps, d.eval.resume) == (8, 7, False, 600, False)
+    assert d.out_dir == "outputs/demo"
+    for key in ("controller", "perception", "robot", "render", "scene"):
+        assert OmegaConf.to_container(d[key]) == OmegaConf.to_container(c[key]), key
+    s = compose_config(["experiment=demo_servo_defaults"])
+    assert (s.eval.num_targets, s.eval.seed, s.eval.benchmark, s.eval.max_steps) == (8, 7, False, 600)
+    servo0 = compose_config(["controller=servo", "perception=learned"])
+    assert OmegaConf.to_container(s.controller) == OmegaConf.to_container(servo0.controller)
+    assert not s.perception.zoom and s.controller.floating_endgame_shadow_px == 0.0
+
+
 def test_bad_eval_config_fails_early(tmp_path):
     with pytest.raises(ClosedLoopConfigError, match="eval.seed"):
         run(compose_config(["eval=benchmark", "eval.seed=3"]), tmp_path)

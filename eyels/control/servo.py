@@ -142,7 +142,7 @@ Imperfect perception and robots (measured, not configured):
   identifiable from a constant offset: the quadratic fit (rms 0.0003 mm) ended 0.17 mm below the retina (a contact;
   the same samples moved onto the true ray end within 0.002 mm). With the tight threshold the slide waits until the
   shadow is on the target shadow, and the samples need almost no correction. Along the line only: the across-line
-  bound too stalled floating targets with the net's keypoints (servo's defaults, ``experiment=demo``: 6 → 4 of 8
+  bound too stalled floating targets with the net's keypoints (servo's defaults, ``experiment=demo_servo_defaults``: 6 → 4 of 8
   landings), whose shadow tip lies a few px across the line where its noise estimate is below the floor.
 """
 
