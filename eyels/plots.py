@@ -186,12 +186,14 @@ def write_plots(out: Path, rows: list[dict], payload: dict, ev) -> None:
 
     out = Path(out)
     examples = pick_examples(rows)
-    recorded = {k: rerun_episode(payload, k, record=True) for k in examples}
+    gif_k = (ev.gif_episode if ev.gif_episode is not None else examples[0]) if ev.gif else None
+    again = sorted(set(examples if ev.plots else []) | ({gif_k} if gif_k is not None else set()))
+    if ev.progress:  # with learned perception these reruns take tens of seconds
+        print(f"[closed_loop] plots: rerunning episode(s) {', '.join(map(str, again))} with their frames recorded")
+    recorded = {k: rerun_episode(payload, k, record=True) for k in again}
     if ev.plots:
         fig7_altitude(rows, out / "fig7_altitude.png")
         fig8_depth([recorded[k] for k in examples], out / "fig8_depth.png")
-    if ev.gif:
-        k = ev.gif_episode if ev.gif_episode is not None else examples[0]
-        res = recorded.get(k) or rerun_episode(payload, k, record=True)
-        episode_gif(res, out / "episode.gif", payload.get("render"), ev.gif_max_frames, ev.gif_fps,
-                    seed=int(payload["seed"]) * 100_003 + k, size=ev.gif_size)
+    if gif_k is not None:
+        episode_gif(recorded[gif_k], out / "episode.gif", payload.get("render"), ev.gif_max_frames, ev.gif_fps,
+                    seed=int(payload["seed"]) * 100_003 + gif_k, size=ev.gif_size)

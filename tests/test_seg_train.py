@@ -117,7 +117,28 @@ def test_bad_values_fail_early(tmp_path):
 
     with pytest.raises(SegmenterError, match="refine.mode = 'bilateral'"):
         train_segmenter(_cfg(tmp_path, "refine.mode=bilateral"), tmp_path / "r")
+    with pytest.raises(ValueError, match="train.warmup = 1.5"):
+        train_segmenter(_cfg(tmp_path, "train.warmup=1.5"), tmp_path / "r")
+    with pytest.raises(FileNotFoundError, match=r"train.init = .*no_such.pt.*: no such checkpoint"):
+        train_segmenter(_cfg(tmp_path, f"train.init={tmp_path / 'no_such.pt'}"), tmp_path / "r")
     assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())  # failed before writing
+
+
+def test_one_cycle_schedule_works_for_any_run_length():
+    """torch's OneCycleLR divides by pct_start · steps − 1: 10 steps at warm-up 0.1 crashed; long runs keep the
+    configured warm-up."""
+    from eyels.perception.seg_train import warmup_fraction
+
+    for steps in range(1, 41):
+        for warmup in (0.0, 0.05, 0.1, 0.5, 0.9):
+            pct = warmup_fraction(warmup, steps)
+            assert pct * steps >= 1.5 or pct == 0.75
+            opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=0.1)
+            sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=0.1, total_steps=steps, pct_start=pct)
+            for _ in range(steps):
+                opt.step()
+                sched.step()
+    assert warmup_fraction(0.1, 2400) == 0.1 and warmup_fraction(0.1, 20) == 0.1 and warmup_fraction(0.1, 10) == 0.2
 
 
 def test_the_loss_at_the_frames_size_trains_and_bad_sizes_fail(tmp_path):

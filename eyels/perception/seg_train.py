@@ -208,6 +208,15 @@ def _torch_seg_fn(model: torch.nn.Module, size: int, refine=None):
     return fn
 
 
+def warmup_fraction(warmup: float, steps: int) -> float:
+    """``train.warmup`` as OneCycleLR's ``pct_start`` for a run of ``steps`` steps: at least two warm-up steps (at most
+    3/4 of the run). torch divides by pct_start · steps − 1, so one warm-up step exactly (10 steps at 0.1) crashes; a
+    run of 20 steps or more at the default 0.1 is unchanged."""
+    if not 0.0 <= warmup < 1.0:
+        raise ValueError(f"train.warmup = {warmup}; allowed: 0 ≤ warmup < 1 (fraction of train.steps)")
+    return min(max(warmup, 2.0 / steps), 0.75)
+
+
 def _init_weights(model: torch.nn.Module, init, model_cfg: dict, size: int) -> dict | None:
     """``train.init``: start from this checkpoint's weights (fine-tuning) instead of a random init; it must
     have the configured model and input size. Returns {path, sha1} of the file (None: random init)."""
@@ -218,6 +227,9 @@ def _init_weights(model: torch.nn.Module, init, model_cfg: dict, size: int) -> d
     from eyels.resume import checkpoint_digest
 
     path = resolve_checkpoint(str(init))
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"train.init = {str(init)!r}: no such checkpoint; point it at an existing one "
+                                "(e.g. train.init=checkpoints/segmenter.pt, the shipped net) or leave it empty for a random init")
     blob = load_checkpoint(path)
     if dict(blob["model_cfg"]) != dict(model_cfg) or int(blob["input_size"]) != int(size):
         raise ValueError(f"train.init = {str(init)!r} holds model {blob['model_cfg']} at input {blob['input_size']} px, "
@@ -251,6 +263,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
         raise ValueError("train.zoom_fraction > 0 needs train.loss_size = net (a crop has no frame-size labels)")
     if not zoom_jitter >= 0.0:
         raise ValueError(f"train.zoom_jitter_px = {zoom_jitter}; allowed: ≥ 0 (frame px)")
+    pct_start = warmup_fraction(float(tc.get("warmup", 0.1)), int(tc.steps))
     t_data = time.perf_counter()
     train_fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
     val_fs = _frames(cfg, cfg.val.seed, cfg.val.num_frames)
@@ -262,7 +275,7 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     opt = torch.optim.AdamW(model.parameters(), lr=float(tc.lr), weight_decay=float(tc.weight_decay))
     steps = int(tc.steps)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=float(tc.lr), total_steps=steps,
-                                                pct_start=float(tc.get("warmup", 0.1)))
+                                                pct_start=pct_start)
     aug = build_augment(OmegaConf.to_container(tc.augment, resolve=True) if tc.get("augment") else None, size)
     cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     # what a resumed run must share with the interrupted one (not the stop condition itself)
