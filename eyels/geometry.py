@@ -129,6 +129,19 @@ def project(camera: Camera, p: np.ndarray) -> np.ndarray:
     return np.stack([col, row], axis=-1)
 
 
+def light_ray_gain(camera: Camera, target: np.ndarray, light: np.ndarray, h_mm: float = 0.5) -> float:
+    """The light's gain at ``target`` (px of ``camera``'s frame per mm of height): the image distance from the target
+    to a point ``h_mm`` above it on the light ray, over ``h_mm`` — a tip there has its shadow on the target's, so
+    this is the tip–shadow gap per mm of height on that ray. 0 for a light on the camera ray through the target (for
+    scoring and docs only: the controllers never see the light's position)."""
+    t, lt = np.asarray(target, dtype=float), np.asarray(light, dtype=float)
+    if not lt[2] > t[2] or not h_mm > 0.0:
+        raise ValueError(f"light_ray_gain: needs the light above the target and h_mm > 0 (light z {lt[2]}, "
+                         f"target z {t[2]}, h_mm {h_mm})")
+    w = (lt - t) / (lt[2] - t[2])
+    return float(np.linalg.norm(project(camera, t + h_mm * w) - project(camera, t)) / h_mm)
+
+
 def back_project(camera: Camera, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (..., 2) → rays (origin (3,), unit direction (..., 3)) in the world frame."""
     px = np.asarray(px, dtype=float)

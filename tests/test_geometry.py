@@ -212,3 +212,20 @@ def test_unit_2d():
     assert np.allclose(u, [0.6, -0.8])
     assert g.unit_2d(np.zeros(2)) is None
     assert g.unit_2d([1e-12, 0.0]) is None
+
+
+def test_light_ray_gain_is_the_tip_shadow_gap_per_mm_of_height():
+    cam = g.Camera.fitting(512)
+    t = np.array([0.5, -1.0, g.retina_z(0.5, -1.0)])
+    cam_centre = np.array([0.0, 0.0, cam.z_mm])
+    on_view_ray = t + 0.08 * (cam_centre - t)  # a light on the camera ray through the target: the gap never opens
+    assert g.light_ray_gain(cam, t, on_view_ray) < 1e-9
+    light = t + np.array([3.0, 4.0, 10.0])
+    k = g.light_ray_gain(cam, t, light)
+    # a tip 0.5 mm up the light ray casts its shadow on the target: the gap is its image distance to the target
+    tip = t + 0.5 * (light - t) / 10.0
+    np.testing.assert_allclose(g.shadow_point(light, tip), t, atol=1e-9)
+    assert k == pytest.approx(float(np.linalg.norm(g.project(cam, tip) - g.project(cam, t))) / 0.5)
+    assert g.light_ray_gain(cam, t, t + [6.0, 8.0, 10.0]) > 1.9 * k  # twice the slant, about twice the gain
+    with pytest.raises(ValueError, match="light above the target"):
+        g.light_ray_gain(cam, t, t - [0.0, 0.0, 1.0])
