@@ -13,7 +13,6 @@ scene's, not the moved light's). Prints a markdown table of the mean error by ga
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -23,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from eyels import geometry as g  # noqa: E402
-from eyels.report import read_results_csv  # noqa: E402
+from eyels.report import read_run  # noqa: E402
 from eyels.scene import Scene  # noqa: E402
 
 BINS = [0.0, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, np.inf]
@@ -32,19 +31,14 @@ H_MM = 0.5
 
 def retinal_landings(run_dir: Path, standoff: float) -> list[tuple[float, float, bool]]:
     """(gain px/mm, |clearance − standoff| mm, light moved) per successful retinal episode of a run."""
-    scenes = {}
-    with open(run_dir / "episodes.jsonl") as f:
-        for line in f:
-            d = json.loads(line)
-            scenes[int(d["episode"])] = Scene.from_dict(d["scene"])
+    rows, records = read_run(run_dir)
+    scenes = {int(rec["episode"]): Scene.from_dict(rec["scene"]) for rec in records}
     out = []
-    for r in read_results_csv(run_dir / "results.csv"):
+    for r in rows:
         if r["kind"] == "retinal" and r["outcome"] == "success":
-            k = int(r["episode"])
-            moved = int(float(r.get("light_moves") or 0)) > 0
-            sc = scenes[k]
+            sc = scenes[r["episode"]]
             gain = g.light_ray_gain(sc.camera, sc.target.xyz, sc.light.position, H_MM)
-            out.append((gain, abs(float(r["clearance"]) - standoff), moved))
+            out.append((gain, abs(r["clearance"] - standoff), bool(r.get("light_moves") or 0)))
     return out
 
 
@@ -111,9 +105,10 @@ def main(argv: list[str] | None = None) -> None:
     for spec in a.runs:
         d, _, lab = spec.partition(":")
         d = Path(d)
-        if not (d / "results.csv").is_file() or not (d / "episodes.jsonl").is_file():
-            ap.error(f"{d}: not a finished closed-loop run (needs results.csv and episodes.jsonl)")
-        runs.append((lab or d.name, retinal_landings(d, a.standoff)))
+        try:
+            runs.append((lab or d.name, retinal_landings(d, a.standoff)))
+        except FileNotFoundError as e:
+            ap.error(str(e))
     plot(runs, Path(a.out), a.standoff)
     print(bin_table(runs))
     print(f"\nwrote {a.out}")

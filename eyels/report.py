@@ -129,15 +129,21 @@ def write_outputs(out_dir: Path, rows: list[dict], scenes: list[dict], summary: 
     write_text(out_dir / "table.md", table_md(summary))
 
 
-def rim_report(run_dir: str | Path) -> str:
-    """The outcomes-by-rim-distance table of a finished run directory (its results.csv and episodes.jsonl)."""
+def read_run(run_dir: str | Path) -> tuple[list[dict], list[dict]]:
+    """A finished closed-loop run directory's results.csv rows and episodes.jsonl scene records."""
     d = Path(run_dir)
     for name in ("results.csv", "episodes.jsonl"):
         if not (d / name).is_file():
             raise FileNotFoundError(f"{d / name} not found: pass a closed-loop run's out_dir")
     rows = read_results_csv(d / "results.csv")
     scenes = [json.loads(line) for line in (d / "episodes.jsonl").read_text().splitlines() if line.strip()]
-    return "\n".join([f"{d}:", "", *rim_table_md(by_rim_distance(rows, scenes))])
+    return rows, scenes
+
+
+def rim_report(run_dir: str | Path) -> str:
+    """The outcomes-by-rim-distance table of a finished run directory (its results.csv and episodes.jsonl)."""
+    rows, scenes = read_run(run_dir)
+    return "\n".join([f"{Path(run_dir)}:", "", *rim_table_md(by_rim_distance(rows, scenes))])
 
 
 if __name__ == "__main__":
