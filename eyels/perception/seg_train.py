@@ -263,7 +263,8 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
         raise ValueError("train.zoom_fraction > 0 needs train.loss_size = net (a crop has no frame-size labels)")
     if not zoom_jitter >= 0.0:
         raise ValueError(f"train.zoom_jitter_px = {zoom_jitter}; allowed: ≥ 0 (frame px)")
-    pct_start = warmup_fraction(float(tc.get("warmup", 0.1)), int(tc.steps))
+    steps = int(tc.steps)
+    pct_start = warmup_fraction(float(tc.get("warmup", 0.1)), steps)
     t_data = time.perf_counter()
     train_fs = _frames(cfg, cfg.data.seed, cfg.data.num_frames)
     val_fs = _frames(cfg, cfg.val.seed, cfg.val.num_frames)
@@ -273,7 +274,6 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     init = _init_weights(model, tc.get("init"), model_cfg, size)
     model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=float(tc.lr), weight_decay=float(tc.weight_decay))
-    steps = int(tc.steps)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=float(tc.lr), total_steps=steps,
                                                 pct_start=pct_start)
     aug = build_augment(OmegaConf.to_container(tc.augment, resolve=True) if tc.get("augment") else None, size)
