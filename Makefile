@@ -25,7 +25,7 @@ test: $(STAMP)
 
 ## bench: slow benchmarks → BENCHMARKS.md
 bench: $(STAMP)
-	$(BIN)/python -m eyels.bench --out BENCHMARKS.md
+	$(BIN)/python -m eyels.studies.bench --out BENCHMARKS.md
 
 clean:
 	rm -rf outputs multirun .pytest_cache

@@ -1,4 +1,4 @@
-# python data_gen/generate.py num_frames=N image_size=S seed=K out_dir=PATH  (eyels.dataset.generate)
+# python data_gen/generate.py num_frames=N image_size=S seed=K out_dir=PATH  (eyels.train.dataset.generate)
 defaults:
   - scene: default
   - render: default
@@ -19,7 +19,7 @@ scene:
   trocar_azimuth_jitter_deg: 35.0
   light_jitter_mm: 0.6
 
-# cannula poses (eyels.dataset.PoseSampling)
+# cannula poses (eyels.train.dataset.PoseSampling)
 poses:
   p_start_pose: 0.12      # keep the episode start pose (its shadow often outside the view)
   p_free_shadow: 0.12     # else the tip's shadow is required on the visible, lit retina, except this often

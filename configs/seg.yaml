@@ -1,4 +1,4 @@
-# python train/seg.py [mode=train|eval] — segmenter training / evaluation (eyels.perception.seg_train).
+# python train/seg.py [mode=train|eval] — segmenter training / evaluation (eyels.train.seg_train).
 defaults:
   - _self_                        # first, so that train=smoke (a _global_ file) can override data / val
   - model: unet
@@ -32,11 +32,11 @@ data:                             # train: the training frames; eval: the frames
   ray_fraction: 0.0               # poses near the light ray through the target (the servo's final approach);
                                   # 0.35 was tried: better shadow-tip p95 there, worse medians and retinal loop
   loop_fraction: 0.4              # the last this fraction of the frames: scenes recorded from oracle closed-loop
-                                  # approaches (paper; servo with the light moved), eyels.perception.loop_frames.
+                                  # approaches (paper; servo with the light moved), eyels.train.loop_frames.
                                   # v4 (shipped): paper x learned 200: 14 -> 24 successes, 0 contacts (RESULTS).
                                   # mode=eval: 0 = the random-pose frames of the earlier tables, 1 = loop frames only
   rim_fraction: 0.0               # of the random-pose frames: poses with the cannula's shadow tip on the field-of-view
-                                  # rim (eyels.perception.seg_data.sample_rim_pose), its cap cut by the rim
+                                  # rim (eyels.train.seg_data.sample_rim_pose), its cap cut by the rim
   loop_runs: null                 # the closed-loop runs recorded, each a list of overrides (null: the paper's and the
                                   # servo's, oracle perception). A run with perception=learned records where that net's
                                   # own errors take the loop (one DAgger round); its checkpoint's digest keys the cache

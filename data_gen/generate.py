@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from eyels.dataset import generate  # noqa: E402
+from eyels.train.dataset import generate  # noqa: E402
 
 
 @hydra.main(config_path="../configs", config_name="generate", version_base="1.3")

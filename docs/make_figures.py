@@ -19,7 +19,7 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from eyels.dataset import PoseSampling, sample_frame_scene  # noqa: E402
+from eyels.train.dataset import PoseSampling, sample_frame_scene  # noqa: E402
 from eyels.render import RenderConfig, Renderer  # noqa: E402
 from eyels.render.overlay import overlay  # noqa: E402
 from eyels.scene import SceneConfig, episode_rng  # noqa: E402

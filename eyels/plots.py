@@ -1,7 +1,6 @@
 """Closed-loop figures: Fig. 7-like altitudes, Fig. 8-like depth trajectories, an annotated episode GIF.
 
-Matplotlib (Agg) for the figures; OpenCV draws the GIF overlays on rendered frames
-(:class:`eyels.render.Renderer` when importable, a plain field of view otherwise).
+Matplotlib (Agg) for the figures; OpenCV draws the GIF overlays on rendered frames (:class:`eyels.render.Renderer`).
 """
 
 from __future__ import annotations
@@ -12,6 +11,7 @@ import numpy as np
 
 from eyels import geometry as g
 from eyels.io import write_with
+from eyels.render import Renderer, render_config_from
 
 _COLORS = {"floating": "tab:blue", "retinal": "tab:orange"}
 
@@ -83,26 +83,9 @@ def fig8_depth(results: list, path: Path) -> None:
 
 
 def _renderer(render_cfg: dict):
-    """A ``render(scene, rng) -> image`` function: the project's renderer if present, else a plain disk."""
-    try:
-        from eyels.render import Renderer
-        from eyels.render.config import render_config_from
-    except ImportError:
-        Renderer = None
-    if Renderer is not None:
-        r = Renderer(render_config_from(render_cfg or {}))
-        return lambda scene, rng: np.ascontiguousarray(np.asarray(r.render(scene, rng).image)[..., :3], np.uint8)
-
-    def plain(scene, rng):
-        import cv2
-
-        n = scene.camera.size
-        img = np.full((n, n, 3), 25, np.uint8)
-        c = int(round(scene.camera.center))
-        cv2.circle(img, (c, c), int(g.fov_radius_px(scene.camera)), (120, 70, 60), -1)
-        return img
-
-    return plain
+    """A ``render(scene, rng) -> image`` function (the project's renderer)."""
+    r = Renderer(render_config_from(render_cfg or {}))
+    return lambda scene, rng: np.ascontiguousarray(np.asarray(r.render(scene, rng).image)[..., :3], np.uint8)
 
 
 def _pt(p):
@@ -180,20 +163,21 @@ def pick_examples(rows: list[dict]) -> list[int]:
     return out
 
 
-def write_plots(out: Path, rows: list[dict], payload: dict, ev) -> None:
-    """Fig. 7, Fig. 8 and the GIF into ``out`` as the eval config asks."""
-    from eyels.closed_loop import rerun_episode
-
+def write_plots(out: Path, rows: list[dict], recorded: dict, ev, render_cfg: dict | None, seed: int) -> None:
+    """Fig. 7, Fig. 8 and the GIF into ``out`` as the eval config ``ev`` asks; ``recorded``: episode → its recorded
+    rerun (:func:`plot_episodes` says which)."""
     out = Path(out)
-    examples = pick_examples(rows)
-    gif_k = (ev.gif_episode if ev.gif_episode is not None else examples[0]) if ev.gif else None
-    again = sorted(set(examples if ev.plots else []) | ({gif_k} if gif_k is not None else set()))
-    if ev.progress:  # with learned perception these reruns take tens of seconds
-        print(f"[closed_loop] plots: rerunning episode(s) {', '.join(map(str, again))} with their frames recorded")
-    recorded = {k: rerun_episode(payload, k, record=True) for k in again}
+    examples, gif_k = plot_episodes(rows, ev)
     if ev.plots:
         fig7_altitude(rows, out / "fig7_altitude.png")
         fig8_depth([recorded[k] for k in examples], out / "fig8_depth.png")
     if gif_k is not None:
-        episode_gif(recorded[gif_k], out / "episode.gif", payload.get("render"), ev.gif_max_frames, ev.gif_fps,
-                    seed=int(payload["seed"]) * 100_003 + gif_k, size=ev.gif_size)
+        episode_gif(recorded[gif_k], out / "episode.gif", render_cfg, ev.gif_max_frames, ev.gif_fps,
+                    seed=int(seed) * 100_003 + gif_k, size=ev.gif_size)
+
+
+def plot_episodes(rows: list[dict], ev) -> tuple[list[int], int | None]:
+    """(the episodes Fig. 8 draws, the GIF's episode or None) for the eval config ``ev``."""
+    examples = pick_examples(rows)
+    gif_k = (ev.gif_episode if ev.gif_episode is not None else examples[0]) if ev.gif else None
+    return (examples if ev.plots else []), gif_k

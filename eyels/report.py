@@ -9,12 +9,11 @@ from pathlib import Path
 
 from eyels.io import write_json, write_text
 from eyels.metrics import OUTCOMES, PAPER_OUTCOMES, PAPER_TABLE_III, by_rim_distance
+from eyels.runner import RESULT_COLUMNS
 
 
 def results_csv(rows: list[dict]) -> str:
     """results.csv text; floats as ``repr`` so a rerun with the same seed is byte-identical."""
-    from eyels.closed_loop import RESULT_COLUMNS
-
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(RESULT_COLUMNS), lineterminator="\n")
     w.writeheader()

@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 
 from eyels.io import write_json
+from eyels.perception.learned import resolve_checkpoint
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 
@@ -36,8 +37,6 @@ def checkpoint_digest(perception: dict) -> str | None:
 def _file_digest(perception: dict, ckpt) -> str | None:
     if not ckpt or perception.get("masks", "net") == "truth":
         return None
-    from eyels.perception.learned import resolve_checkpoint
-
     path = resolve_checkpoint(ckpt)
     return hashlib.sha1(path.read_bytes()).hexdigest() if path.is_file() else None
 

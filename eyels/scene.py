@@ -8,7 +8,7 @@ Random targets follow the paper's Table II. All lengths mm, angles degrees (DESI
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Literal
 
 import numpy as np
@@ -279,6 +279,11 @@ def episode_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
 
 
+def run_rng(seed: int, index: int) -> np.random.Generator:
+    """Episode ``index``'s run-noise stream (robot, rendering, marks, perception noise), independent of its scene stream."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index), 1]))
+
+
 def benchmark_scenes(cfg: SceneConfig, n: int = BENCHMARK_SIZE, seed: int = BENCHMARK_SEED) -> list[Scene]:
     """The reproducible benchmark set: scene k is drawn from ``episode_rng(seed, k)``."""
     return [sample_scene(episode_rng(seed, k), cfg) for k in range(n)]
@@ -290,7 +295,7 @@ def config_dict(cfg: SceneConfig) -> dict:
 
 __all__ = [
     "BENCHMARK_SEED", "BENCHMARK_SIZE", "TABLE_II", "LightProbe", "Scene", "SceneConfig", "SceneError",
-    "Target", "benchmark_scenes", "episode_rng", "sample_light", "sample_scene", "sample_target", "sphere_point",
+    "Target", "benchmark_scenes", "episode_rng", "run_rng", "sample_light", "sample_scene", "sample_target", "sphere_point",
 ]
 
 
@@ -299,8 +304,6 @@ def scene_config_from(cfg) -> SceneConfig:
 
     Unknown keys fail with their name, so a typo in an override is caught at start-up.
     """
-    from dataclasses import fields
-
     d = dict(cfg)
     known = {f.name for f in fields(SceneConfig)}
     unknown = sorted(set(d) - known)

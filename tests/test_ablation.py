@@ -1,4 +1,4 @@
-"""eyels.ablation: common episodes, counts, one figure by hand, the CLI (synthetic rows, no closed loop)."""
+"""eyels.studies.ablation: common episodes, counts, one figure by hand, the CLI (synthetic rows, no closed loop)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from eyels import ablation as ab
+from eyels.studies import ablation as ab
 
 COLS = ("episode", "kind", "outcome", "steps", "dz", "dxy", "d3", "clearance", "min_clearance",
         "min_shaft_clearance", "target_x", "target_y", "target_z")
@@ -23,7 +23,7 @@ def row(ep: int, kind: str = "floating", outcome: str = "success", dz: float = 0
 
 
 SERVO = {"controller": {"name": "servo", "standoff_mm": 0.1}, "seed": 1926,
-         "perception": {"_target_": "eyels.perception.oracle.OraclePerception"}}
+         "perception": {"_target_": "eyels.sim.oracle.OraclePerception"}}
 PAPER = {"controller": {"name": "paper"}, "seed": 1926,
          "perception": {"_target_": "eyels.perception.learned.LearnedPerception"}}
 

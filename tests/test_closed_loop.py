@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 
 from eyels import geometry as g
-from eyels.closed_loop import (RESULT_COLUMNS, ClosedLoopConfigError, EpisodeConfig, benchmark, compose_config, run,
-                               run_episode, run_rng)
-from eyels.control import make_controller
-from eyels.control.command import Command
-from eyels.metrics import by_rim_distance, rim_distance_mm, shaft_clearance_f, tip_clearance_f
+from eyels.closed_loop import benchmark, compose_config, run
+from eyels.runner import RESULT_COLUMNS, ClosedLoopConfigError, make_payload, run_scene
+from eyels.control.registry import make_controller
+from eyels.contracts import Command
+from eyels.metrics import by_rim_distance
+from eyels.sim.scoring import rim_distance_mm, shaft_clearance_f, tip_clearance_f
 from eyels.report import rim_report
-from eyels.perception.oracle import OraclePerception
+from eyels.sim.oracle import OraclePerception
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -126,7 +127,7 @@ def test_rerun_one_episode_alone_and_from_jsonl(smoke, tmp_path):
 
 
 def test_killed_or_extended_run_resumes_only_the_missing_episodes(smoke, tmp_path, monkeypatch):
-    import eyels.closed_loop as cl
+    import eyels.runner as cl
 
     out, _ = smoke
     base = ["eval.progress=false", "eval.plots=false", "eval.gif=false", "eval.chunk_size=1"]
@@ -166,7 +167,7 @@ def _scene(j=0):
 
 def test_contact_stops_the_episode():
     s = _scene(0)
-    res = run_episode(s, _AlwaysDown(), OraclePerception(), EpisodeConfig(max_steps=1500, record=True))
+    res = run_scene(s, _AlwaysDown(), OraclePerception(), max_steps=1500, record=True)
     assert res.outcome == "contact" and res.metrics["min_clearance"] <= 0.0
     assert res.metrics["clearance"] <= 0.0 < res.trajectory[-1].clearance
     assert res.steps == len(res.trajectory) < 1500
@@ -174,25 +175,25 @@ def test_contact_stops_the_episode():
 
 def test_step_budget_gives_stuck():
     s = _scene(1)
-    res = run_episode(s, make_controller({"name": "paper"}), OraclePerception(), EpisodeConfig(max_steps=5))
+    res = run_scene(s, make_controller({"name": "paper"}), OraclePerception(), max_steps=5)
     assert res.outcome == "stuck" and res.steps == 5 and "budget" in res.reason
 
 
 def test_estimated_trocar_episode():
     s = _scene(2)
-    per = OraclePerception(trocar="estimated")
-    res = run_episode(s, make_controller({"name": "paper"}), per, EpisodeConfig(max_steps=300), run_rng(0, 2))
+    res = run_scene(s, make_controller({"name": "paper"}), OraclePerception(), max_steps=300, trocar="estimated",
+                    episode=2)
     assert res.extra["probe_steps"] == 8 and res.extra["trocar_err_px"] < 1e-6
     assert res.outcome in ("success", "stuck", "contact", "lost")
 
 
 def test_noisy_robot_is_deterministic_per_seed():
     s = _scene(3)
-    cfg = EpisodeConfig(max_steps=400, robot=EpisodeConfig().robot.__class__(noise_frac=0.2, backlash_deg=0.1))
+    robot = {"noise_frac": 0.2, "backlash_deg": 0.1}
     ctrl = make_controller({"name": "paper"})
-    a = run_episode(s, ctrl, OraclePerception(), cfg, run_rng(4, 3))
-    b = run_episode(s, ctrl, OraclePerception(), cfg, run_rng(4, 3))
-    c = run_episode(s, ctrl, OraclePerception(), EpisodeConfig(max_steps=400), run_rng(4, 3))
+    a = run_scene(s, ctrl, OraclePerception(), max_steps=400, robot=robot, seed=4, episode=3)
+    b = run_scene(s, ctrl, OraclePerception(), max_steps=400, robot=robot, seed=4, episode=3)
+    c = run_scene(s, ctrl, OraclePerception(), max_steps=400, seed=4, episode=3)
     assert a.row() == b.row() and a.row() != c.row()
 
 
@@ -256,8 +257,6 @@ def test_every_config_composes():
     assert (t.jacobian, t.retinal_jacobian) == ("tip", "joints") and (t0.jacobian, t0.retinal_jacobian) == ("joints", "same")
     # a needed keypoint held longer before the episode is lost (held-out 2027: two landings more)
     assert c.controller.robust.hold_patience == 24 and auto.controller.robust.hold_patience == 8
-    from eyels.closed_loop import make_payload
-
     payload, _ = make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)
     assert payload["controller"]["robust"]["temporal"]["jacobian"] == "tip"
     assert payload["controller"]["robust"]["temporal"]["retinal_jacobian"] == "joints"

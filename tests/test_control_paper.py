@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 
 from eyels import geometry as g
-from eyels.control import ControlConfigError, make_controller
-from eyels.control.command import Command
+from eyels.control.base import ControlConfigError
+from eyels.control.registry import make_controller
+from eyels.contracts import Command
 from eyels.control.paper import PaperConfig, PaperController, PaperMemory, decide, horizontal_correction
-from eyels.perception.oracle import OraclePerception
+from helpers import SceneOracle
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
 ALG1 = PaperMemory(phase="shadow_align", shadow_seen=True)
@@ -53,7 +54,7 @@ def _floating_case():
         s = sample_scene(episode_rng(11, j), SceneConfig())
         if s.target.kind != "floating" or g.tip_clearance(np.asarray(s.target.xyz)) < 2.0:
             continue
-        per = OraclePerception(occlusion=False)
+        per = SceneOracle(occlusion=False)
         ok = True
         for s_mm, along in ((1.0, -1.5), (-1.0, -1.5), (0.0, -1.0), (0.0, 1.0)):
             aim = _camera_ray_point(s, np.asarray(s.target.xyz), s_mm)
@@ -74,7 +75,7 @@ def floating_scene():
 
 
 def _obs(scene, occlusion: bool = False):
-    per = OraclePerception(occlusion=occlusion)
+    per = SceneOracle(occlusion=occlusion)
     per.reset(scene, None)
     return per.observe(scene)
 
@@ -145,7 +146,7 @@ def test_safety_has_priority_over_vertical_branch():
 
 
 def _synthetic(tip, tip_dir, cs, cs_dir, target, ts, lp, trocar, size=512):
-    from eyels.perception.observation import Observation
+    from eyels.contracts import Observation
 
     a = lambda v: None if v is None else np.asarray(v, float)  # noqa: E731
     return Observation(size=size, tip=a(tip), tip_dir=a(tip_dir), shadow_tip=a(cs), shadow_dir=a(cs_dir),
@@ -155,7 +156,7 @@ def _synthetic(tip, tip_dir, cs, cs_dir, target, ts, lp, trocar, size=512):
 def test_horizontal_alignment_turns_towards_target():
     """The ΔH sign the controller picks reduces the image angle between trocar→tip and trocar→target."""
     s = _scene(0)
-    per = OraclePerception()
+    per = SceneOracle()
     checked = 0
     for daz in (-6.0, -3.5, 3.5, 6.0):
         sc = s.with_pose(g.step_pose(s.pose, d_azimuth_deg=daz))
@@ -264,7 +265,7 @@ def test_distance_alignment_dithers_with_paper_steps():
     tgt = np.asarray(s.target.xyz)
     sc = _aimed(s, tgt, -0.4)  # tip 0.4 mm short of the target: distance-based regime
     sc = sc.with_pose(g.step_pose(sc.pose, d_azimuth_deg=0.3))
-    per = OraclePerception()
+    per = SceneOracle()
     per.reset(sc, None)
     mem = PaperMemory()
     signs = []

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from eyels import dataset as ds
+from eyels.train import dataset as ds
 from eyels.render import KEYPOINT_NAMES, keypoints_from_meta
 from eyels.scene import SceneError
 

@@ -15,7 +15,7 @@ from eyels.perception.features import (CANNULA, CANNULA_SHADOW, TARGET, TARGET_S
                                        claim_for_cannula_shadow, claim_stray_cannula,
                                        extract_features, extract_line, fit_circle, largest_component,
                                        observation_from_features, shadow_behind_cover, target_shadow_region)
-from eyels.perception.marks import HandMarks
+from eyels.contracts import HandMarks
 
 
 def capsule(size: int, tip, angle_deg: float, hw: float, length: float) -> np.ndarray:
@@ -407,7 +407,7 @@ def test_a_stub_shadow_is_present_for_the_paper_and_absent_for_depth_controllers
 @pytest.fixture(scope="module")
 def rendered():
     """GT masks and keypoints of rendered frames across an approach (two textures)."""
-    from eyels.perception.seg_data import frame_set
+    from eyels.train.seg_data import frame_set
 
     return frame_set("render", 4242, 40, {}, {}, cache_dir=None, progress=False, frames_per_texture=20)
 

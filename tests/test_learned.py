@@ -11,10 +11,14 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from eyels.perception.learned import LearnedPerception, LearnedPerceptionError
+from eyels.render import Renderer
 from eyels.perception.model import build_model
-from eyels.perception.observation import Observation
-from eyels.perception.segmenter import SegmenterError, save_checkpoint
+from eyels.contracts import Observation
+from eyels.perception.segmenter import SegmenterError
+from eyels.perception.checkpoint import save_checkpoint
+from eyels.runner import split_task
 from eyels.scene import SceneConfig, episode_rng, sample_scene
+from helpers import SceneLearned
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "checkpoints" / "segmenter.pt"
@@ -29,38 +33,38 @@ def tiny_ckpt(tmp_path):
 
 
 def _perception(**over):
+    """perception=learned built as the closed loop builds it, fed frames of the tests' own scenes."""
     cfg = OmegaConf.load(ROOT / "configs" / "perception" / "learned.yaml")
     cfg = OmegaConf.merge(cfg, over)
-    return instantiate(OmegaConf.to_container(cfg, resolve=True), render_cfg={}, _convert_="all")
+    own, _ = split_task(OmegaConf.to_container(cfg, resolve=True))
+    return SceneLearned(instantiate(own, _convert_="all"))
 
 
 def test_instantiate_reset_observe(tiny_ckpt):
     p = _perception(checkpoint=str(tiny_ckpt), threads=1)
-    assert isinstance(p, LearnedPerception)
+    assert isinstance(p.inner, LearnedPerception)
     rng = episode_rng(3, 0)
     scene = sample_scene(rng, SceneConfig())
     p.reset(scene, rng)
     obs = p.observe(scene, rng)
     assert isinstance(obs, Observation) and obs.size == 512
     # hand marks, not the masks, give the static points
-    from eyels.perception.marks import hand_marks
+    from eyels.sim.marks import hand_marks
 
     m = hand_marks(scene)
     np.testing.assert_allclose(obs.target, m.target)
     np.testing.assert_allclose(obs.trocar, m.trocar)
-    assert p.timings["frames"] == 1 and p.timings["render"] > 0
+    assert p.timings["frames"] == 1 and p.timings["segment"] > 0
     assert p.fcfg.shadow_dir_edges and p.fcfg.light_line and p.fcfg.rim_stubs  # perception=learned's extraction
     assert p.fcfg_floating.hidden_cap and not p.fcfg.hidden_cap  # ... and the hidden cap for floating targets only
-    p.set_trocar([1.0, 2.0])
+    p.set_trocar([1.0, 2.0])  # (an estimated trocar: the closed loop passes it in the marks)
     assert np.allclose(p.observe(scene, rng).trocar, [1, 2])
 
 
 def test_truth_masks_and_the_shadow_gap():
     from eyels.perception.features import extract_features
     from eyels.perception.learned import shadow_gap_px
-    from eyels.perception.marks import hand_marks
-    from eyels.render import Renderer
-
+    from eyels.sim.marks import hand_marks
     p = _perception(masks="truth", checkpoint="does/not/matter.pt")  # no checkpoint is loaded
     assert p.segmenter is None
     rng = episode_rng(3, 0)
@@ -112,7 +116,7 @@ def test_static_target_shadow_region_is_taken_once_per_marks(opts):
 def test_shadow_tip_bias_moves_floating_targets_band_tips_back_along_the_shadow():
     plain = _perception(masks="truth", checkpoint="-")
     biased = _perception(masks="truth", checkpoint="-", shadow_tip_bias_px=3.0)
-    from eyels.perception.seg_data import sample_pose_variety
+    from eyels.train.seg_data import sample_pose_variety
 
     seen = set()
     for k in range(80):  # a floating and a retinal target, each with a pose whose shadow tip is seen from its band
@@ -173,8 +177,8 @@ def test_errors(tiny_ckpt, tmp_path):
         LearnedPerception(checkpoint=str(tmp_path / "missing.pt"))
     with pytest.raises(Exception, match="not found"):  # through Hydra, as the closed loop builds it
         _perception(checkpoint=str(tmp_path / "missing.pt"))
-    with pytest.raises(LearnedPerceptionError, match="trocar"):
-        LearnedPerception(checkpoint=str(tiny_ckpt), trocar="guessed")
+    with pytest.raises(LearnedPerceptionError, match="unknown perception option.*trocar"):
+        LearnedPerception(checkpoint=str(tiny_ckpt), trocar="given")  # (the closed loop's key, not the perception's)
     with pytest.raises(LearnedPerceptionError, match="unknown"):
         LearnedPerception(checkpoint=str(tiny_ckpt), colour="red")
     with pytest.raises(LearnedPerceptionError, match="features"):
@@ -216,8 +220,6 @@ def test_the_zoom_pass_relabels_around_the_tips_found_and_reads_the_tips_again(t
         out[labels == 2] = 0  # the zoomed labels show no cannula shadow
         return out
 
-    from eyels.render import Renderer
-
     orig_render = Renderer.render
 
     def render(self, scene, rng):
@@ -230,7 +232,7 @@ def test_the_zoom_pass_relabels_around_the_tips_found_and_reads_the_tips_again(t
     monkeypatch.setattr(Segmenter, "zoom_labels", zoom_labels)
     plain, zoom = _perception(checkpoint=str(tiny_ckpt), threads=1), _perception(checkpoint=str(tiny_ckpt), threads=1,
                                                                                  zoom=True)
-    from eyels.perception.seg_data import sample_pose_variety
+    from eyels.train.seg_data import sample_pose_variety
 
     for k in range(40):
         rng = episode_rng(9, k)

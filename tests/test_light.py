@@ -6,15 +6,24 @@ import numpy as np
 import pytest
 
 from eyels import geometry as g
-from eyels.closed_loop import EpisodeConfig, build_perception, compose_config, make_payload, run_episode, run_rng
-from eyels.control import make_controller
-from eyels.light import (LightControlConfig, LightControlConfigError, aim_point, degenerate_scene, degenerate_set,
-                         light_control_config_from, light_joints, light_sine, make_room, reposition, separability,
-                         approach_room, probe_image_distance, shadow_rim_room, shadow_separation)
-from eyels.perception.marks import hand_marks
+from eyels.closed_loop import compose_config
+from eyels.control.light import (LightControlConfig, LightControlConfigError, approach_room, light_control_config_from,
+                                 light_sine, probe_image_distance, separability, shadow_rim_room, shadow_separation)
+from eyels.light_oracle import make_room, reposition
+from eyels.runner import EpisodeOptions, _Worker, make_payload, run_episode
+from eyels.sim.light_probe import aim_point, degenerate_scene, degenerate_set, light_joints
+from eyels.sim.marks import hand_marks
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 
 AUTO = LightControlConfig(mode="auto")
+
+
+def _run(overrides, scene, k: int, max_steps: int, record: bool = False):
+    """Benchmark scene k (or a variant ``scene``) in the closed loop of ``overrides``."""
+    payload, _ = make_payload(compose_config(overrides))
+    w = _Worker(payload)
+    return run_episode(w.env, w.controller, w.perception, EpisodeOptions(max_steps, record=record), episode=k,
+                       seed=1926, scene=scene)
 
 
 def test_light_sine():
@@ -147,10 +156,7 @@ def test_the_first_frame_asks_for_a_light_move_for_a_target_on_its_shadow():
 
     def first(k, overrides):
         scene = sample_scene(episode_rng(1926, k), SceneConfig())
-        payload, _ = make_payload(compose_config(["controller=servo", "light_control=auto", *overrides]))
-        ctl = make_controller(payload["controller"])
-        per = build_perception(payload["perception"], payload["render"])
-        res = run_episode(scene, ctl, per, EpisodeConfig(3, record=True), run_rng(1926, k), episode=k)
+        res = _run(["controller=servo", "light_control=auto", *overrides], scene, k, 3, record=True)
         return scene, res, res.trajectory[0].command
 
     scene, res, cmd = first(357, ["controller.robust.light_control.start_shadow_sep_px=48"])
@@ -169,10 +175,7 @@ def test_the_first_frame_asks_for_a_light_move_for_a_target_on_its_shadow():
 
 
 def _episode(overrides, scene, k):
-    payload, _ = make_payload(compose_config(["controller=servo"] + overrides))
-    ctl = make_controller(payload["controller"])
-    per = build_perception(payload["perception"], payload["render"])
-    return run_episode(scene, ctl, per, EpisodeConfig(600), run_rng(1926, k), episode=k)
+    return _run(["controller=servo"] + overrides, scene, k, 600)
 
 
 def test_light_control_recovers_degenerate_episodes():
@@ -196,10 +199,7 @@ def test_light_control_makes_room_before_the_first_move():
     scene = sample_scene(episode_rng(1926, 95), SceneConfig())
 
     def first(overrides):
-        payload, _ = make_payload(compose_config(["controller=servo", "light_control=auto", *overrides]))
-        ctl = make_controller(payload["controller"])
-        per = build_perception(payload["perception"], payload["render"])
-        res = run_episode(scene, ctl, per, EpisodeConfig(3, record=True), run_rng(1926, 95), episode=95)
+        res = _run(["controller=servo", "light_control=auto", *overrides], scene, 95, 3, record=True)
         return res, res.trajectory[0].command
 
     res, cmd = first(["controller.robust.light_control.start_room_px=100"])
@@ -227,10 +227,7 @@ def test_degenerate_scene_and_config_validation():
 
 def test_light_control_never_moves_a_calibrated_light():
     k, kind, scene = degenerate_set(1)[0]
-    payload, _ = make_payload(compose_config(["controller=metric", "light_control=auto"]))
-    ctl = make_controller(payload["controller"])
-    res = run_episode(scene, ctl, build_perception(payload["perception"], payload["render"]), EpisodeConfig(300),
-                      run_rng(1926, k), episode=k)
+    res = _run(["controller=metric", "light_control=auto"], scene, k, 300)
     assert res.extra["light_moves"] == 0 and res.scene.light == scene.light
 
 

@@ -1,10 +1,10 @@
-"""Segmenter training scenes recorded from closed-loop approaches (eyels.perception.loop_frames)."""
+"""Segmenter training scenes recorded from closed-loop approaches (eyels.train.loop_frames)."""
 
 import numpy as np
 import pytest
 
 from eyels import geometry as g
-from eyels.perception.loop_frames import loop_scenes, pick_steps
+from eyels.train.loop_frames import loop_scenes, pick_steps
 
 
 def test_pick_steps_takes_half_from_the_tail_and_never_repeats():
@@ -35,7 +35,7 @@ def test_loop_scenes_are_seeded_and_follow_the_approach():
 
 
 def test_frame_set_loop_fraction(tmp_path):
-    from eyels.perception.seg_data import frame_set
+    from eyels.train.seg_data import frame_set
 
     with pytest.raises(ValueError, match="loop_fraction"):
         frame_set("render", 1, 4, {"image_size": 128}, {}, loop_fraction=1.5)
@@ -51,7 +51,7 @@ def _tiny_ckpt(path, seed: int):
     import torch
 
     from eyels.perception.model import build_model
-    from eyels.perception.segmenter import save_checkpoint
+    from eyels.perception.checkpoint import save_checkpoint
 
     torch.manual_seed(seed)
     cfg = {"name": "unet", "channels": [8, 16], "unshuffle": 4, "enc_convs": 1, "dec_convs": 1}
@@ -60,7 +60,7 @@ def _tiny_ckpt(path, seed: int):
 
 
 def test_loop_runs_replace_the_recorded_runs_and_learned_runs_key_on_their_checkpoint(tmp_path):
-    from eyels.perception.loop_frames import runs_key
+    from eyels.train.loop_frames import runs_key
 
     paper = [["perception=oracle", "controller=paper"]]
     a = loop_scenes(3, 12, {"image_size": 256}, progress=False, runs=paper)
@@ -88,7 +88,7 @@ def test_loop_runs_replace_the_recorded_runs_and_learned_runs_key_on_their_check
 
 def test_rim_poses_put_the_shadow_tip_on_the_field_of_view_rim():
     from eyels import geometry as g
-    from eyels.perception.seg_data import sample_rim_pose, sample_pose_variety
+    from eyels.train.seg_data import sample_rim_pose, sample_pose_variety
     from eyels.scene import episode_rng, sample_scene, scene_config_from
 
     cfg = scene_config_from({"image_size": 512})

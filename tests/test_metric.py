@@ -9,11 +9,13 @@ import pytest
 
 from eyels import geometry as g
 from eyels import scene as S
-from eyels.closed_loop import EpisodeConfig, run_episode
-from eyels.control import ControlConfigError, make_controller
+from eyels.runner import run_scene
+from eyels.control.base import ControlConfigError
+from eyels.control.registry import make_controller
 from eyels.control.metric import MetricConfig, MetricMemory, decide, episode_constants, tip_estimate
-from eyels.perception.oracle import OraclePerception
-from eyels.robot import RobotConfig, SimRobot
+from eyels.sim.oracle import OraclePerception
+from eyels.sim.robot import SimRobot
+from helpers import SceneOracle
 
 
 def _scene(k: int) -> S.Scene:
@@ -25,7 +27,7 @@ def _kind(kind: str, n: int) -> list[int]:
 
 
 def _obs_at(scene: S.Scene, pose: g.Pose):
-    op = OraclePerception()
+    op = SceneOracle()
     rng = np.random.default_rng(0)
     op.reset(scene, rng)
     robot = SimRobot(scene.rcm, pose)
@@ -133,8 +135,7 @@ def test_holds_then_aborts_without_the_cannula():
 @pytest.mark.parametrize("kind", ["floating", "retinal"])
 def test_converges_with_exact_calibration(kind):
     for k in _kind(kind, 3):
-        res = run_episode(_scene(k), make_controller({"name": "metric"}), OraclePerception(),
-                          EpisodeConfig(max_steps=200, robot=RobotConfig(r_max_mm=24.0)), np.random.default_rng(0))
+        res = run_scene(_scene(k), make_controller({"name": "metric"}), OraclePerception(), max_steps=200)
         assert res.outcome == "success", res.reason
         assert res.metrics["min_clearance"] > 0.0
         if kind == "floating":
@@ -148,10 +149,9 @@ def test_light_error_degrades_retinal_standoff_of_a_triangulated_tip_only(tip_so
     k = _kind("retinal", 1)[0]
     out = []
     for err in (0.0, 1.0):
-        res = run_episode(_scene(k), make_controller({"name": "metric", "light_error_mm": err, "tip_source": tip_source,
-                                                      "light_error_dir": [0.0, 1.0, 0.0]}),
-                          OraclePerception(), EpisodeConfig(max_steps=200, robot=RobotConfig(r_max_mm=24.0)),
-                          np.random.default_rng(0))
+        res = run_scene(_scene(k), make_controller({"name": "metric", "light_error_mm": err, "tip_source": tip_source,
+                                                    "light_error_dir": [0.0, 1.0, 0.0]}),
+                        OraclePerception(), max_steps=200)
         out.append(abs(res.metrics["clearance"] - 0.10) if res.outcome == "success" else np.inf)
     if tip_source == "triangulate":
         assert out[0] < 0.005 < out[1]

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from eyels.perception.onnx_export import export_onnx, main, max_logit_diff
-from eyels.perception.segmenter import Segmenter, load_checkpoint, model_from_checkpoint, preprocess, save_checkpoint
+from eyels.perception.segmenter import Segmenter, preprocess
+from eyels.perception.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from eyels.perception.model import build_model
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "segmenter.pt"

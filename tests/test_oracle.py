@@ -1,4 +1,4 @@
-"""Oracle perception: exact projections, shadow visibility rules, no 3-D truth, trocar estimation."""
+"""Oracle perception: exact projections, shadow visibility rules, no 3-D truth, trocar estimation in the loop."""
 
 from __future__ import annotations
 
@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 
 from eyels import geometry as g
-from eyels.control.trocar import TrocarEstimateError, fit_trocar, probe_offsets, probe_trocar
-from eyels.perception.oracle import (OraclePerception, OraclePerceptionError, segment_segment_distance_f,
-                                     shadow_point_f)
-from eyels.perception.observation import Observation
-from eyels.robot import SimRobot
+from eyels.contracts import Observation
+from eyels.control.registry import make_controller
+from eyels.control.trocar import TrocarEstimateError, fit_trocar, probe_offsets
+from eyels.runner import run_scene
 from eyels.scene import SceneConfig, episode_rng, sample_scene
+from eyels.sim.marks import hand_marks
+from eyels.sim.oracle import (OraclePerception, OraclePerceptionError, observe_scene, segment_segment_distance_f,
+                              shadow_point_f)
 
 
 def _scene(j=0):
@@ -34,9 +36,7 @@ def test_scalar_helpers_match_geometry():
 
 def test_observation_is_exact_projection():
     s = _scene(0)
-    per = OraclePerception(occlusion=False)
-    per.reset(s, None)
-    o = per.observe(s)
+    o = observe_scene(s, occlusion=False)
     np.testing.assert_allclose(o.tip, g.project(s.camera, s.tip), atol=1e-9)
     # tip_dir points from the trocar's image towards the tip's image
     v = g.project(s.camera, s.tip) - g.project(s.camera, np.asarray(s.rcm))
@@ -53,9 +53,7 @@ def test_shadow_fields_follow_the_shadow_curve():
         if g.tip_clearance(tip) < 0.3:
             continue
         sc = s.with_pose(g.pose_from_tip(np.asarray(s.rcm), tip))
-        per = OraclePerception(occlusion=False)
-        per.reset(sc, None)
-        o = per.observe(sc)
+        o = observe_scene(sc, occlusion=False)
         if o.shadow_visible:
             break
     S = g.shadow_point(sc.L, sc.tip)
@@ -68,9 +66,7 @@ def test_shadow_fields_follow_the_shadow_curve():
 
 def test_start_pose_shadow_is_outside_visible_range():
     s = _scene(0)
-    per = OraclePerception()
-    per.reset(s, None)
-    o = per.observe(s)
+    o = observe_scene(s)
     S = g.shadow_point(s.L, s.tip)
     assert S[0] ** 2 + S[1] ** 2 > 36.0
     assert not o.shadow_visible and o.info["shadow_hidden"] == "outside visible range"
@@ -81,11 +77,8 @@ def test_occlusion_hides_shadow_under_the_cannula():
     s = _scene(1)
     tip = np.array([0.0, -1.0, float(g.retina_z(0.0, -1.0)) + 0.1])
     sc = s.with_pose(g.pose_from_tip(np.asarray(s.rcm), tip))
-    with_occ, without = OraclePerception(occlusion=True), OraclePerception(occlusion=False)
-    for p in (with_occ, without):
-        p.reset(sc, None)
-    assert without.observe(sc).shadow_visible
-    o = with_occ.observe(sc)
+    assert observe_scene(sc, occlusion=False).shadow_visible
+    o = observe_scene(sc, occlusion=True)
     assert not o.shadow_visible and o.info["shadow_hidden"] == "occluded by cannula"
 
 
@@ -94,17 +87,13 @@ def test_light_cone_hides_shadow():
     narrow = replace(s, light=replace(s.light, half_angle_deg=1.0))
     tip = np.array([s.target.xyz[0] - 1.0, s.target.xyz[1], s.target.xyz[2] + 0.5])
     sc = narrow.with_pose(g.pose_from_tip(np.asarray(s.rcm), tip))
-    per = OraclePerception(occlusion=False)
-    per.reset(sc, None)
-    o = per.observe(sc)
+    o = observe_scene(sc, occlusion=False)
     assert not o.shadow_visible and o.info["shadow_hidden"] == "outside light cone"
 
 
 def test_no_three_d_truth_in_observation():
     s = _scene(3)
-    per = OraclePerception(render_cfg={"anything": 1})  # accepted and ignored
-    per.reset(s, None)
-    o = per.observe(s)
+    o = observe_scene(s)
     for f in fields(Observation):
         v = getattr(o, f.name)
         if isinstance(v, np.ndarray):
@@ -113,19 +102,24 @@ def test_no_three_d_truth_in_observation():
     assert all(isinstance(v, str) for v in o.info.values())
 
 
+def test_the_oracle_reads_the_truth_only_through_an_environment_it_is_bound_to():
+    per = OraclePerception()
+    assert per.privileged
+    with pytest.raises(OraclePerceptionError, match="bind"):
+        per.reset()
+
+
 def test_hand_mark_error_is_seeded():
     s = _scene(4)
-    a, b = OraclePerception(mark_error_px=2.0), OraclePerception(mark_error_px=2.0)
-    a.reset(s, np.random.default_rng(1))
-    b.reset(s, np.random.default_rng(1))
-    oa, ob = a.observe(s), b.observe(s)
-    np.testing.assert_array_equal(oa.target, ob.target)
-    assert 0 < np.linalg.norm(oa.target - g.project(s.camera, np.asarray(s.target.xyz))) < 12
+    a = hand_marks(s, np.random.default_rng(1), 2.0)
+    b = hand_marks(s, np.random.default_rng(1), 2.0)
+    np.testing.assert_array_equal(a.target, b.target)
+    assert 0 < np.linalg.norm(a.target - g.project(s.camera, np.asarray(s.target.xyz))) < 12
+    with pytest.raises(ValueError, match="rng"):
+        hand_marks(s, None, 1.0)
 
 
 def test_bad_options_fail_by_name():
-    with pytest.raises(OraclePerceptionError, match="trocar"):
-        OraclePerception(trocar="guess")
     with pytest.raises(OraclePerceptionError, match="occlusoin"):
         OraclePerception(occlusoin=True)
     with pytest.raises(OraclePerceptionError, match="shadow_dir_back_mm"):
@@ -150,35 +144,32 @@ def test_fit_trocar_exact_and_errors():
 
 
 def test_probe_estimates_trocar_against_truth():
+    """perception.trocar=estimated: the loop turns the cannula ±1° in 0.5° steps (8 moves, 5 lines) before the
+    controller's first frame, and the fitted trocar replaces the marked one."""
     s = _scene(5)
-    per = OraclePerception(trocar="estimated")
-    per.reset(s, None)
-    rob = SimRobot(s.rcm, s.pose)
-    est, n_steps, n_lines = probe_trocar(rob, lambda: per.observe(s.with_pose(rob.pose)), span_deg=1.0)
+    res = run_scene(s, make_controller({"name": "paper"}), OraclePerception(), max_steps=0, trocar="estimated",
+                    record=True)
+    assert res.extra["probe_steps"] == 8
+    assert res.extra["trocar_err_px"] < 1e-6
     truth = g.project(s.camera, np.asarray(s.rcm))
-    assert n_lines == 5 and n_steps == 8
-    assert np.linalg.norm(est - truth) < 1e-6
-    assert rob.joints() == pytest.approx((s.pose.r_mm, s.pose.azimuth_deg, s.pose.polar_deg))
-    per.set_trocar(est)
-    np.testing.assert_allclose(per.observe(s).trocar, est)
+    np.testing.assert_allclose(res.trajectory[0].obs.trocar, truth, atol=1e-6)
+    # the probe ends where it started
+    assert res.trajectory[0].joints == pytest.approx((s.pose.r_mm, s.pose.azimuth_deg, s.pose.polar_deg))
 
 
 def test_probe_estimate_with_noisy_lines_stays_close():
     """Line-direction noise of 0.2° (std) over a ±2° probe: error well under the ~340 px lever arm
     (measured 2–32 px over five noise seeds)."""
     s = _scene(6)
-    per = OraclePerception()
-    per.reset(s, None)
-    rob = SimRobot(s.rcm, s.pose)
     rng = np.random.default_rng(0)
-
-    def noisy():
-        o = per.observe(s.with_pose(rob.pose))
+    pts, dirs = [], []
+    for d_az in np.arange(-2.0, 2.01, 0.5):
+        o = observe_scene(s.with_pose(g.step_pose(s.pose, d_azimuth_deg=float(d_az))))
         a = math.atan2(o.tip_dir[1], o.tip_dir[0]) + math.radians(rng.normal(0, 0.2))
-        return replace(o, tip_dir=np.array([math.cos(a), math.sin(a)]))
-
-    est, _, _ = probe_trocar(rob, noisy, span_deg=2.0)
+        pts.append(o.tip)
+        dirs.append(np.array([math.cos(a), math.sin(a)]))
+    est = fit_trocar(pts, dirs)
     truth = g.project(s.camera, np.asarray(s.rcm))
     err = float(np.linalg.norm(est - truth))
-    lever = float(np.linalg.norm(truth - per.observe(s).tip))
+    lever = float(np.linalg.norm(truth - observe_scene(s).tip))
     assert 0 < err < 0.15 * lever

@@ -134,7 +134,7 @@ def test_refined_masks_of_the_shipped_net_fit_the_truth_better():
     ``predict`` (refined near the edges only) gives the labels of the whole-frame filter, and the argmax of
     ``frame_logits``."""
     from eyels.perception.segmenter import upsample_logits
-    from eyels.perception.seg_data import frame_set
+    from eyels.train.seg_data import frame_set
 
     fs = frame_set("render", 4242, 3, progress=False)
     raw = Segmenter(SHIPPED, threads=1)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from eyels import geometry as g
-from eyels.dataset import PoseSampling, sample_frame_scene
+from eyels.train.dataset import PoseSampling, sample_frame_scene
 from eyels.render import (CLASS_NAMES, KEYPOINT_NAMES, Keypoint, RenderConfig,
                           RenderError, Renderer, keypoints, render_config_from)
 from eyels.render import objects as ob

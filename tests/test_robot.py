@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from eyels import geometry as g
-from eyels.control.command import Command
-from eyels.robot import JointLimits, RobotConfigError, SimRobot, robot_config_from
+from eyels.contracts import Command
+from eyels.sim.robot import JointLimits, RobotConfigError, SimRobot, robot_config_from
 
 RCM = (-10.392304845413264, 0.0, 6.0)
 POSE = g.Pose(11.0, -3.0, 51.0)

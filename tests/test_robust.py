@@ -5,12 +5,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pytest
 
-from eyels.closed_loop import compose_config, make_payload
-from eyels.control import ControlConfigError, make_controller
-from eyels.control.command import Command
+from eyels.closed_loop import compose_config
+from eyels.runner import make_payload
+from eyels.control.base import ControlConfigError
+from eyels.control.registry import make_controller
+from eyels.contracts import Command
 from eyels.control.robust import (DegenerateConfig, RobustConfig, RobustController, degenerate_reason,
                                   needs_shadow, resolve_auto, robust_config_from, target_degenerate)
-from eyels.perception.observation import Observation
+from eyels.contracts import Observation
 from eyels.perception.temporal import TemporalConfig
 
 SIZE = 512

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from eyels.perception.model import CLASS_NAMES, MODELS, build_model
-from eyels.perception.segmenter import (Segmenter, SegmenterError, load_checkpoint, preprocess, save_checkpoint,
-                                        upsample_logits)
+from eyels.perception.segmenter import Segmenter, SegmenterError, preprocess, upsample_logits
+from eyels.perception.checkpoint import load_checkpoint, save_checkpoint
 
 TINY = {"name": "unet", "channels": [8, 16], "unshuffle": 2, "enc_convs": 1, "dec_convs": 1}
 

@@ -18,7 +18,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from eyels.perception.seg_train import evaluate_checkpoint, train_segmenter
+from eyels.train.seg_train import evaluate_checkpoint, train_segmenter
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = str(ROOT / "configs")
@@ -84,7 +84,7 @@ def test_eval_mode_writes_metrics_json(tmp_path):
 
 
 def test_update_card_keeps_the_hand_written_notes(tmp_path):
-    from eyels.perception.seg_train import NOTES_BEGIN, NOTES_END
+    from eyels.train.seg_train import NOTES_BEGIN, NOTES_END
 
     train_segmenter(_cfg(tmp_path, "train.steps=2"), tmp_path / "run")
     card = tmp_path / "seg.md"
@@ -97,7 +97,7 @@ def test_update_card_keeps_the_hand_written_notes(tmp_path):
 
 
 def test_eval_feature_overrides():
-    from eyels.perception.seg_train import eval_feature_config
+    from eyels.train.seg_train import eval_feature_config
 
     assert eval_feature_config(None).rim_stubs is False
     assert eval_feature_config({"rim_stubs": True, "min_partial_arc_deg": 45.0}).rim_stubs is True
@@ -127,7 +127,7 @@ def test_bad_values_fail_early(tmp_path):
 def test_one_cycle_schedule_works_for_any_run_length():
     """torch's OneCycleLR divides by pct_start · steps − 1: 10 steps at warm-up 0.1 crashed; long runs keep the
     configured warm-up."""
-    from eyels.perception.seg_train import warmup_fraction
+    from eyels.train.seg_train import warmup_fraction
 
     for steps in range(1, 41):
         for warmup in (0.0, 0.05, 0.1, 0.5, 0.9):
@@ -142,8 +142,8 @@ def test_one_cycle_schedule_works_for_any_run_length():
 
 
 def test_the_loss_at_the_frames_size_trains_and_bad_sizes_fail(tmp_path):
-    from eyels.perception.seg_data import synthetic_frames
-    from eyels.perception.seg_train import make_batch
+    from eyels.train.seg_data import synthetic_frames
+    from eyels.train.seg_train import make_batch
 
     fs = synthetic_frames(0, 2, 64)
     rng = np.random.default_rng(0)
@@ -163,7 +163,7 @@ def test_the_loss_at_the_frames_size_trains_and_bad_sizes_fail(tmp_path):
 def test_class_weights_weigh_the_cross_entropy():
     from torch.nn import functional as F
 
-    from eyels.perception.seg_train import _class_weights
+    from eyels.train.seg_train import _class_weights
 
     assert _class_weights(None) is None
     w = _class_weights([1, 1, 1, 3, 3])
@@ -192,8 +192,8 @@ def test_eval_reports_the_signed_tip_bias_along_the_line():
     import cv2
 
     from eyels.perception.features import extract_line
-    from eyels.perception.seg_data import KEYPOINT_ORDER, frame_set
-    from eyels.perception.seg_train import evaluate_frames
+    from eyels.train.seg_data import KEYPOINT_ORDER, frame_set
+    from eyels.train.seg_train import evaluate_frames
 
     fs = frame_set("render", 3, 12, progress=False, frames_per_texture=12)
     trocar = KEYPOINT_ORDER.index("trocar")
@@ -223,7 +223,7 @@ def test_eval_reports_the_signed_tip_bias_along_the_line():
 
 
 def test_init_starts_from_a_checkpoints_weights_and_refuses_another_model(tmp_path):
-    from eyels.perception.segmenter import load_checkpoint
+    from eyels.perception.checkpoint import load_checkpoint
 
     first = tmp_path / "first"
     first.mkdir()

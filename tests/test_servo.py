@@ -10,14 +10,16 @@ import pytest
 
 from eyels import geometry as g
 from eyels import scene as S
-from eyels.closed_loop import EpisodeConfig, run_episode
-from eyels.control import ControlConfigError, make_controller
+from eyels.runner import run_scene
+from eyels.control.base import ControlConfigError
+from eyels.control.registry import make_controller
 from eyels.control import depth, jacobian, rcm
 from eyels.control.servo import (ServoConfig, ServoMemory, decide, extrapolation_unc, hidden_below_px, noise_floor_px,
                                  ray_exit_distance)
-from eyels.perception.observation import Observation
-from eyels.perception.oracle import OraclePerception
-from eyels.robot import RobotConfig, SimRobot
+from eyels.contracts import Observation
+from eyels.sim.oracle import OraclePerception
+from eyels.sim.robot import SimRobot
+from helpers import SceneOracle
 
 CFG = ServoConfig()
 JOINTS = (12.0, -5.0, 40.0)
@@ -567,8 +569,7 @@ def test_floating_guard_patience_sets_aside_a_floor_the_shadow_keeps_asking_to_p
 
 def _run(k: int, **ctrl):
     scene = _benchmark_scene(k)
-    res = run_episode(scene, make_controller({"name": "servo", **ctrl}), OraclePerception(),
-                      EpisodeConfig(max_steps=300, robot=RobotConfig(r_max_mm=24.0)), np.random.default_rng(0))
+    res = run_scene(scene, make_controller({"name": "servo", **ctrl}), OraclePerception(), max_steps=300)
     return scene, res
 
 
@@ -596,7 +597,7 @@ def test_extrapolated_retina_matches_the_truth():
     errs = []
     for k in _first_of_kind("retinal", 4):
         scene = _benchmark_scene(k)
-        op = OraclePerception()
+        op = SceneOracle()
         rng = np.random.default_rng(0)
         op.reset(scene, rng)
         robot = SimRobot(scene.rcm, scene.pose)
@@ -621,8 +622,8 @@ def test_unreachable_target_is_lost_not_stuck():
     """Scene 11 lies 22.6 mm from its trocar: with r_max 22 mm the robot cannot get there."""
     scene = _benchmark_scene(11)
     assert np.linalg.norm(np.asarray(scene.target.xyz) - scene.rcm) > 22.0
-    res = run_episode(scene, make_controller({"name": "servo"}), OraclePerception(),
-                      EpisodeConfig(max_steps=300, robot=RobotConfig(r_max_mm=22.0)), np.random.default_rng(0))
+    res = run_scene(scene, make_controller({"name": "servo"}), OraclePerception(), max_steps=300,
+                    robot={"r_max_mm": 22.0})
     assert res.outcome == "lost" and "joint limit" in res.reason
 
 
@@ -825,12 +826,12 @@ def test_tight_samples_keep_a_low_lights_light_ray_samples_on_the_ray(tight):
     """Benchmark scene 203 under the robustness sweep's light (−1, 2, −3): B is probed near the light's height,
     the loose threshold samples a slide that trails the target shadow by 4.4 px and the fit ends 0.17 mm below the
     retina (a contact); with the tight one (the default) the samples wait for the shadow and it lands."""
-    from eyels.robustness import light_scene
+    from eyels.studies.robustness import light_scene
 
     assert CFG.tight_samples
     scene = light_scene(_benchmark_scene(203), "light_4", 203, S.SceneConfig())
-    res = run_episode(scene, make_controller({"name": "servo", "tight_samples": tight}), OraclePerception(),
-                      EpisodeConfig(max_steps=300), np.random.default_rng(0))
+    res = run_scene(scene, make_controller({"name": "servo", "tight_samples": tight}), OraclePerception(),
+                    max_steps=300)
     if tight:
         assert res.outcome == "success", res.reason
         assert abs(res.metrics["clearance"] - CFG.standoff_mm) < 0.05

@@ -10,13 +10,14 @@ import pytest
 
 from eyels import geometry as g
 from eyels import scene as S
-from eyels.closed_loop import EpisodeConfig, run_episode
-from eyels.control import depth, jacobian, make_controller, projective, rcm
+from eyels.runner import run_scene
+from eyels.control import depth, jacobian, projective, rcm
+from eyels.control.registry import make_controller
 from eyels.control.servo import ServoConfig, ServoMemory, decide
 from eyels.perception.noisy import NoisyPerception
-from eyels.perception.observation import Observation
-from eyels.perception.oracle import OraclePerception
-from eyels.robot import RobotConfig
+from eyels.contracts import Observation
+from eyels.sim.oracle import OraclePerception
+from eyels.sim.robot import RobotConfig
 
 JOINTS = (12.0, -5.0, 40.0)
 
@@ -144,8 +145,8 @@ def test_lost_shadow_descends_only_within_the_last_visible_certificate():
 
 
 def _run(k, perception, robot=RobotConfig(), steps=1500, **ctrl):
-    return run_episode(_scene(k), make_controller({"name": "servo", **ctrl}), perception,
-                       EpisodeConfig(steps, robot), np.random.default_rng(np.random.SeedSequence([1926, k, 1])))
+    return run_scene(_scene(k), make_controller({"name": "servo", **ctrl}), perception, max_steps=steps,
+                     robot=dataclasses.asdict(robot), seed=1926, episode=k)
 
 
 @pytest.mark.parametrize("k", [0, 4])
@@ -171,33 +172,10 @@ def test_two_px_noise_and_one_frame_latency_land_without_contact():
 def test_noise_is_measured_from_the_tip_model():
     sc = _scene(1)
     ctrl = make_controller({"name": "servo"})
-    pert = NoisyPerception(OraclePerception(), noise_px=2.0)
-    rng = np.random.default_rng(0)
-    pert.reset(sc, rng)
-    from eyels.robot import SimRobot
-
-    robot = SimRobot.from_config(RobotConfig(), sc.rcm, sc.pose, rng)
-    obs = pert.observe(sc, rng)
-    obs = dataclasses.replace(obs, joints=robot.joints())
-    mem = ctrl.init_memory(obs)
-    for _ in range(25):
-        cmd, mem = ctrl.decide(obs, mem)
-        if cmd.arrive or cmd.abort:
-            break
-        robot.move(cmd)
-        obs = dataclasses.replace(pert.observe(sc.with_pose(robot.pose), rng), joints=robot.joints())
-    assert 1.3 < mem.sigma < 2.8
-    # oracle keypoints: no noise measured
-    mem0 = None
-    robot = SimRobot.from_config(RobotConfig(), sc.rcm, sc.pose, rng)
-    orc = OraclePerception()
-    orc.reset(sc, rng)
-    for _ in range(20):
-        obs = dataclasses.replace(orc.observe(sc.with_pose(robot.pose), rng), joints=robot.joints())
-        mem0 = mem0 or ctrl.init_memory(obs)
-        cmd, mem0 = ctrl.decide(obs, mem0)
-        robot.move(cmd)
-    assert mem0.sigma < 0.1
+    noisy = run_scene(sc, ctrl, NoisyPerception(OraclePerception(), noise_px=2.0), max_steps=25)
+    assert 1.3 < noisy.memory.sigma < 2.8
+    exact = run_scene(sc, ctrl, OraclePerception(), max_steps=20)  # oracle keypoints: no noise measured
+    assert exact.memory.sigma < 0.1
 
 
 def test_actuation_noise_is_measured_and_keeps_clear():

@@ -1,4 +1,4 @@
-"""The robustness sweep driver (eyels.robustness): same targets under scene transforms, table, plot, a tiny run."""
+"""The robustness sweep driver (eyels.studies.robustness): same targets under scene transforms, table, plot, a tiny run."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from eyels import geometry as g
-from eyels import robustness as R
+from eyels.studies import robustness as R
 from eyels.scene import Scene, SceneConfig
 
 

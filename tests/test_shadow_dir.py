@@ -81,7 +81,7 @@ def test_learned_perception_turns_a_rim_stubs_direction_towards_the_oracles():
     from eyels.closed_loop import compose_config
     from eyels.geometry import Pose
     from eyels.perception.learned import LearnedPerception, LearnedPerceptionError
-    from eyels.perception.oracle import OraclePerception
+    from helpers import SceneLearned, SceneOracle
     from eyels.scene import episode_rng, sample_scene, scene_config_from
 
     cfg = compose_config(["eval=benchmark", "perception=learned"])
@@ -89,10 +89,10 @@ def test_learned_perception_turns_a_rim_stubs_direction_towards_the_oracles():
     scene = scene.with_pose(Pose(15.183307651321012, -0.7627623908047352, 62.269314292235265))
     truth = cfg.perception.features
     rng = np.random.default_rng(0)
-    oracle = OraclePerception().observe(scene, rng)
+    oracle = SceneOracle().observe(scene, rng)
     dirs = {}
     for rho in (0.0, 0.95):
-        p = LearnedPerception(masks="truth", features=dict(truth), shadow_dir_sector_rho=rho)
+        p = SceneLearned(LearnedPerception(masks="truth", features=dict(truth), shadow_dir_sector_rho=rho))
         p.reset(scene, rng)
         obs = p.observe(scene, rng)
         assert obs.info["shadow_stub"] and obs.shadow_tip is not None

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from eyels.perception.observation import Observation
+from eyels.contracts import Observation
 from eyels.perception.temporal import (FilterState, TemporalConfig, TemporalConfigError, filter_observation,
                                        frame_bounds_px, record_command, temporal_config_from, tip_motion_bound_mm)
 

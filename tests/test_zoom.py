@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from eyels.perception.seg_data import synthetic_frames
-from eyels.perception.seg_train import SHADOW_TIP, TIP, make_batch, soft_target, zoom_crop
+from eyels.train.seg_data import synthetic_frames
+from eyels.train.seg_train import SHADOW_TIP, TIP, make_batch, soft_target, zoom_crop
 from eyels.perception.segmenter import Segmenter, preprocess, zoom_windows
 from tests.test_seg_model import tiny_checkpoint
 
@@ -66,7 +66,7 @@ def test_zoom_labels_replace_the_windows_by_the_nets_labels_of_the_native_crop(t
 
 def test_bad_zoom_settings_fail_before_training(tmp_path):
     from tests.test_seg_train import _cfg
-    from eyels.perception.seg_train import train_segmenter
+    from eyels.train.seg_train import train_segmenter
 
     with pytest.raises(ValueError, match="train.zoom_fraction = 1.5"):
         train_segmenter(_cfg(tmp_path, "train.zoom_fraction=1.5"), tmp_path / "r")
@@ -75,7 +75,7 @@ def test_bad_zoom_settings_fail_before_training(tmp_path):
 
 
 def test_the_evaluation_reads_every_figure_off_the_zoomed_labels():
-    from eyels.perception.seg_train import evaluate_frames
+    from eyels.train.seg_train import evaluate_frames
 
     fs = synthetic_frames(1, 3, 64)
     calls = []

@@ -1,7 +1,7 @@
 """Train or evaluate the segmenter (Hydra): ``python train/seg.py [mode=eval checkpoint=PATH ...]``.
 
 Config: configs/seg.yaml (groups model/, train/, scene/, render/). The work is in
-:mod:`eyels.perception.seg_train`.
+:mod:`eyels.train.seg_train`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from omegaconf import DictConfig  # noqa: E402
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="seg")
 def main(cfg: DictConfig) -> None:
-    from eyels.perception.seg_train import run
+    from eyels.train.seg_train import run
 
     out_dir = cfg.out_dir if cfg.get("out_dir") else HydraConfig.get().runtime.output_dir
     run(cfg, out_dir)

@@ -1,5 +1,5 @@
 # Oracle perception: the Observation from the scene's exact projections (the paper's simulator).
-_target_: eyels.perception.oracle.OraclePerception
+_target_: eyels.sim.oracle.OraclePerception
 trocar: given             # given (hand-marked) | estimated (least squares from probing lines, paper §II-A)
 occlusion: true           # hide the shadow tip when the cannula capsule is in front of it
 shadow_dir_back_mm: 0.5   # shadow direction from the shadow of the point this far back along the shaft

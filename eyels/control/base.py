@@ -7,8 +7,8 @@ from typing import Any, Protocol
 
 from eyels import geometry as g
 from eyels.config_keys import known_fields
-from eyels.control.command import Command
-from eyels.perception.observation import Observation
+from eyels.contracts import Command
+from eyels.contracts import Observation
 
 
 class ControlConfigError(ValueError):

@@ -46,8 +46,9 @@ import numpy as np
 from eyels import geometry as g
 from eyels.control import rcm
 from eyels.control.base import ControlConfigError, check, config_from_mapping, scale_px
-from eyels.control.command import Command
-from eyels.perception.observation import Observation, marks_retinal, without_stub_shadow
+from eyels.contracts import Command
+from eyels.contracts import Observation
+from eyels.perception.observation import marks_retinal, without_stub_shadow
 
 TIP_SOURCES = ("triangulate", "kinematics", "auto")
 

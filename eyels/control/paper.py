@@ -40,9 +40,9 @@ from functools import lru_cache
 
 from eyels.control.base import check, config_from_mapping, scale_px
 from eyels.control.base import fast_replace as replace
-from eyels.control.command import Command
+from eyels.contracts import Command
 from eyels.geometry import segment_points_distance
-from eyels.perception.observation import Observation
+from eyels.contracts import Observation
 
 #: Image rows grow with −y (DESIGN §2), so the frame is a mirrored top view: a positive azimuth step
 #: (counter-clockwise seen from +z) turns the cannula's image clockwise. With the image cross product

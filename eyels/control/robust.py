@@ -49,11 +49,14 @@ from typing import Any
 import numpy as np
 
 from eyels.control.base import ControlConfigError, scale_px
-from eyels.control.command import HOLD, Command
+from eyels.control.servo import hidden_below_px
+from eyels.contracts import HOLD, Command
 from eyels.geometry import fov_rim_distance
-from eyels.light import (LightControlConfig, approach_room, light_control_config_from, light_sine, shadow_rim_room,
-                         shadow_separation)
-from eyels.perception.observation import Observation, marks_retinal, without_stub_shadow
+from eyels.control.light import (LightControlConfig, approach_room, light_control_config_from, light_sine,
+                                 shadow_rim_room, shadow_separation)
+from eyels.contracts import Observation
+from eyels.perception.noisy import NOISE_KEYS
+from eyels.perception.observation import marks_retinal, without_stub_shadow
 from eyels.perception.temporal import (FilterState, TemporalConfig, filter_observation, record_command,
                                        temporal_config_from)
 
@@ -188,8 +191,6 @@ def resolve_auto(controller_cfg: dict, perception_cfg: Mapping | None) -> dict:
     rb = dict(rb)
     p = dict(perception_cfg or {})
     oracle = str(p.get("_target_", "")).endswith("OraclePerception")
-    from eyels.perception.noisy import NOISE_KEYS
-
     exact = oracle and not any(float(p.get(k) or 0.0) != 0.0 for k in NOISE_KEYS)
     if rb.get("enabled", "auto") == "auto":
         rb["enabled"] = str((rb.get("light_control") or {}).get("mode", "off")) == "auto" or not oracle
@@ -232,8 +233,6 @@ def needs_shadow(inner, memory, obs: Observation, seen: bool) -> bool:
         if not memory.shadow_seen or memory.phase in ("endgame", "arrive", "probe", "enable_shadow") or memory.near_end:
             return False
         if memory.last_gap is not None and obs.cannula_visible:
-            from eyels.control.servo import hidden_below_px
-
             tip = np.asarray(obs.tip, float)
             u = tip - np.asarray(obs.light_tip, float)
             n = float(np.hypot(*u))
@@ -560,52 +559,23 @@ class RobustController:
             return self._emit(mem, Command(d_r_mm=-lc.retract_step_mm, phase="light_retract"))
         return self._emit(replace(mem, degenerate_frames=0), Command(abort=why, phase="lost"))
 
-    # ------------------------------------------------------------------ light control (called by the closed loop)
-    def recover(self, cmd: Command, mem: RobustMemory, scene, robot, perception,
-                rng: np.random.Generator) -> tuple[Any, RobustMemory] | None:
-        """After a ``degenerate light`` abort with ``light_control=auto``: move the light probe, re-take
-        the hand marks (``perception.reset`` on the new scene) and restart the inner controller.
-
-        Returns (new scene, new memory), or None to let the abort stand (light control off, moves
-        used up, another reason, an inner controller calibrated to the light position — ``metric``,
-        or one with ``uses_light_position`` —, no separable light placement found, or — mid-approach —
-        an inner controller that would descend blindly until a shadow shows while none is visible yet).
-        """
+    # ------------------------------------------------------------------ light control (asked of the closed loop)
+    def light_request(self, cmd: Command, mem: RobustMemory) -> str | None:
+        """Does this abort ask for the light probe to move: ``"reposition"`` (a degenerate light, with
+        ``light_control=auto`` and moves left), ``"room"`` (no approach room at the first frame), or None?
+        Never for an inner controller calibrated to the light's position (``metric``)."""
         lc = self.cfg.light
         cramped = bool(cmd.abort) and cmd.abort.startswith(CRAMPED)
         if not cramped and (lc.mode != "auto" or not cmd.abort or DEGENERATE not in cmd.abort
                             or mem.light_moves >= lc.max_moves):
             return None
         if not self._moves_light():
-            return None  # a controller calibrated to the light's position (metric) must not have it moved
-        from eyels import geometry as g
-        from eyels.light import make_room, reposition
-
-        r, az, polar = robot.joints()
-        here = scene.with_pose(g.Pose(r, az, polar))
-        trocar_est = getattr(perception, "trocar_override", None)
-        tip = mem.last_tip if mem.last_tip is not None else g.project(here.camera, here.tip)
-        move = (make_room if cramped else reposition)(here, tip, lc, trocar_px=trocar_est)
-        if move is None:
-            # no walk makes room: the light stays and the episode goes on as it was (a degenerate light: it stops)
-            return (scene, replace(mem, room_tried=True)) if cramped else None
-        new_scene = replace(scene, light=move.scene.light)
-        perception.reset(new_scene, rng)
-        if trocar_est is not None:
-            perception.set_trocar(trocar_est)
-        obs = perception.observe(new_scene.with_pose(g.Pose(r, az, polar)), rng)
-        if obs.joints is None:
-            obs = replace(obs, joints=(r, az, polar))
-        fresh = self.init_memory(obs)
-        if mem.frames > 1 and not obs.shadow_visible and waits_for_shadow(self.inner, fresh.inner):
-            # mid-approach (the tip may be low) and a controller that descends until the shadow shows
-            # (the paper's enabling shadow): without a visible shadow now that descent is blind — stop instead
-            perception.reset(scene, rng)
-            if trocar_est is not None:
-                perception.set_trocar(trocar_est)
             return None
-        return new_scene, replace(fresh, light_moves=mem.light_moves + 1, light_steps=mem.light_steps + move.steps,
-                                  rejections=mem.rejections)
+        return "room" if cramped else "reposition"
+
+    def waits_for_shadow(self, mem: RobustMemory) -> bool:
+        """Is the inner controller moving blindly until a shadow shows (:func:`waits_for_shadow`)?"""
+        return waits_for_shadow(self.inner, mem.inner)
 
 
 __all__ = ["CRAMPED", "DEGENERATE", "DegenerateConfig", "RobustConfig", "RobustController", "RobustMemory",

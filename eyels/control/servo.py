@@ -155,9 +155,10 @@ import numpy as np
 
 from eyels.control import depth, jacobian, projective, rcm
 from eyels.control.base import check, config_from_mapping, scale_px
-from eyels.control.command import Command
+from eyels.contracts import Command
 from eyels.geometry import ray_exit_distance, unit_2d
-from eyels.perception.observation import Observation, marks_retinal, without_stub_shadow
+from eyels.contracts import Observation
+from eyels.perception.observation import marks_retinal, without_stub_shadow
 
 
 @dataclass(frozen=True)

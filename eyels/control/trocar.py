@@ -2,7 +2,8 @@
 
 Every cannula line passes through the RCM in 3-D, so every image of it passes through the image of
 the RCM: the point nearest (in the least-squares sense) to ≥ 3 lines at different azimuths is the
-trocar. :func:`probe_trocar` is the short routine that collects those lines at an episode's start.
+trocar. The closed loop's probing routine (:func:`eyels.runner.run_episode`, ``perception.trocar=estimated``)
+turns the cannula through :func:`probe_offsets` at an episode's start and fits the lines it saw.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from eyels.control.command import Command
 
 
 class TrocarEstimateError(ValueError):
@@ -57,32 +57,9 @@ def probe_offsets(span_deg: float, step_deg: float) -> list[float]:
     return [step_deg] * k + [-step_deg] * (2 * k) + [step_deg] * k
 
 
-def probe_trocar(robot, observe, span_deg: float = 1.0, step_deg: float = 0.5):
-    """Turn the cannula ±``span_deg`` in azimuth, collect its image lines, fit the trocar.
-
-    ``robot`` implements :class:`eyels.robot.RobotInterface`; ``observe()`` returns the current
-    :class:`~eyels.perception.observation.Observation`. Returns ``(estimate_px, n_steps, n_lines)``.
-    Frames where the cannula is not visible are skipped; the robot ends where it started (up to its
-    noise and backlash).
-    """
-    pts, dirs = [], []
-
-    def grab():
-        obs = observe()
-        if obs.cannula_visible:
-            pts.append((float(obs.tip[0]), float(obs.tip[1])))
-            dirs.append((float(obs.tip_dir[0]), float(obs.tip_dir[1])))
-
-    grab()
-    steps = probe_offsets(span_deg, step_deg)
-    for i, dh in enumerate(steps):
-        robot.move(Command(d_azimuth_deg=dh, phase="probe"))
-        if i < len(steps) - 1:  # the last step returns to the start azimuth, already sampled
-            grab()
-    # distinct lines only: identical directions add nothing but weight
+def unique_lines(points: Sequence, directions: Sequence) -> tuple[list, list]:
+    """The distinct lines among (point, direction) pairs: identical ones add nothing to a fit but weight."""
     uniq = {}
-    for p, dd in zip(pts, dirs):
+    for p, dd in zip(points, directions):
         uniq.setdefault((round(math.atan2(dd[1], dd[0]), 9), round(p[0], 6), round(p[1], 6)), (p, dd))
-    P = [v[0] for v in uniq.values()]
-    D = [v[1] for v in uniq.values()]
-    return fit_trocar(P, D), len(steps), len(P)
+    return [v[0] for v in uniq.values()], [v[1] for v in uniq.values()]

@@ -1,5 +1,5 @@
 """Perception: frames (or the scene's exact projections) → :class:`Observation`."""
 
-from eyels.perception.observation import Observation
+from eyels.contracts import Observation
 
 __all__ = ["Observation"]

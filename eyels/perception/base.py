@@ -1,4 +1,4 @@
-"""The perception interface shared by oracle and learned perception."""
+"""The perception interface shared by every perception: a frame, joint readings and hand marks in."""
 
 from __future__ import annotations
 
@@ -6,19 +6,17 @@ from typing import Protocol
 
 import numpy as np
 
-from eyels.perception.observation import Observation
-from eyels.scene import Scene
+from eyels.contracts import HandMarks, Joints, Observation, TaskSpec
 
 
 class Perception(Protocol):
-    """Turns the current simulated scene into an :class:`Observation` (image space only).
+    """Turns one frame into an :class:`~eyels.contracts.Observation` (image space only).
 
-    ``reset`` is called once per episode (hand marks are taken there); ``observe`` once per step
-    with the scene at the robot's current pose. Oracle perception projects the scene exactly;
-    learned perception renders a frame and reads it with the segmenter. Neither leaks 3-D truth
-    into the Observation.
+    ``reset`` is called at an episode's start and whenever the hand marks change (the light probe moved);
+    ``observe`` once per frame. Learned perception segments the frame; the oracle (on the simulator's side,
+    privileged) projects the environment's scene exactly and ignores the frame.
     """
 
-    def reset(self, scene: Scene, rng: np.random.Generator) -> None: ...
+    def reset(self, task: TaskSpec, marks: HandMarks | None = None, rng: np.random.Generator | None = None) -> None: ...
 
-    def observe(self, scene: Scene, rng: np.random.Generator) -> Observation: ...
+    def observe(self, frame: np.ndarray | None, joints: Joints | None, marks: HandMarks) -> Observation: ...

@@ -68,8 +68,8 @@ import cv2
 import numpy as np
 
 from eyels.geometry import intersect_lines_2d
-from eyels.perception.marks import HandMarks
-from eyels.perception.observation import Observation
+from eyels.contracts import HandMarks
+from eyels.contracts import Observation
 
 CANNULA, CANNULA_SHADOW, TARGET, TARGET_SHADOW = 1, 2, 3, 4
 

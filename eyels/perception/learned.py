@@ -1,9 +1,9 @@
-"""Learned perception: render the frame → segment it → masks → features → :class:`Observation`.
+"""Learned perception: a frame → segment it → masks → features → :class:`~eyels.contracts.Observation`.
 
 The cannula tip and direction and the shadow tip and direction come from the segmenter's masks
-(:mod:`eyels.perception.features`); the target, target shadow, light-probe tip and trocar stay hand
-marked (:func:`eyels.perception.marks.hand_marks`), as in the paper's model test. A tip the masks do
-not show is ``None`` ("not visible"), never a guess.
+(:mod:`eyels.perception.features`); the target, target shadow, light-probe tip and trocar are the hand
+marks passed in, as in the paper's model test. A tip the masks do not show is ``None`` ("not visible"),
+never a guess. An image goes in, never a scene.
 """
 
 from __future__ import annotations
@@ -15,18 +15,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from eyels import geometry as g
 from eyels.config_keys import known_fields
+from eyels.contracts import HandMarks, TaskSpec
 from eyels.perception.features import (CANNULA_SHADOW, TARGET, FeatureConfig, box_components,
                                        claim_for_cannula_shadow, extract_features, observation_from_features,
                                        target_shadow_region)
-from eyels.perception.marks import hand_marks
-from eyels.perception.observation import Observation, marks_retinal
+from eyels.contracts import Observation
+from eyels.perception.observation import marks_retinal
 from eyels.perception.segmenter import Segmenter, SegmenterError, zoom_margin_px, zoom_net
 from eyels.perception.shadow_dir import RHO_RANGE, SectorMemory
-from eyels.scene import Scene
-
-TROCAR_MODES = ("given", "estimated")
 MASK_SOURCES = ("net", "truth")
 _ROOT = Path(__file__).resolve().parents[2]
 
@@ -50,11 +47,10 @@ class LearnedPerception:
     ``checkpoint``: the segmenter (``checkpoints/segmenter.pt``); ``backend``: 'torch' | 'onnx';
     ``threads``: CPU threads of the net; ``onnx_path``: where to cache the exported ONNX model (None: in
     memory); ``refine``: the fields of :class:`~eyels.perception.refine.RefineConfig` (None: off), the net's
-    probabilities refined against the frame's edges; ``trocar``: 'given' (hand-marked) | 'estimated' (the
-    closed loop probes and calls :meth:`set_trocar`); ``mark_error_px``: Gaussian hand-marking error;
-    ``features``: overrides of :class:`~eyels.perception.features.FeatureConfig`; ``render_cfg``: the renderer's settings (the
-    closed loop passes ``cfg.render``). ``masks``: 'net' (the segmenter's) | 'truth' (the renderer's exact
-    label mask: the mask → tip extraction alone, as if the segmenter were perfect; no checkpoint is loaded).
+    probabilities refined against the frame's edges;
+    ``features``: overrides of :class:`~eyels.perception.features.FeatureConfig`. ``masks``: 'net' (the segmenter's) |
+    'truth' (the renderer's exact label mask, passed to :meth:`observe` by the closed loop: the mask → tip extraction
+    alone, as if the segmenter were perfect; a privileged ablation; no checkpoint is loaded).
     ``static_target_shadow``: the target shadow's region is taken from the first frame after the marks
     (its component at the marked point); later target-shadow pixels outside it that touch the cannula
     shadow are cannula shadow (:func:`~eyels.perception.features.claim_for_cannula_shadow`), and the
@@ -82,26 +78,19 @@ class LearnedPerception:
     """
 
     def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 1,
-                 onnx_path: str | None = None, trocar: str = "given", mark_error_px: float = 0.0,
-                 probe_span_deg: float = 1.0, features: dict | None = None, render_cfg=None,
+                 onnx_path: str | None = None, features: dict | None = None,
                  masks: str = "net", static_target_shadow: bool = False, shadow_tip_bias_px: float = 0.0,
                  refine: dict | None = None, fast: bool = True, floating_features: dict | None = None,
                  shadow_dir_sector_rho: float = 0.0, zoom: bool = False, zoom_checkpoint: str | None = None,
                  **_ignored):
         if _ignored:
             raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
-                                         "backend, threads, onnx_path, trocar, mark_error_px, probe_span_deg, "
+                                         "backend, threads, onnx_path, "
                                          "features, floating_features, masks, static_target_shadow, "
                                          "shadow_tip_bias_px, refine, fast, shadow_dir_sector_rho, zoom, "
                                          "zoom_checkpoint")
         if masks not in MASK_SOURCES:
             raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
-        if trocar not in TROCAR_MODES:
-            raise LearnedPerceptionError(f"perception.trocar = {trocar!r}: allowed {list(TROCAR_MODES)}")
-        if not 0.0 <= float(mark_error_px) <= 50.0:
-            raise LearnedPerceptionError(f"perception.mark_error_px = {mark_error_px}: allowed [0, 50] px")
-        if not 0.0 < float(probe_span_deg) <= 10.0:
-            raise LearnedPerceptionError(f"perception.probe_span_deg = {probe_span_deg}: allowed (0, 10] deg")
         if not -20.0 <= float(shadow_tip_bias_px) <= 20.0:
             raise LearnedPerceptionError(f"perception.shadow_tip_bias_px = {shadow_tip_bias_px}: allowed [-20, 20] px "
                                          "at 1024 (the segmenter's along_median from train/seg.py mode=eval)")
@@ -112,17 +101,10 @@ class LearnedPerception:
         self.fcfg = FeatureConfig(**d).validate()
         fd, _ = known_fields(FeatureConfig, floating_features, "perception.floating_features", LearnedPerceptionError)
         self.fcfg_floating = replace(self.fcfg, **fd).validate()
-        from eyels.render import Renderer, render_config_from
-
-        self.renderer = Renderer(render_config_from(render_cfg))
         self.masks = masks
         self.segmenter = None if masks == "truth" else Segmenter(resolve_checkpoint(checkpoint), backend=backend,
                                                                  threads=int(threads), onnx_path=onnx_path,
                                                                  refine=refine, fast=bool(fast))
-        self.trocar = trocar
-        self.mark_error_px = float(mark_error_px)
-        self.probe_span_deg = float(probe_span_deg)
-        self.trocar_override: np.ndarray | None = None
         self.static_target_shadow = bool(static_target_shadow)
         self.shadow_tip_bias_px = float(shadow_tip_bias_px)
         self._ts_region: np.ndarray | None = None  # static_target_shadow: dilated region, once taken
@@ -135,48 +117,38 @@ class LearnedPerception:
                                            "perception.zoom_checkpoint", backend=backend, threads=int(threads),
                                            fast=bool(fast))
         self._sector: SectorMemory | None = None
-        self._marks = None
-        self._key = None
-        self.timings = {"render": 0.0, "segment": 0.0, "features": 0.0, "frames": 0}
+        self._fov = None
+        self.timings = {"segment": 0.0, "features": 0.0, "frames": 0}
 
-    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
-        """Take the hand marks (target, target shadow, light tip, trocar) and the field of view."""
-        self._marks = hand_marks(scene, rng if self.mark_error_px > 0 else None, self.mark_error_px)
-        self.trocar_override = None
-        cam = scene.camera
-        self._fov = (float(cam.center), float(cam.center), float(g.fov_radius_px(cam, scene.visible_radius,
-                                                                                  scene.eye_radius)))
-        self._key = (scene.camera, scene.light, scene.rcm, scene.target)
+    def reset(self, task: TaskSpec, marks: HandMarks | None = None, rng=None) -> None:
+        """A new episode, or new marks (the light moved): the field of view, and no per-episode state."""
+        v = task.view
+        self._fov = (float(v.fov_center[0]), float(v.fov_center[1]), float(v.fov_radius_px))
         self._ts_region, self._ts_taken = None, False
         self._sector = SectorMemory(self.shadow_dir_sector_rho) if self.shadow_dir_sector_rho > 0 else None
 
-    def set_trocar(self, trocar_px) -> None:
-        """Use ``trocar_px`` (e.g. a least-squares estimate) as the trocar from now on."""
-        self.trocar_override = np.array([float(trocar_px[0]), float(trocar_px[1])])
-
-    def observe(self, scene: Scene, rng: np.random.Generator) -> Observation:
-        """Render the frame at the scene's pose, segment it and read the tips off the masks."""
-        if self._key != (scene.camera, scene.light, scene.rcm, scene.target):
-            self.reset(scene, rng)
-        t0 = time.perf_counter()
-        frame = self.renderer.render(scene, rng)
+    def observe(self, frame: np.ndarray, joints, marks: HandMarks, labels: np.ndarray | None = None) -> Observation:
+        """Segment ``frame`` (uint8 H×W×3) and read the tips off the masks (``labels``: the exact label mask, with
+        ``masks=truth`` only)."""
+        if self._fov is None:
+            raise LearnedPerceptionError("LearnedPerception.observe before reset(task)")
+        if self.segmenter is None and labels is None:
+            raise LearnedPerceptionError("perception.masks=truth needs the exact labels passed to observe()")
+        size = int(frame.shape[0])
         t1 = time.perf_counter()
-        labels = frame.mask if self.segmenter is None else self.segmenter.predict(frame.image)
+        labels = labels if self.segmenter is None else self.segmenter.predict(frame)
         t2 = time.perf_counter()
-        marks = self._marks
-        if self.trocar_override is not None:
-            marks = replace(marks, trocar=self.trocar_override)
-        retinal = marks_retinal(marks.target, marks.target_shadow, scene.camera.size)
+        retinal = marks_retinal(marks.target, marks.target_shadow, size)
         fcfg = self.fcfg if retinal else self.fcfg_floating
         net_labels = labels
-        labels, feats = self._features(labels, marks, fcfg, scene.camera.size)
+        labels, feats = self._features(labels, marks, fcfg, size)
         if self.zoom and self.segmenter is not None and (feats.tip is not None or feats.shadow is not None):
             centres = [f.tip for f in (feats.tip, feats.shadow) if f is not None]
-            zoomed = self.zoom_segmenter.zoom_labels(frame.image, net_labels, centres, zoom_margin_px(scene.camera.size))
-            labels, feats = self._features(zoomed, marks, fcfg, scene.camera.size)
+            zoomed = self.zoom_segmenter.zoom_labels(frame, net_labels, centres, zoom_margin_px(size))
+            labels, feats = self._features(zoomed, marks, fcfg, size)
         gap = shadow_gap_px(labels, feats)
         if self.shadow_tip_bias_px and feats.shadow is not None and not feats.shadow.stub and not retinal:
-            b = self.shadow_tip_bias_px * scene.camera.size / 1024.0
+            b = self.shadow_tip_bias_px * size / 1024.0
             feats = replace(feats, shadow=replace(feats.shadow, tip=feats.shadow.tip - b * feats.shadow.direction))
         if self._sector is not None and feats.shadow is not None and feats.tip is not None:
             sh, tip = feats.shadow, feats.tip
@@ -184,11 +156,11 @@ class LearnedPerception:
             feats = replace(feats, shadow=replace(sh, direction=d))
         t3 = time.perf_counter()
         tm = self.timings
-        tm["render"] += t1 - t0
         tm["segment"] += t2 - t1
         tm["features"] += t3 - t2
         tm["frames"] += 1
-        return observation_from_features(feats, marks, scene.camera.size, shadow_gap_px=gap)
+        obs = observation_from_features(feats, marks, size, shadow_gap_px=gap)
+        return replace(obs, joints=joints) if joints is not None else obs
 
     def _features(self, labels: np.ndarray, marks, fcfg: FeatureConfig, size: int):
         """(labels as extracted from, features) of a frame's net labels with the options in use."""
@@ -241,38 +213,3 @@ def shadow_gap_px(labels: np.ndarray, feats, min_px: int = 20) -> float | None:
 
 
 __all__ = ["LearnedPerception", "LearnedPerceptionError", "SegmenterError", "resolve_checkpoint", "shadow_gap_px"]
-
-
-def _bench(argv: list[str] | None = None) -> None:
-    """``python -m eyels.perception.learned [--backend torch|onnx] [--steps N] [--threads T]``: per-step cost
-    of learned perception (render + segment + features) on one scene whose cannula advances step by step."""
-    import argparse
-    import json
-
-    from eyels.scene import SceneConfig, episode_rng, sample_scene
-
-    ap = argparse.ArgumentParser(description=_bench.__doc__)
-    ap.add_argument("--backend", default="torch", choices=["torch", "onnx"])
-    ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--checkpoint", default="checkpoints/segmenter.pt")
-    a = ap.parse_args(argv)
-    p = LearnedPerception(checkpoint=a.checkpoint, backend=a.backend, threads=a.threads)
-    rng = episode_rng(2024, 0)
-    scene = sample_scene(rng, SceneConfig())
-    p.reset(scene, rng)
-    p.observe(scene, rng)  # warm-up: texture, caches
-    p.timings = {k: 0.0 for k in p.timings}
-    t = time.perf_counter()
-    for k in range(a.steps):
-        scene = scene.with_pose(g.step_pose(scene.pose, d_r_mm=0.02))
-        p.observe(scene, rng)
-    wall = time.perf_counter() - t
-    n = p.timings["frames"]
-    out = {"backend": a.backend, "threads": a.threads, "steps": n, "steps_per_s": n / wall,
-           **{f"{k}_ms": 1000 * v / n for k, v in p.timings.items() if k != "frames"}}
-    print(json.dumps(out, indent=1))
-
-
-if __name__ == "__main__":
-    _bench()

@@ -28,8 +28,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from eyels.perception.observation import Observation
-from eyels.scene import Scene
+from eyels.contracts import HandMarks, Observation, TaskSpec
 
 #: the perception-config keys this wrapper owns (popped before the inner perception is built)
 NOISE_KEYS = ("noise_px", "drop_prob", "shadow_drop_prob", "dir_noise_deg")
@@ -70,15 +69,15 @@ class NoisyPerception:
             raise AttributeError(name)
         return getattr(self.inner, name)
 
-    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+    def reset(self, task: TaskSpec, marks: HandMarks | None = None, rng: np.random.Generator | None = None) -> None:
         """Reset the inner perception and spawn this episode's noise stream from ``rng``."""
-        self.inner.reset(scene, rng)
+        self.inner.reset(task, marks, rng)
         self._rng = rng.spawn(1)[0] if rng is not None else np.random.default_rng(0)
 
-    def observe(self, scene: Scene, rng: np.random.Generator | None = None) -> Observation:
+    def observe(self, frame, joints, marks: HandMarks, **kw) -> Observation:
         if self._rng is None:
-            raise NoisyPerceptionError("NoisyPerception.observe before reset: call reset(scene, rng) first")
-        return self.corrupt(self.inner.observe(scene, rng))
+            raise NoisyPerceptionError("NoisyPerception.observe before reset: call reset(task, marks, rng) first")
+        return self.corrupt(self.inner.observe(frame, joints, marks, **kw))
 
     def corrupt(self, obs: Observation) -> Observation:
         """The noisy version of ``obs`` (draws from this episode's noise stream)."""

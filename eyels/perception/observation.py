@@ -1,50 +1,13 @@
-"""The Observation: everything one frame tells the controller, in image pixels only.
-
-Perception (oracle or learned) fills the measured fields; the hand-marked fields (target, target
-shadow, light-probe tip, trocar) come from what a surgeon marks on the screen. A ``None`` means
-"not visible in this frame" — never a guess. Pixel coordinates are (col, row) floats, OpenCV's
-convention (DESIGN §2); they may lie outside the frame.
-"""
+"""Helpers on the :class:`~eyels.contracts.Observation` every perception fills and every controller reads."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 
 from eyels import geometry as g
-
-Px = np.ndarray  # shape (2,), (col, row) in pixels
-
-
-@dataclass(frozen=True)
-class Observation:
-    """Image-space measurements of one frame (pixels) plus the hand marks.
-
-    ``tip_dir`` / ``shadow_dir`` are unit image vectors pointing along the cannula (resp. its shadow)
-    towards its tip. ``joints`` are the robot's own joint readings (r mm, azimuth deg, polar deg)
-    when a controller is allowed to use them; never 3-D scene truth.
-    """
-
-    size: int
-    tip: Px | None
-    tip_dir: Px | None
-    shadow_tip: Px | None
-    shadow_dir: Px | None
-    target: Px
-    target_shadow: Px
-    light_tip: Px
-    trocar: Px
-    joints: tuple[float, float, float] | None = None
-    info: dict = field(default_factory=dict)
-
-    @property
-    def cannula_visible(self) -> bool:
-        return self.tip is not None and self.tip_dir is not None
-
-    @property
-    def shadow_visible(self) -> bool:
-        return self.shadow_tip is not None and self.shadow_dir is not None
+from eyels.contracts import Observation
 
 
 def marks_retinal(target, target_shadow, size: int, retinal_px: float = 1.0) -> bool:

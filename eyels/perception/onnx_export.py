@@ -14,6 +14,8 @@ from typing import BinaryIO
 
 import numpy as np
 import torch
+from eyels.io import write_bytes
+from eyels.perception.checkpoint import load_checkpoint, model_from_checkpoint
 
 OPSET = 17
 
@@ -66,8 +68,6 @@ def max_logit_diff(model: torch.nn.Module, onnx_bytes: bytes, input_size: int, n
 
 
 def main(argv: list[str] | None = None) -> None:
-    from eyels.io import write_bytes
-    from eyels.perception.segmenter import load_checkpoint, model_from_checkpoint
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("checkpoint")

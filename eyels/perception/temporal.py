@@ -45,7 +45,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from eyels import geometry as g
-from eyels.perception.observation import Observation
+from eyels.contracts import Observation
 from eyels.config_keys import known_fields
 
 

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from eyels import geometry as g
-from eyels.render import objects as ob
+import eyels.render.objects as ob
 from eyels.render.config import RenderConfig, RenderError, render_config_from
 from eyels.render.fundus import EXTENT_MM, fundus_texture, mean_colour
 from eyels.scene import Scene

@@ -3,7 +3,7 @@
 One eye (fixed texture and light) and varied cannula poses and targets, as in an episode or a
 dataset; the static layers are warmed up first (one frame), then ``n_frames`` are timed.
 
-    python -m eyels.render.bench --size 512 --frames 200
+    python -m eyels.studies.render_bench --size 512 --frames 200
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ import numpy as np
 from eyels.render.config import RenderConfig
 from eyels.render.renderer import Renderer
 from eyels.scene import SceneConfig, episode_rng
+from eyels.train.dataset import PoseSampling, sample_frame_scene
 
 
 def bench_scenes(size: int, n: int, seed: int = 0) -> list:
     """``n`` scenes of one eye (texture seed fixed) with dataset-like poses and Table II targets."""
-    from eyels.dataset import PoseSampling, sample_frame_scene
 
     cfg = SceneConfig(image_size=int(size))
     poses = PoseSampling()

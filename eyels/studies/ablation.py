@@ -5,7 +5,7 @@ By default every run is cut to the episode ids common to all runs (and to the fi
 them), and the targets of those episodes are checked to be the same in every run (``target_x/y/z``, mm),
 so an oracle run on 1926 targets and a learned run on 500 compare on the same 500 targets::
 
-    python -m eyels.ablation outputs/final_paper_oracle outputs/final_servo_oracle:servo [--episodes 500] \
+    python -m eyels.studies.ablation outputs/final_paper_oracle outputs/final_servo_oracle:servo [--episodes 500] \
         [--each-own] [--out docs/ablation.md]
 
 A ``DIR:LABEL`` argument overrides the row's label (default ``controller × perception`` from summary.json).
@@ -216,7 +216,7 @@ def _parse_run_arg(arg: str) -> tuple[str, str | None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m eyels.ablation", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m eyels.studies.ablation", description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", metavar="DIR[:LABEL]", help="closed-loop run folders (results.csv, summary.json)")
     p.add_argument("--episodes", type=int, default=None, metavar="N",
                    help="only the first N episode ids common to all runs (default: all common ids)")

@@ -21,6 +21,11 @@ import numpy as np
 from tqdm import tqdm
 
 from eyels.io import write_with
+from eyels.train.loop_frames import runs_key
+from eyels import geometry as g
+from eyels.render import Renderer, render_config_from
+from eyels.scene import episode_rng, sample_scene, scene_config_from
+from eyels.train.loop_frames import loop_scenes
 
 KEYPOINT_ORDER = ("cannula_tip", "cannula_shadow_tip", "target", "target_shadow", "light_tip", "trocar")
 CACHE_VERSION = 1
@@ -53,7 +58,7 @@ def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = 
     Rendered frames share a fundus texture in runs of ``frames_per_texture`` (a new texture costs
     ~0.3 s, a frame with a cached one ~12 ms); every run of a different seed has its own textures.
     The last ``loop_fraction`` of the rendered frames are scenes recorded from oracle closed-loop
-    approaches (``eyels.perception.loop_frames``; ``loop_runs`` None: its default runs), each with its
+    approaches (``eyels.train.loop_frames``; ``loop_runs`` None: its default runs), each with its
     own texture. ``rim_fraction`` of the other (random-pose) frames put the cannula's shadow tip on the
     field-of-view rim (:func:`sample_rim_pose`).
     """
@@ -72,7 +77,6 @@ def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = 
     if loop_fraction > 0.0:  # (0: the key of the frame sets made before this option)
         spec["loop"] = float(loop_fraction)
         if loop_runs is not None:  # (None: the key of the frame sets made before this option)
-            from eyels.perception.loop_frames import runs_key
 
             spec["loop_runs"] = runs_key(loop_runs)
     if rim_fraction > 0.0:  # (0: the key of the frame sets made before this option)
@@ -94,9 +98,6 @@ def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = 
 
 
 def _render_frames(spec: dict, progress: bool) -> FrameSet:
-    from eyels import geometry as g
-    from eyels.render import Renderer, render_config_from
-    from eyels.scene import episode_rng, sample_scene, scene_config_from
 
     scene_dict = spec["scene"] or {"image_size": spec["size"]}
     scfg = scene_config_from(scene_dict)
@@ -108,7 +109,6 @@ def _render_frames(spec: dict, progress: bool) -> FrameSet:
     n_loop = int(round(n * spec.get("loop", 0.0)))
     loop = []
     if n_loop:
-        from eyels.perception.loop_frames import loop_scenes
 
         runs = None if "loop_runs" not in spec else [ov for ov, _ in spec["loop_runs"]]
         loop = loop_scenes(spec["seed"], n_loop, scene_dict, progress=progress, runs=runs)
@@ -144,7 +144,6 @@ def sample_pose_variety(rng: np.random.Generator, scene, ray_fraction: float = 0
     approach runs: there the cannula's shadow tip meets the target's shadow, the hardest place to
     segment and the one the closed loop needs most. At least 0.15 mm above the retina.
     """
-    from eyels import geometry as g
 
     start = scene.tip
     tgt = np.asarray(scene.target.xyz, float)
@@ -170,7 +169,6 @@ def sample_rim_pose(rng: np.random.Generator, scene, inside_px: float = 24.0, ou
     the shadow's cap cut by the rim, which the paper's controller meets at the view's edge and which random
     poses seldom give. Tips are drawn as :func:`sample_pose_variety` does; after ``tries`` draws without
     one, the last draw (any pose) is returned."""
-    from eyels import geometry as g
 
     cam = scene.camera
     s = cam.size / 512.0

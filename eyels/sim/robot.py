@@ -1,7 +1,7 @@
 """The RCM robot: the small interface a real driver implements, and a simulated one.
 
 A cannula pose is (insertion r mm, azimuth deg, polar deg) about the fixed trocar (DESIGN §2). The
-simulated robot executes step :class:`~eyels.control.command.Command` s, clamps them to its joint
+simulated robot executes step :class:`~eyels.contracts.Command` s, clamps them to its joint
 limits, and can add actuation noise (relative, per executed step), backlash (dead band on direction
 reversal, per axis) and latency (a command takes effect ``latency_frames`` frames later).
 Plain floats on the hot path.
@@ -18,7 +18,7 @@ from typing import Protocol
 import numpy as np
 
 from eyels import geometry as g
-from eyels.control.command import Command
+from eyels.contracts import Command
 from eyels.config_keys import known_fields
 
 
@@ -178,12 +178,17 @@ class SimRobot:
                 self.rcm[2] - self.r * math.sin(ph))
 
     def move(self, command: Command) -> None:
+        """Execute a :class:`~eyels.contracts.Command`'s cannula step."""
+        self.move_joints(command.d_r_mm, command.d_polar_deg, command.d_azimuth_deg)
+
+    def move_joints(self, dr: float, dp: float, dh: float) -> None:
+        """Execute one step: Δr mm, Δpolar deg, Δazimuth deg (with noise, backlash, latency; clamped to the limits)."""
         if self._queue is not None:
-            self._queue.append(command)
-            command = self._queue.popleft()
-            if command is None:
+            self._queue.append((dr, dp, dh))
+            step = self._queue.popleft()
+            if step is None:
                 return
-        dr, dp, dh = command.d_r_mm, command.d_polar_deg, command.d_azimuth_deg
+            dr, dp, dh = step
         if dr == 0.0 and dp == 0.0 and dh == 0.0:
             return
         if self.noise_frac > 0.0:

@@ -1,6 +1,6 @@
 """Robustness sweeps (issue 5 item 5): ``paper`` and ``servo`` under perturbed scenes, perception and robots.
 
-``python -m eyels.robustness --n 300 --out outputs/robustness --plot docs/img/robustness.png``
+``python -m eyels.studies.robustness --n 300 --out outputs/robustness --plot docs/img/robustness.png``
 
 runs, for each controller, the closed loop (:func:`eyels.closed_loop.run`, oracle perception) on the
 same benchmark targets (scenes 0..n−1 of ``eval=benchmark``) at every point of these axes:
@@ -39,6 +39,7 @@ from eyels import geometry as g
 from eyels.io import write_json, write_text
 from eyels.report import fmt as _f
 from eyels.scene import BENCHMARK_SEED, LightProbe, SceneConfig, episode_rng, sample_scene, sphere_point
+from eyels.closed_loop import compose_config, run
 
 #: light placements (mm) of the ``light`` axis; the first is the default scene's
 LIGHT_PLACEMENTS = ((1.0, 5.5, -1.0), (-2.0, 5.0, -1.0), (0.0, 3.0, 1.0), (4.0, 6.0, 0.0), (-1.0, 2.0, -3.0))
@@ -161,7 +162,6 @@ def point_dir(out: Path, p: Point, controller: str) -> Path:
 
 def run_point(p: Point, controller: str, n: int, out: Path, n_jobs: int = 1, force: bool = False) -> dict:
     """Run (or read back) one point for one controller; returns its table row."""
-    from eyels.closed_loop import compose_config, run
 
     d = point_dir(out, p, controller)
     if force or not (d / "summary.json").is_file():

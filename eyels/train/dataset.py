@@ -18,6 +18,15 @@ import numpy as np
 from eyels import geometry as g
 from eyels.render import objects as ob
 from eyels.scene import Scene, SceneConfig, SceneError, sample_scene
+from eyels.render.config import render_config_from
+from eyels.scene import scene_config_from
+from eyels.scene import episode_rng
+from eyels.io import write_with
+import eyels
+from eyels.io import write_json, write_text
+from eyels.render import CLASS_NAMES, KEYPOINT_NAMES, Renderer, frame_meta
+from eyels.render import CLASS_NAMES
+from eyels.geometry import Camera, project, shadow_point, tip_position, Pose
 
 
 @dataclass
@@ -142,8 +151,6 @@ class GenerateSpec:
 
 def spec_from(cfg) -> GenerateSpec:
     """Validate a generation config; a wrong value fails here, naming the field and its range."""
-    from eyels.render.config import render_config_from
-    from eyels.scene import scene_config_from
 
     d = _plain(cfg)
     known = {"num_frames", "image_size", "seed", "out_dir", "scene", "render", "poses", "num_textures",
@@ -204,7 +211,6 @@ def frame_texture_seed(seed: int, k: int, num_textures: int) -> int | None:
 
 def render_frame(spec: GenerateSpec, renderer, k: int):
     """Scene and frame number k of a dataset (frame k uses ``episode_rng(seed, k)`` for both)."""
-    from eyels.scene import episode_rng
 
     rng = episode_rng(spec.seed, k)
     sc = sample_frame_scene(rng, spec.scene, spec.poses, texture_seed=frame_texture_seed(spec.seed, k,
@@ -215,7 +221,6 @@ def render_frame(spec: GenerateSpec, renderer, k: int):
 def _write_png(path: Path, img: np.ndarray) -> None:
     import cv2
 
-    from eyels.io import write_with
 
     def w(tmp):
         if not cv2.imwrite(str(tmp), img):
@@ -277,9 +282,6 @@ def generate(cfg) -> Path:
     import cv2
     from tqdm import tqdm
 
-    import eyels
-    from eyels.io import write_json, write_text
-    from eyels.render import CLASS_NAMES, KEYPOINT_NAMES, Renderer, frame_meta
 
     spec = spec_from(cfg)
     out = spec.out_dir
@@ -309,7 +311,7 @@ def generate(cfg) -> Path:
         "image_size": spec.image_size,
         "classes": list(CLASS_NAMES),
         "keypoints": list(KEYPOINT_NAMES),
-        "rng": "frame k: rng = eyels.scene.episode_rng(seed, k); scene = eyels.dataset.sample_frame_scene(rng, ...)"
+        "rng": "frame k: rng = eyels.scene.episode_rng(seed, k); scene = eyels.train.dataset.sample_frame_scene(rng, ...)"
                "; frame = Renderer(render).render(scene, rng)",
         "config": spec.raw,
         "scene_config": asdict(spec.scene),
@@ -346,8 +348,6 @@ def export(out: Path, num_frames: int, val_fraction: float = 0.1, seed: int = 0)
     """Assemble ``meta.jsonl``, ``coco.json``, the YOLO split lists and ``dataset.yaml`` from the frames."""
     import cv2
 
-    from eyels.io import write_json, write_text
-    from eyels.render import CLASS_NAMES
 
     recs = [json.loads((out / _names(k)["meta"]).read_text()) for k in range(num_frames)]
     write_text(out / "meta.jsonl", "".join(json.dumps(r) + "\n" for r in recs))
@@ -394,7 +394,6 @@ def load_meta(folder: str | Path) -> list[dict]:
 def keypoint_errors(rec: dict) -> dict[str, float]:
     """Distance (px) between each recorded keypoint and the one recomputed from the recorded scene,
     independently of the renderer: exact projections of tip, shadow(tip), target, its shadow, light, trocar."""
-    from eyels.geometry import Camera, project, shadow_point, tip_position, Pose
 
     cam = Camera(**rec["camera"])
     L = np.asarray(rec["light"], float)

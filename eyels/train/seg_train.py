@@ -28,11 +28,14 @@ from eyels.io import write_json, write_text, write_with
 from eyels.config_keys import known_fields
 from eyels.perception.features import FeatureConfig, extract_features
 from eyels.perception.model import CLASS_NAMES, NUM_CLASSES, build_model, count_parameters
-from eyels.perception.seg_data import CACHE_VERSION, KEYPOINT_ORDER, FrameSet, build_augment, frame_set
-from eyels.perception.seg_metrics import SegMetrics, keypoint_summary
+from eyels.train.seg_data import CACHE_VERSION, KEYPOINT_ORDER, FrameSet, build_augment, frame_set
+from eyels.train.seg_metrics import SegMetrics, keypoint_summary
 from eyels.perception.refine import refined_logits
-from eyels.perception.segmenter import (Segmenter, library_versions, measure_fps, preprocess, refine_config,
-                                        save_checkpoint, upsample_logits, zoom_net, zoom_windows)
+from eyels.perception.segmenter import Segmenter, measure_fps, preprocess, refine_config, upsample_logits, zoom_net, zoom_windows
+from eyels.perception.checkpoint import library_versions, save_checkpoint
+from eyels.perception.learned import resolve_checkpoint
+from eyels.perception.checkpoint import load_checkpoint
+from eyels.resume import checkpoint_digest
 
 TIP, SHADOW_TIP, TROCAR = KEYPOINT_ORDER.index("cannula_tip"), KEYPOINT_ORDER.index("cannula_shadow_tip"), \
     KEYPOINT_ORDER.index("trocar")
@@ -222,9 +225,6 @@ def _init_weights(model: torch.nn.Module, init, model_cfg: dict, size: int) -> d
     have the configured model and input size. Returns {path, sha1} of the file (None: random init)."""
     if init in (None, ""):
         return None
-    from eyels.perception.learned import resolve_checkpoint
-    from eyels.perception.segmenter import load_checkpoint
-    from eyels.resume import checkpoint_digest
 
     path = resolve_checkpoint(str(init))
     if not Path(path).is_file():
@@ -515,7 +515,6 @@ def evaluate_checkpoint(cfg: DictConfig, out_dir: str | Path) -> dict:
 def _card_with_eval(ckpt: Path, m: dict, cfg: DictConfig) -> None:
     """Rewrite the checkpoint's model card with these held-out figures as its headline, keeping its
     hand-written notes block (:func:`card_notes`)."""
-    from eyels.perception.segmenter import load_checkpoint
 
     card = ckpt.with_suffix(".md")
     notes = card_notes(card.read_text()) if card.is_file() else ""

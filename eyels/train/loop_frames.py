@@ -20,6 +20,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from eyels.closed_loop import compose_config
+from eyels.control.registry import make_controller
+from eyels.perception.learned import resolve_checkpoint
+from eyels.resume import checkpoint_digest
+from eyels.runner import build_env, build_perception, episode_options, make_payload, run_episode
+from eyels.scene import sample_scene, scene_config_from
 
 #: the closed-loop configs whose approaches are recorded (compose overrides), taken in turn per episode
 LOOP_RUNS: tuple[tuple[str, ...], ...] = (
@@ -46,12 +55,6 @@ def _runs(runs: Sequence[Sequence[str]] | None) -> tuple[tuple[str, ...], ...]:
 def runs_key(runs: Sequence[Sequence[str]] | None) -> list:
     """What identifies the recorded runs' frames: their overrides, and the sha1 of the segmenter
     checkpoint of every run with learned perception (its frames follow that net's errors)."""
-    from omegaconf import OmegaConf
-
-    from eyels.closed_loop import compose_config
-    from eyels.perception.learned import resolve_checkpoint
-    from eyels.resume import checkpoint_digest
-
     key = []
     for ov in _runs(runs):
         per = OmegaConf.to_container(compose_config(list(ov)).perception, resolve=True)
@@ -65,23 +68,24 @@ def runs_key(runs: Sequence[Sequence[str]] | None) -> list:
 
 
 class _Recorder:
-    """Wraps a perception and keeps every scene it is asked to observe (the robot's pose, the light)."""
+    """Wraps a perception and keeps the environment's scene at every frame it observes (the robot's pose, the
+    light): training data, read from the simulator's truth."""
 
-    def __init__(self, inner):
-        self.inner = inner
+    def __init__(self, inner, env):
+        self.inner, self.env = inner, env
         self.scenes: list = []
 
-    def __getattr__(self, name):  # reset, renderer, ...: the inner perception's
+    def __getattr__(self, name):  # reset, privileged, bind, ...: the inner perception's
+        if name in ("inner", "env"):
+            raise AttributeError(name)
         return getattr(self.inner, name)
 
-    def observe(self, scene, rng=None):
-        self.scenes.append(scene)
-        return self.inner.observe(scene, rng)
+    def observe(self, frame, joints, marks, **kw):
+        self.scenes.append(self.env.truth())
+        return self.inner.observe(frame, joints, marks, **kw)
 
 
 def _payloads(scene_cfg: dict | None, max_steps: int, runs=None) -> list[dict]:
-    from eyels.closed_loop import compose_config, make_payload
-
     out = []
     for ov in _runs(runs):
         payload, _ = make_payload(compose_config(list(ov)))
@@ -110,32 +114,27 @@ def loop_scenes(seed: int, n_frames: int, scene_cfg: dict | None = None, per_epi
                 max_steps: int = 600, progress: bool = True, runs: Sequence[Sequence[str]] | None = None) -> list:
     """``n_frames`` scenes recorded from closed-loop episodes of ``runs`` (None: ``LOOP_RUNS``) in turn.
 
-    Episode e's scene and run noise come from ``SeedSequence([seed, e, 11])``, a stream no benchmark
-    or dataset uses, so the same seed gives the same scenes. ``max_steps`` caps an episode (stuck
-    ones otherwise repeat the same cycle for 1500 frames).
+    Episode e's scene comes from ``SeedSequence([seed, e, 11])``, a stream no benchmark or dataset uses, and its
+    run noise from ``run_rng(seed, e)``, so the same seed gives the same scenes. ``max_steps`` caps an episode
+    (stuck ones otherwise repeat the same cycle for 1500 frames).
     """
-    from tqdm import tqdm
-
-    from eyels.closed_loop import EpisodeConfig, build_perception, run_episode
-    from eyels.control import make_controller
-    from eyels.robot import robot_config_from
-    from eyels.scene import sample_scene, scene_config_from
-
     if n_frames <= 0:
         return []
     payloads = _payloads(scene_cfg, max_steps, runs)
-    parts = [(make_controller(p["controller"]), build_perception(p["perception"], p["render"]),
-              EpisodeConfig(p["max_steps"], robot_config_from(p["robot"])), scene_config_from(p["scene"]))
-             for p in payloads]
+    parts = []
+    for p in payloads:
+        env = build_env(p)
+        parts.append((env, make_controller(p["controller"]), _Recorder(build_perception(p["perception"]), env),
+                      episode_options(p), scene_config_from(p["scene"])))
     out: list = []
     e = 0
     bar = tqdm(total=n_frames, desc="loop scenes", disable=not progress, leave=False)
     while len(out) < n_frames:
-        controller, perception, ep_cfg, scfg = parts[e % len(parts)]
+        env, controller, rec, options, scfg = parts[e % len(parts)]
         ss = np.random.SeedSequence([int(seed), e, 11])
-        scene_rng, run_rng, pick_rng = (np.random.default_rng(s) for s in ss.spawn(3))
-        rec = _Recorder(perception)
-        run_episode(sample_scene(scene_rng, scfg), controller, rec, ep_cfg, run_rng, episode=e)
+        scene_rng, _, pick_rng = (np.random.default_rng(s) for s in ss.spawn(3))
+        rec.scenes = []
+        run_episode(env, controller, rec, options, episode=e, seed=int(seed), scene=sample_scene(scene_rng, scfg))
         for i in pick_steps(len(rec.scenes), per_episode, tail, pick_rng)[: n_frames - len(out)]:
             out.append(rec.scenes[i])
             bar.update(1)

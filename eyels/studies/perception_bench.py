@@ -9,13 +9,16 @@ import numpy as np
 from eyels.perception.learned import LearnedPerception, resolve_checkpoint
 from eyels.perception.segmenter import Segmenter, measure_fps, preprocess
 from eyels.scene import SceneConfig, episode_rng, sample_scene
+from eyels.render import Renderer, RenderConfig
+from eyels.closed_loop import compose_config
+from eyels.control.registry import make_controller
+from eyels.runner import EpisodeOptions, run_episode
+from eyels.sim.env import EyeEnv, env_config_from
 
 DEFAULT_CHECKPOINT = "checkpoints/segmenter.pt"
 
 
 def _frame(seed: int = 0) -> np.ndarray:
-    from eyels.render import Renderer, RenderConfig
-
     scene = sample_scene(episode_rng(seed, 0), SceneConfig())
     return Renderer(RenderConfig()).render(scene, np.random.default_rng(seed)).image
 
@@ -38,24 +41,21 @@ def measure_inference(backend: str = "torch", threads: int = 2, n_frames: int = 
 def measure_learned_loop(n_steps: int = 300, threads: int = 2, controller: str = "paper",
                          checkpoint: str = DEFAULT_CHECKPOINT, refine: dict | None = None) -> dict:
     """Steps/s of the learned loop (render + segment [+ refine] + extract + decide + robot step) at 512 px."""
-    from eyels.closed_loop import EpisodeConfig, compose_config, run_episode
-    from eyels.control import make_controller
-    from eyels.robot import robot_config_from
-
     cfg = compose_config([f"controller={controller}"])
     ctrl = make_controller(dict(cfg.controller))
     perception = LearnedPerception(checkpoint=checkpoint, threads=threads, refine=refine)
-    ep_cfg = EpisodeConfig(max_steps=n_steps, robot=robot_config_from(dict(cfg.robot)))
+    env = EyeEnv(env_config_from(dict(cfg.scene), dict(cfg.render), dict(cfg.robot), max_steps=None,
+                                 light_probe=True, success_radius_mm=0.0))
     steps, k = 0, 0
     t0 = time.perf_counter()
     while steps < n_steps:
-        scene = sample_scene(episode_rng(0, k), SceneConfig())
-        res = run_episode(scene, ctrl, perception, ep_cfg, np.random.default_rng(k), episode=k)
+        res = run_episode(env, ctrl, perception, EpisodeOptions(max_steps=n_steps), episode=k, seed=0)
         steps += max(res.steps, 1)
         k += 1
     wall = time.perf_counter() - t0
     tm = perception.timings
     n = max(tm["frames"], 1)
-    breakdown = (f"per frame: render {1e3 * tm['render'] / n:.1f} ms, segment {1e3 * tm['segment'] / n:.1f} ms, "
-                 f"features {1e3 * tm['features'] / n:.1f} ms; {k} episodes")
+    other = wall - tm["segment"] - tm["features"]
+    breakdown = (f"per frame: segment {1e3 * tm['segment'] / n:.1f} ms, features {1e3 * tm['features'] / n:.1f} ms, "
+                 f"render + control + robot {1e3 * other / n:.1f} ms; {k} episodes")
     return {"steps": steps, "seconds": wall, "steps_per_s": tm["frames"] / wall, "breakdown": breakdown}

@@ -1,7 +1,7 @@
 """`make bench`: the slow measurements (render speed, closed-loop speed, segmenter speed) → BENCHMARKS.md.
 
 Each section is a function returning rows ``{"what", "value", "unit", "target", "ok"}``; a section that
-fails is reported as failed, never skipped silently. Run ``python -m eyels.bench --only render`` for one.
+fails is reported as failed, never skipped silently. Run ``python -m eyels.studies.bench --only render`` for one.
 """
 
 from __future__ import annotations
@@ -17,6 +17,9 @@ import traceback
 from collections.abc import Callable
 
 from eyels.io import write_json, write_text
+from eyels.studies.render_bench import measure
+from eyels.closed_loop import benchmark
+from eyels.studies.perception_bench import measure_inference, measure_learned_loop
 
 Row = dict
 
@@ -48,7 +51,6 @@ def _row(what: str, value: float, unit: str, target: float | None = None, higher
 
 def bench_render() -> list[Row]:
     """Rendering with labels, one core (issue 2: ≥ 60 fps at 512 px, ≥ 15 fps at 1024 px)."""
-    from eyels.render.bench import measure
 
     rows = []
     for size, n, target in ((512, 300, 60.0), (1024, 80, 15.0)):
@@ -60,7 +62,6 @@ def bench_render() -> list[Row]:
 
 def bench_closed_loop() -> list[Row]:
     """The full 1926-target oracle run with the paper's controller on 2 cores (issue 3: ≤ 5 min)."""
-    from eyels.closed_loop import benchmark
 
     m = benchmark(n_targets=1926, n_jobs=2)
     return [
@@ -72,7 +73,6 @@ def bench_closed_loop() -> list[Row]:
 
 def bench_segmenter() -> list[Row]:
     """Segmenter inference (torch and ONNX Runtime) and the whole learned-loop step (issue 4)."""
-    from eyels.perception.bench import measure_inference, measure_learned_loop
 
     by_backend = {b: measure_inference(backend=b, threads=2, n_frames=200) for b in ("torch", "onnx")}
     rows = [_row(f"segmenter inference ({b}), input {m['input_size']} px, 2 threads", m["fps"], "frames/s", 100.0)
@@ -106,7 +106,7 @@ def _fmt(v) -> str:
 def render_markdown(results: dict[str, dict]) -> str:
     """BENCHMARKS.md from the per-section records (each keeps its own command, date and machine)."""
     lines = ["# Benchmarks", "",
-             "Slow measurements, not tests: `make bench` reruns them all; `python -m eyels.bench --only SECTION` one.",
+             "Slow measurements, not tests: `make bench` reruns them all; `python -m eyels.studies.bench --only SECTION` one.",
              "Each section records the command, the date (UTC) and the machine it ran on.", ""]
     for name, rec in results.items():
         load = f"; 1-min load average {rec['load']:.1f} at its start" if "load" in rec else ""
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[bench] {name} …", flush=True)
         started = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
         t0 = time.perf_counter()
-        rec = {"command": f"python -m eyels.bench --only {name}", "started": started, "machine": machine,
+        rec = {"command": f"python -m eyels.studies.bench --only {name}", "started": started, "machine": machine,
                "rows": [], "error": None, "load": os.getloadavg()[0]}
         try:
             rec["rows"] = SECTIONS[name]()

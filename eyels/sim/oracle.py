@@ -1,4 +1,7 @@
-"""Oracle perception: the Observation built from the scene's exact projections (the paper's simulator).
+"""Oracle perception (privileged): the Observation built from the scene's exact projections (the paper's simulator).
+
+It lives on the simulator's side of the boundary and reads the 3-D truth from the environment explicitly
+(:meth:`eyels.sim.env.EyeEnv.truth`): for oracle ablations only. Every other perception reads frames.
 
 - cannula: tip = project(tip); tip_dir = image direction of the shaft towards the tip; visible while
   the tip's image lies inside the circular field of view.
@@ -6,11 +9,9 @@
   shadow curve at its tip (from the shadow of the point ``shadow_dir_back_mm`` back along the shaft).
   Visible only if the shadow tip lies on the visible retina (x² + y² ≤ visible_radius²), inside the
   light cone and — with ``occlusion`` — its camera ray does not pass behind the cannula capsule.
-- hand marks (target, target shadow, light tip, trocar) from :func:`eyels.perception.marks.hand_marks`.
+- hand marks (target, target shadow, light tip, trocar): passed in, as the environment took them.
 
-Only pixels go into the Observation; the 3-D truth stays in the scene. ``trocar: estimated`` tells the
-closed loop to replace the hand-marked trocar by a least-squares estimate from a probing routine
-(:func:`eyels.control.trocar.probe_trocar`). Hot path in plain floats (≈ 10 µs per frame).
+Only pixels go into the Observation; the 3-D truth stays in the scene. Hot path in plain floats (≈ 10 µs per frame).
 """
 
 from __future__ import annotations
@@ -20,11 +21,8 @@ import math
 import numpy as np
 
 from eyels import geometry as g
-from eyels.perception.marks import hand_marks
-from eyels.perception.observation import Observation
-from eyels.scene import Scene
-
-TROCAR_MODES = ("given", "estimated")
+from eyels.contracts import HandMarks, Observation, TaskSpec
+from eyels.sim.marks import hand_marks
 
 
 class OraclePerceptionError(ValueError):
@@ -68,48 +66,43 @@ def segment_segment_distance_f(p0, p1, q0, q1) -> float:
 
 
 class OraclePerception:
-    """Exact image-space measurements of a scene (implements :class:`eyels.perception.base.Perception`).
+    """Exact image-space measurements of the environment's scene (privileged; see the module doc).
 
-    ``render_cfg`` is accepted so every perception is built the same way, and ignored.
-    ``mark_error_px`` adds Gaussian error to the hand marks (drawn once per episode at ``reset``).
+    :meth:`bind` gives it the environment whose truth it reads; ``observe`` ignores the frame.
     """
 
-    def __init__(self, trocar: str = "given", occlusion: bool = True, shadow_dir_back_mm: float = 0.5,
-                 tip_dir_back_mm: float = 1.0, mark_error_px: float = 0.0,
-                 cannula_radius_mm: float = g.CANNULA_RADIUS_MM, probe_span_deg: float = 1.0,
-                 render_cfg=None, **_ignored):
+    privileged = True
+
+    def __init__(self, occlusion: bool = True, shadow_dir_back_mm: float = 0.5, tip_dir_back_mm: float = 1.0,
+                 cannula_radius_mm: float = g.CANNULA_RADIUS_MM, **_ignored):
         if _ignored:
-            raise OraclePerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: trocar, "
-                                        "occlusion, shadow_dir_back_mm, tip_dir_back_mm, mark_error_px, "
-                                        "cannula_radius_mm, probe_span_deg")
-        if trocar not in TROCAR_MODES:
-            raise OraclePerceptionError(f"perception.trocar = {trocar!r}: allowed {list(TROCAR_MODES)}")
+            raise OraclePerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: occlusion, "
+                                        "shadow_dir_back_mm, tip_dir_back_mm, cannula_radius_mm")
         if not 0.0 < shadow_dir_back_mm <= 5.0:
             raise OraclePerceptionError(f"perception.shadow_dir_back_mm = {shadow_dir_back_mm}: allowed (0, 5] mm")
         if not 0.0 < tip_dir_back_mm <= 5.0:
             raise OraclePerceptionError(f"perception.tip_dir_back_mm = {tip_dir_back_mm}: allowed (0, 5] mm")
-        if not 0.0 <= mark_error_px <= 50.0:
-            raise OraclePerceptionError(f"perception.mark_error_px = {mark_error_px}: allowed [0, 50] px")
         if not 0.0 <= cannula_radius_mm <= 1.0:
             raise OraclePerceptionError(f"perception.cannula_radius_mm = {cannula_radius_mm}: allowed [0, 1] mm")
-        if not 0.0 < probe_span_deg <= 10.0:
-            raise OraclePerceptionError(f"perception.probe_span_deg = {probe_span_deg}: allowed (0, 10] deg")
-        self.trocar = trocar
         self.occlusion = bool(occlusion)
         self.shadow_dir_back_mm = float(shadow_dir_back_mm)
         self.tip_dir_back_mm = float(tip_dir_back_mm)
-        self.mark_error_px = float(mark_error_px)
         self.cannula_radius_mm = float(cannula_radius_mm)
-        self.probe_span_deg = float(probe_span_deg)
+        self._env = None
         self._scene_key = None
 
+    def bind(self, env) -> None:
+        """Read the truth of ``env`` (an :class:`~eyels.sim.env.EyeEnv`) from now on."""
+        self._env = env
+
     # ------------------------------------------------------------------ episode set-up
-    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
-        """Take the hand marks and cache the episode's constants (camera, light, trocar)."""
-        marks = hand_marks(scene, rng if self.mark_error_px > 0 else None, self.mark_error_px)
-        self._marks = tuple(np.array(m, dtype=float) for m in
-                            (marks.target, marks.target_shadow, marks.light_tip, marks.trocar))
-        self.trocar_override: np.ndarray | None = None
+    def reset(self, task: TaskSpec | None = None, marks: HandMarks | None = None, rng=None) -> None:
+        """Cache the episode's constants (camera, light, trocar) from the environment's scene."""
+        if self._env is None:
+            raise OraclePerceptionError("OraclePerception: bind(env) first (it reads the environment's truth)")
+        self._constants(self._env.truth())
+
+    def _constants(self, scene) -> None:
         cam = scene.camera
         self._cam = (float(cam.z_mm), float(cam.focal_px), float(cam.center), int(cam.size))
         self._fov2 = g.fov_radius_px(cam, scene.visible_radius, scene.eye_radius) ** 2
@@ -123,34 +116,28 @@ class OraclePerception:
         self._rcm = tuple(float(v) for v in scene.rcm)
         self._scene_key = (scene.camera, scene.light, scene.rcm, scene.target)
 
-    def set_trocar(self, trocar_px) -> None:
-        """Report ``trocar_px`` (e.g. a least-squares estimate) as the trocar from now on."""
-        self.trocar_override = np.array([float(trocar_px[0]), float(trocar_px[1])])
-
     # ------------------------------------------------------------------ per frame
     def _project(self, p) -> tuple[float, float]:
         zc, f, c, _ = self._cam
         depth = zc - p[2]
         return c + f * p[0] / depth, c - f * p[1] / depth
 
-    def observe(self, scene: Scene, rng: np.random.Generator | None = None) -> Observation:
-        """The Observation at ``scene``'s current cannula pose."""
+    def observe(self, frame, joints, marks: HandMarks) -> Observation:
+        """The Observation at the environment's current cannula pose (``frame`` is not read)."""
+        scene = self._env.truth()
         k = self._scene_key
         if k is None or not (scene.camera is k[0] and scene.light is k[1] and scene.rcm is k[2]
                              and scene.target is k[3]):
-            if k != (scene.camera, scene.light, scene.rcm, scene.target):
-                self.reset(scene, rng)  # a new episode's scene: take its marks (keeps a trocar estimate otherwise)
-            else:
-                self._scene_key = (scene.camera, scene.light, scene.rcm, scene.target)
+            self._constants(scene)
         pose = scene.pose
         th, ph = math.radians(pose.azimuth_deg), math.radians(pose.polar_deg)
         cp = math.cos(ph)
         u = (cp * math.cos(th), cp * math.sin(th), -math.sin(ph))
         rcm, r = self._rcm, pose.r_mm
         tip = (rcm[0] + r * u[0], rcm[1] + r * u[1], rcm[2] + r * u[2])
-        return self.observe_tip(tip, u)
+        return self.observe_tip(tip, u, marks, joints)
 
-    def observe_tip(self, tip, u) -> Observation:
+    def observe_tip(self, tip, u, marks: HandMarks, joints=None) -> Observation:
         """The Observation for a cannula tip (mm) with unit shaft direction ``u`` (trocar → tip)."""
         size = self._cam[3]
         c = self._cam[2]
@@ -178,12 +165,9 @@ class OraclePerception:
                 s_px, s_dir = np.array(sp), np.array((dx / n, dy / n))
             else:
                 reason = "degenerate"  # shaft points at the light: its shadow is a point
-        target, target_shadow, light_tip, trocar = self._marks
-        if self.trocar_override is not None:
-            trocar = self.trocar_override
         return Observation(size=size, tip=tip_px, tip_dir=tip_dir, shadow_tip=s_px, shadow_dir=s_dir,
-                           target=target, target_shadow=target_shadow, light_tip=light_tip, trocar=trocar,
-                           info={"shadow_hidden": reason} if reason else {})
+                           target=marks.target, target_shadow=marks.target_shadow, light_tip=marks.light_tip,
+                           trocar=marks.trocar, joints=joints, info={"shadow_hidden": reason} if reason else {})
 
     def _shadow_hidden(self, S, tip) -> str | None:
         """Why the shadow tip at S (mm) is not visible, or None when it is."""
@@ -197,3 +181,22 @@ class OraclePerception:
             if segment_segment_distance_f(cam, S, self._rcm, tip) <= self.cannula_radius_mm:
                 return "occluded by cannula"
         return None
+
+
+class _Fixed:
+    """A stand-in environment holding one scene (for :func:`observe_scene`)."""
+
+    def __init__(self, scene):
+        self.scene = scene
+
+    def truth(self):
+        return self.scene
+
+
+def observe_scene(scene, marks: HandMarks | None = None, joints=None, **oracle_kw) -> Observation:
+    """The oracle's Observation of ``scene`` at its pose, with ``marks`` (default: the exact hand marks) — for tests,
+    studies and figures (privileged, as the oracle is)."""
+    per = OraclePerception(**oracle_kw)
+    per.bind(_Fixed(scene))
+    per.reset()
+    return per.observe(None, joints, marks if marks is not None else hand_marks(scene))

@@ -1,0 +1,1 @@
+"""The segmenter's training side: dataset generation, training frames, training and evaluation."""
