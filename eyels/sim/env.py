@@ -79,8 +79,8 @@ class EnvConfig:
             "max_steps", self.max_steps, "an integer in [1, 1e6], or None")
         chk(math.isfinite(self.mark_error_px) and 0.0 <= self.mark_error_px <= 50.0, "mark_error_px",
             self.mark_error_px, "[0, 50] px")
-        chk(math.isfinite(self.success_radius_mm) and 0.0 <= self.success_radius_mm <= 5.0, "success_radius_mm",
-            self.success_radius_mm, "[0, 5] mm")
+        chk(math.isfinite(self.success_radius_mm) and 0.0 <= self.success_radius_mm <= 24.0, "success_radius_mm",
+            self.success_radius_mm, "[0, 24] mm")
         chk(math.isfinite(self.standoff_mm) and 0.0 <= self.standoff_mm <= 2.0, "standoff_mm", self.standoff_mm,
             "[0, 2] mm")
         for k in ("contact_penalty", "success_bonus"):
@@ -100,8 +100,14 @@ def _pose_tuple(p: g.Pose) -> tuple[float, float, float]:
     return p.r_mm, p.azimuth_deg, p.polar_deg
 
 
-def _px_box(shape=(2,)) -> spaces.Box:
-    return spaces.Box(-np.inf, np.inf, shape, np.float64)
+def _joint_box() -> spaces.Box:
+    """Joint readings (r mm, azimuth deg, polar deg): r within the eye's diameter, two turns of azimuth."""
+    return spaces.Box(np.array([0.0, -720.0, -90.0]), np.array([30.0, 720.0, 90.0]), dtype=np.float64)
+
+
+def _px_box(n: int) -> spaces.Box:
+    """A hand mark (col, row) px of an ``n``-px frame; marks may lie outside the frame."""
+    return spaces.Box(-4.0 * n, 5.0 * n, (2,), np.float64)
 
 
 class EyeEnv(gym.Env):
@@ -122,8 +128,8 @@ class EyeEnv(gym.Env):
         self.render_mode = render_mode
         self.cfg.scene.validate()
         n = int(self.cfg.scene.image_size)
-        obs = {"joints": _px_box((3,)), "light_joints": _px_box((3,)),
-               "marks": spaces.Dict({k: _px_box() for k in ("target", "target_shadow", "light_tip", "trocar")})}
+        obs = {"joints": _joint_box(), "light_joints": _joint_box(),
+               "marks": spaces.Dict({k: _px_box(n) for k in ("target", "target_shadow", "light_tip", "trocar")})}
         if self.cfg.frames:
             obs["frame"] = spaces.Box(0, 255, (n, n, 3), np.uint8)
         self.observation_space = spaces.Dict(obs)
