@@ -17,6 +17,7 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
+import eyels.configs  # noqa: E402,F401  (registers the scene/ and render/ defaults)
 from eyels.train.dataset import generate  # noqa: E402
 
 

@@ -18,7 +18,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 
-from eyels import plots, report
+from eyels import configs, plots, report  # noqa: F401  (configs: the structured defaults, registered on import)
 from eyels.runner import rerun_episode, run_config
 from eyels.scene import BENCHMARK_SIZE
 

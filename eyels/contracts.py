@@ -54,12 +54,13 @@ class ShadowQuality(str, enum.Enum):
 @dataclass(frozen=True)
 class HandMarks:
     """Hand-marked image points (col, row) px; they may lie outside the frame. A retinal target is one mark:
-    ``target_shadow`` is then ``target`` itself."""
+    ``target_shadow`` is then ``target`` itself. ``light_trocar``: the light probe's trocar (None: not marked)."""
 
     target: Px
     target_shadow: Px
     light_tip: Px
     trocar: Px
+    light_trocar: Px | None = None
 
 
 @dataclass(frozen=True)
@@ -73,11 +74,14 @@ class View:
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """What is fixed for an episode before the first motion: the target's kind as the surgeon states it, and the
-    view. Controllers read the kind from here, never from the marks."""
+    """What is fixed for an episode before the first motion: the target's kind as the surgeon states it, the view,
+    and the two robots' registration: the light probe's trocar in the cannula trocar's frame (mm; None: unknown),
+    which keeps the instruments apart from their joint readings. Controllers read the kind from here, never from the
+    marks."""
 
     kind: TargetKind
     view: View
+    light_trocar_mm: tuple[float, float, float] | None = None
 
     @property
     def retinal(self) -> bool:
@@ -90,7 +94,9 @@ class Observation:
 
     ``tip_dir`` / ``shadow_dir`` are unit image vectors pointing along the cannula (resp. its shadow) towards
     its tip. A ``None`` means "not visible in this frame", never a guess. ``joints`` are the cannula robot's own
-    readings (r mm, azimuth deg, polar deg), ``light_joints`` the light probe's; never 3-D scene truth.
+    readings (r mm, azimuth deg, polar deg), ``light_joints`` the light probe's; never 3-D scene truth. ``shadow_quality``: how the shadow tip was placed
+    (None: not said, a full fit when there is a tip); ``shadow_gap_px``: with the tip seen but no shadow tip, the
+    distance from the tip to the nearest shadow pixels (the masks' share of a shadow merged with the cannula).
     """
 
     size: int
@@ -104,6 +110,15 @@ class Observation:
     trocar: Px
     joints: Joints | None = None
     info: dict = field(default_factory=dict)
+    shadow_quality: ShadowQuality | None = None
+    shadow_gap_px: float | None = None
+    light_joints: Joints | None = None
+    light_trocar: Px | None = None
+
+    @property
+    def shadow_stub(self) -> bool:
+        """Is the shadow tip a stub (placed without its cap's full fit)?"""
+        return self.shadow_tip is not None and self.shadow_quality is not None and self.shadow_quality.stub
 
     @property
     def cannula_visible(self) -> bool:

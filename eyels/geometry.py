@@ -1,6 +1,6 @@
 """Pure geometry of the eye: sphere, rays, shadows, pinhole projection, RCM kinematics, triangulation.
 
-Conventions (DESIGN §2): millimetres; world origin at the eye centre, +z towards the microscope;
+Conventions (docs/ARCHITECTURE.md, Frames): millimetres; world origin at the eye centre, +z towards the microscope;
 the retina is the sphere |p| = radius; image pixels are (col, row) with integer values at pixel
 centres; column grows with +x, row grows with -y. Angles are radians inside this module; the
 ``deg``/``rad`` helpers are the one place that converts.
@@ -225,7 +225,7 @@ def segment_points_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.n
 
 
 def tip_clearance(tip: np.ndarray, radius: float = EYE_RADIUS_MM) -> float:
-    """``clearance`` = tip_z − retina_z(tip_x, tip_y), mm (DESIGN §3)."""
+    """``clearance`` = tip_z − retina_z(tip_x, tip_y), mm (docs/ARCHITECTURE.md, Metrics)."""
     tip = np.asarray(tip, dtype=float)
     return float(tip[2] - retina_z(tip[0], tip[1], radius))
 

@@ -1,4 +1,4 @@
-"""Summaries of a run's episodes (DESIGN metrics): outcome counts and statistics per target kind, by rim distance."""
+"""Summaries of a run's episodes (docs/ARCHITECTURE.md, Metrics): outcome counts and statistics per target kind, by rim distance."""
 
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ import json
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,21 +29,20 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from eyels import geometry as g
-from eyels.config_keys import known_fields
+from eyels.config_keys import known_fields, num
 from eyels.contracts import Command, HandMarks, Observation
 from eyels.control.registry import make_controller
-from eyels.control.robust import resolve_auto
+from eyels.control.robust import resolve_smooth
 from eyels.control.trocar import TrocarEstimateError, fit_trocar, probe_offsets, unique_lines
-from eyels.light_oracle import light_recover
 from eyels.metrics import by_rim_distance, summarize
-from eyels.perception.noisy import split_noise, wrap_from_config
+from eyels.perception.noisy import NOISE_KEYS, split_noise, wrap_from_config
 from eyels.resume import EpisodeStore
 from eyels.scene import BENCHMARK_SEED, BENCHMARK_SIZE, Scene, episode_rng, run_rng, sample_scene, scene_config_from
 from eyels.sim.env import EyeEnv, env_config_from
 from eyels.sim.robot import robot_config_from
 from eyels.sim.scoring import tip_clearance_f
 
-#: results.csv columns, in order (the DESIGN metrics first, then diagnostics)
+#: results.csv columns, in order (the metrics of docs/ARCHITECTURE.md first, then diagnostics)
 RESULT_COLUMNS = (
     "episode", "kind", "outcome", "steps", "dz", "dxy", "d3", "clearance", "min_clearance", "min_shaft_clearance",
     "tip_x", "tip_y", "tip_z", "target_x", "target_y", "target_z",
@@ -52,10 +51,19 @@ RESULT_COLUMNS = (
     "d_tip_target_px", "d_shadow_px", "d_esp_ts_px",
     "light_moves", "light_steps", "gate_rejections",
 )
-#: perception-config keys the runner takes (the episode's task, not the perception's): trocar given | estimated,
-#: the hand marks' error (px of the frame), the trocar probe's azimuth span (deg)
-TASK_KEYS = ("trocar", "mark_error_px", "probe_span_deg")
 TROCAR_MODES = ("given", "estimated")
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Perception-config keys the runner takes (the episode's task, not the perception's)."""
+
+    trocar: str = "given"  # given (hand-marked) | estimated (least squares from probing lines, paper §II-A)
+    mark_error_px: float = num(0.0, 0.0, 50.0, "px")  # Gaussian error of every hand mark (px of the frame)
+    probe_span_deg: float = num(1.0, 0.01, 10.0, "deg")  # trocar probing: azimuth ± this span
+
+
+TASK_KEYS = tuple(f.name for f in fields(TaskConfig))
 
 
 class ClosedLoopConfigError(ValueError):
@@ -168,7 +176,7 @@ class StepRecord:
 
 @dataclass
 class EpisodeResult:
-    """An episode's outcome and metrics (DESIGN); ``trajectory`` only when recorded."""
+    """An episode's outcome and metrics (docs/ARCHITECTURE.md, Metrics); ``trajectory`` only when recorded."""
 
     episode: int
     scene: Scene
@@ -201,7 +209,8 @@ _PHASE_COLUMNS = {"hold": "hold_steps", "align_h": "align_h_steps", "enable_shad
 def env_marks(obs: dict, trocar=None) -> HandMarks:
     """The hand marks of an environment observation (``trocar``: an estimate that replaces the marked one)."""
     m = obs["marks"]
-    return HandMarks(m["target"], m["target_shadow"], m["light_tip"], m["trocar"] if trocar is None else trocar)
+    return HandMarks(m["target"], m["target_shadow"], m["light_tip"], m["trocar"] if trocar is None else trocar,
+                     m.get("light_trocar"))
 
 
 def action_of(cmd: Command, light_probe: bool = True) -> np.ndarray:
@@ -222,7 +231,8 @@ class _Eyes:
     def __call__(self, obs_env: dict) -> Observation:
         joints = tuple(float(q) for q in obs_env["joints"])
         kw = {"labels": self.env.truth_labels()} if self.labels else {}
-        return self.perception.observe(obs_env.get("frame"), joints, env_marks(obs_env, self.trocar), **kw)
+        obs = self.perception.observe(obs_env.get("frame"), joints, env_marks(obs_env, self.trocar), **kw)
+        return replace(obs, light_joints=tuple(float(q) for q in obs_env["light_joints"]))
 
 
 def _probe_trocar(env: EyeEnv, eyes: _Eyes, obs_env: dict, span_deg: float):
@@ -286,9 +296,11 @@ def run_episode(env: EyeEnv, controller, perception, options: EpisodeOptions | N
     mem = cmd = obs = None
     if not outcome:
         obs = eyes(obs_env)
-        mem = controller.init_memory(obs)
+        mem = controller.init_memory(task)
         counts = dict.fromkeys(_PHASE_COLUMNS, 0)
-        for k in range(opt.max_steps + 1):
+        k = light_frames = 0
+        light_budget = opt.max_steps  # light-only frames (the light probe's walks) besides the cannula's budget
+        while True:
             cmd, mem = controller.decide(obs, mem)
             if traj is not None:
                 here = env.truth()
@@ -299,24 +311,28 @@ def run_episode(env: EyeEnv, controller, perception, options: EpisodeOptions | N
                 outcome, steps = "success", k
                 break
             if cmd.abort:
-                # light_control=auto: the wrapper asks for the light probe to move (eyels.light_oracle)
-                rec = light_recover(controller, cmd, mem, env, perception, task, perc_rng, eyes)
-                if rec is not None:
-                    mem = rec
-                    obs_env = env.refresh()
-                    obs = eyes(obs_env)
-                    continue
                 outcome, reason, steps = "lost", cmd.abort, k
                 break
-            if k == opt.max_steps:
+            light_only = cmd.light is not None and not cmd.is_motion
+            if not light_only and k == opt.max_steps:
                 outcome, reason, steps = "stuck", f"step budget of {opt.max_steps} spent", k
+                break
+            if light_only and light_frames == light_budget:
+                outcome, reason, steps = "stuck", f"light-probe budget of {light_budget} frames spent", k
                 break
             if cmd.phase in counts:
                 counts[cmd.phase] += 1
+            marks_before = obs_env["marks"]["light_tip"]
             obs_env, _, terminated, _, info = env.step(action_of(cmd, env.cfg.light_probe))
             if terminated and info["outcome"] == "contact":
                 outcome, reason, steps = "contact", f"tip clearance ≤ 0 after step {k + 1} ({cmd.label()})", k + 1
                 break
+            if light_only:
+                light_frames += 1
+            else:
+                k += 1
+            if not np.array_equal(marks_before, obs_env["marks"]["light_tip"]):
+                perception.reset(task, env.marks, perc_rng)  # the light moved: the marks were taken again
             obs = eyes(obs_env)
         for ph, col in _PHASE_COLUMNS.items():
             extra[col] = counts[ph]
@@ -465,8 +481,11 @@ def make_payload(cfg) -> tuple[dict, EvalConfig]:
         "scene": _plain(cfg["scene"]), "controller": _plain(cfg["controller"]),
         "perception": _plain(cfg["perception"]), "render": render, "robot": _plain(cfg.get("robot")),
     }
-    # controller.robust.enabled: auto → on unless the perception is the oracle (eyels.control.robust)
-    payload["controller"] = resolve_auto(payload["controller"], payload["perception"])
+    # controller.robust.temporal.smooth: auto → the keypoint filter unless the perception's keypoints are exact
+    p = payload["perception"]
+    exact = str(p.get("_target_", "")).endswith("OraclePerception") and not any(float(p.get(k) or 0.0)
+                                                                                for k in NOISE_KEYS)
+    payload["controller"] = resolve_smooth(payload["controller"], exact)
     # fail early, in this process, on a bad component config
     scene_config_from(payload["scene"])
     make_controller(payload["controller"])

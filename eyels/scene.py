@@ -2,7 +2,7 @@
 
 A :class:`Scene` is everything needed to render one frame or start one episode. Samplers take a
 ``numpy.random.Generator`` and a :class:`SceneConfig`; nothing here draws from global state.
-Random targets follow the paper's Table II. All lengths mm, angles degrees (DESIGN §2).
+Random targets follow the paper's Table II. All lengths mm, angles degrees (docs/ARCHITECTURE.md, Frames).
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ class Scene:
         return replace(self, pose=pose)
 
     def to_dict(self) -> dict:
-        """The metadata fields every frame and episode records (DESIGN §2, issue 2)."""
+        """The metadata fields every frame and episode records (docs/ARCHITECTURE.md, Frames)."""
         return {
             "camera": self.camera.to_dict(),
             "light": [float(v) for v in self.light.position],

@@ -1,8 +1,7 @@
 # @package _global_
-# As the paper's simulator: the cannula's size ignored (no occlusion of the shadow tip).
+# The paper's simulation as published, and as its simulator: the cannula's size ignored (no occlusion of the shadow).
 defaults:
-  - override /eval: benchmark
-  - override /perception: oracle
-  - override /controller: paper
+  - paper_oracle
+  - _self_
 perception:
-  occlusion: false
+  occlusion: false  # the paper's simulator does not let the cannula hide its own shadow

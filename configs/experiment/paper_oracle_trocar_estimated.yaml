@@ -1,8 +1,7 @@
 # @package _global_
-# The paper's simulation with the trocar estimated by least squares from probing lines (§II-A).
+# The paper's simulation as published, with the trocar estimated by least squares from probing lines (§II-A).
 defaults:
-  - override /eval: benchmark
-  - override /perception: oracle
-  - override /controller: paper
+  - paper_oracle
+  - _self_
 perception:
-  trocar: estimated
+  trocar: estimated  # the trocar's image from the cannula's lines, not the hand mark

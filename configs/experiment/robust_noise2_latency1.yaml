@@ -1,18 +1,14 @@
 # @package _global_
-# The issue-5 robustness number: servo on the benchmark targets with 2 px Gaussian keypoint noise
-# (tip and shadow tip, px of the 512 px frame) and 1 frame of robot latency. The light probe is moved
-# on a degenerate light (light_control=auto); the robust wrapper's temporal filter is off, so servo
-# measures the noise itself (eyels.control.servo: tip projective model, settle frames, latency waits).
+# The robustness figure: servo on the benchmark targets with 2 px Gaussian keypoint noise (px of the 512 px frame)
+# and 1 frame of robot latency; servo measures both itself (the tip's projective model, its latency waits).
 defaults:
   - override /eval: benchmark
   - override /perception: oracle
   - override /controller: servo
-  - override /light_control: auto
 perception:
-  noise_px: 2.0
+  noise_px: 2.0  # the keypoint noise
 robot:
-  latency_frames: 1
+  latency_frames: 1  # the robot's latency
 controller:
   robust:
-    temporal:
-      enabled: false
+    temporal: null  # no keypoint filter: the servo measures the noise itself

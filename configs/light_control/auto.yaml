@@ -1,8 +1,4 @@
 # @package controller.robust.light_control
-defaults:
-  - "off"
-  - _self_
-
-# auto: on a degenerate light, move the light probe (a second RCM instrument) until the shadows
-# separate, re-take the hand marks and go on.
+# The default (eyels.control.light.LightControlConfig): a degenerate light, or too little room at the first frame,
+# walks the light probe from the frames' marks and the joint readings.
 mode: auto

@@ -30,7 +30,7 @@ class Controller(Protocol):
 
 
 def scale_px(value_at_1024: float, size: int) -> float:
-    """A pixel threshold given at 1024 px (DESIGN §2) in pixels of a ``size``-px frame.
+    """A pixel threshold given at 1024 px (docs/ARCHITECTURE.md, Frames) in pixels of a ``size``-px frame.
 
     The one place controllers scale their thresholds; it defers to :func:`eyels.geometry.px_scale`.
     """

@@ -22,7 +22,7 @@ approach, not the calibration (a light error biases every triangulation alike, a
 shadows merge, or the rim cuts the shadow's cap, a segmenter's shadow tip is biased (``experiment=metric_learned``).
 ``max_ray_gap_mm`` > 0 takes none whose two rays (the camera's through the tip, the light's through the shadow) miss
 each other by more: the shadow pixel is then not this tip's shadow (a segmenter's dark blob elsewhere; exact
-keypoints give 0), and their midpoint is no tip (benchmark episode 646 landed 3 mm off on such triangulations).
+keypoints give 0), and their midpoint is no tip (it can lie mm off).
 ``arrive_check_px`` > 0 refuses an arrival (outcome ``lost``, with the reason) while the measured tip's image lies
 farther than that from the goal's projection: a tip estimate the camera contradicts is no landing.
 Because the tip is always known from the joints, a floating target's approach never needs the shadow in a
@@ -46,9 +46,9 @@ import numpy as np
 from eyels import geometry as g
 from eyels.control import rcm
 from eyels.control.base import ControlConfigError, check, config_from_mapping, scale_px
-from eyels.contracts import Command
-from eyels.contracts import Observation
-from eyels.perception.observation import marks_retinal, without_stub_shadow
+from eyels.contracts import Command, Observation, TaskSpec
+from eyels.control.shield import Safety
+from eyels.perception.observation import without_stub_shadow
 
 TIP_SOURCES = ("triangulate", "kinematics", "auto")
 
@@ -63,22 +63,21 @@ class MetricConfig:
     camera_z_mm: float = 100.0  # camera intrinsics: Camera.fitting(obs.size, camera_z_mm, fov_fill)
     fov_fill: float = 0.95
     eye_radius_mm: float = g.EYE_RADIUS_MM
-    tip_source: str = "triangulate"  # triangulate | kinematics | auto (retinal: kinematics, floating: triangulate)
+    tip_source: str = "auto"  # triangulate | kinematics | auto (retinal: kinematics, floating: triangulate)
     standoff_mm: float = 0.10
     max_step_mm: float = 0.5
     descent_frac: float = 0.5  # descend at most this fraction of the estimated clearance margin per frame
     min_clearance_mm: float = 0.05
     tol_mm: float = 0.004  # arrival: |goal − tip estimate|
     offset_gain: float = 1.0  # weight of a new triangulation in the kinematics-offset estimate
-    offset_window: int = 1  # ... which is the median of the last this many accepted triangulations' offsets
+    offset_window: int = 5  # ... which is the median of the last this many accepted triangulations' offsets
     offset_gate_mm: float = 0.15  # an offset jumping more than this from the estimate: rejected (0: off)
     offset_reacquire: int = 3  # ... unless this many rejected ones in a row agree within the gate
-    offset_rim_px: float = 0.0  # shadow tip closer than this to the view's rim (px at 1024): no triangulation (0: off)
-    offset_arm: int = 1  # the gate (and offset_freeze_px) act only after this many triangulations were taken
-    offset_freeze_px: float = 0.0  # shadow tip closer than this to the target shadow (px at 1024): no new triangulation (0: off)
-    max_ray_gap_mm: float = 0.0  # a triangulation whose camera and light rays miss each other by more: not taken (0: off)
-    arrive_check_px: float = 0.0  # arrival refused (lost) with the tip's image farther than this from the goal's (px at 1024; 0: off)
-    retinal_px: float = 1.0  # target and its shadow marked closer than this (px at 1024): retinal
+    offset_rim_px: float = 40.0  # shadow tip closer than this to the view's rim (px at 1024): no triangulation (0: off)
+    offset_arm: int = 3  # the gate (and offset_freeze_px) act only after this many triangulations were taken
+    offset_freeze_px: float = 60.0  # shadow tip closer than this to the target shadow (px at 1024): no new triangulation (0: off)
+    max_ray_gap_mm: float = 0.5  # a triangulation whose camera and light rays miss each other by more: not taken (0: off)
+    arrive_check_px: float = 40.0  # arrival refused (lost) with the tip's image farther than this from the goal's (px at 1024; 0: off)
     min_sin: float = 0.02  # triangulation conditioning threshold (sine of the ray angle)
     lost_patience: int = 5
 
@@ -118,7 +117,6 @@ class MetricConfig:
               "[0, 10] mm (0: off)")
         check(0.0 <= self.arrive_check_px <= 1024.0, "controller.arrive_check_px", self.arrive_check_px,
               "[0, 1024] px at 1024 (0: off)")
-        check(0.0 < self.retinal_px <= 200.0, "controller.retinal_px", self.retinal_px, "(0, 200] px at 1024")
         check(0.0 < self.min_sin < 1.0, "controller.min_sin", self.min_sin, "(0, 1)")
         check(1 <= self.lost_patience <= 10_000, "controller.lost_patience", self.lost_patience, "[1, 10000] frames")
         return self
@@ -153,11 +151,10 @@ def near_sphere_point(camera: g.Camera, px, radius: float) -> np.ndarray:
     return o + float(t) * d
 
 
-def episode_constants(cfg: MetricConfig, obs: Observation) -> MetricMemory:
-    """Camera, trocar and target (mm) from the hand marks and the calibration."""
+def episode_constants(cfg: MetricConfig, obs: Observation, retinal: bool) -> MetricMemory:
+    """Camera, trocar and target (mm) from the hand marks and the calibration (``retinal``: the task's kind)."""
     cam = g.Camera.fitting(int(obs.size), cfg.camera_z_mm, cfg.fov_fill, radius=cfg.eye_radius_mm)
     trocar = near_sphere_point(cam, obs.trocar, cfg.eye_radius_mm)
-    retinal = marks_retinal(obs.target, obs.target_shadow, obs.size, cfg.retinal_px)
     if retinal:
         target = g.pixel_to_retina(cam, np.asarray(obs.target, dtype=float), cfg.eye_radius_mm)
     else:
@@ -228,22 +225,41 @@ def arrival_image_error_px(obs: Observation, camera: g.Camera, goal) -> float:
     return float(np.hypot(obs.tip[0] - q[0], obs.tip[1] - q[1]))
 
 
-def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[Command, MetricMemory]:
-    """One frame of the metric controller (the pure function behind :class:`MetricController`)."""
-    obs = without_stub_shadow(obs)  # a rim stub's shadow tip is no depth measurement
+def plan(cfg: MetricConfig, obs: Observation, mem: MetricMemory):
+    """The episode's constants (first frame) and the tip's estimate (mm, world): (memory, (tip, fresh) or a verdict)."""
+    obs = without_stub_shadow(obs)  # a stub's shadow tip is no depth measurement
     if obs.joints is None:
-        return Command(abort="metric needs the robot's joint readings (obs.joints is None)", phase="lost"), mem
+        return mem, Command(abort="metric needs the robot's joint readings (obs.joints is None)", phase="lost")
     if mem.camera is None:
-        mem = replace(episode_constants(cfg, obs), lost_frames=mem.lost_frames)
+        mem = replace(episode_constants(cfg, obs, mem.retinal), lost_frames=mem.lost_frames)
     if not obs.cannula_visible:
         n = mem.lost_frames + 1
         mem = replace(mem, lost_frames=n)
         if n >= cfg.lost_patience:
-            return Command(abort=f"cannula not visible for {n} frames", phase="lost"), mem
-        return Command(phase="hold"), mem
+            return mem, Command(abort=f"cannula not visible for {n} frames", phase="lost")
+        return mem, Command(phase="hold")
     mem = replace(mem, lost_frames=0)
     P, mem, fresh = tip_estimate(cfg, obs, mem)
-    mem = replace(mem, last_tip=tuple(P))
+    return replace(mem, last_tip=tuple(P)), (P, fresh)
+
+
+def safety(cfg: MetricConfig, mem: MetricMemory, p) -> Safety:
+    """The calibrated sphere below the estimated tip, ``min_clearance_mm`` above (mm, trocar frame): it bounds every
+    descent, with or without a shadow in view."""
+    if isinstance(p, Command):
+        return Safety()
+    P = p[0]
+    return Safety(float(g.retina_z(P[0], P[1], cfg.eye_radius_mm)) + cfg.min_clearance_mm - mem.trocar[2], True)
+
+
+def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory, p=None) -> tuple[Command, MetricMemory]:
+    """One frame of the metric controller: the step to the goal (``p``: this frame's :func:`plan`, else planned
+    now)."""
+    if p is None:
+        mem, p = plan(cfg, obs, mem)
+    if isinstance(p, Command):
+        return p, mem
+    P, fresh = p
     goal = np.asarray(mem.target) + (np.array([0.0, 0.0, cfg.standoff_mm]) if mem.retinal else 0.0)
     dv = goal - P
     n = float(np.linalg.norm(dv))
@@ -270,10 +286,11 @@ def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> tuple[Comm
 
 
 class MetricController:
-    """The metric controller built from config (``controller/metric.yaml``)."""
+    """The metric controller built from config (``controller=metric``)."""
 
     name = "metric"
-    own_retina_guard = True  # the robust wrapper's shadow guard leaves it alone (it tracks its commands)
+    uses_esp = False
+    moves_light = False  # calibrated to the light's position: never moved
 
     def __init__(self, cfg: MetricConfig | None = None):
         self.cfg = (cfg or MetricConfig()).validate()
@@ -291,20 +308,29 @@ class MetricController:
         cfg = config_from_mapping(MetricConfig, d)
         return cls(replace(cfg, **vec))
 
-    def needs_shadow(self, memory: MetricMemory) -> bool:
-        """Does a missing shadow stop it (the robust wrapper's hold, then ``lost``)? Only once a retinal target's
-        tip was triangulated: a floating target's tip is dead-reckoned from the joints while the shadow hides,
-        but a retinal one's last triangulation is too uncertain to descend on (3 contacts in the first 40
-        benchmark episodes with the learned segmenter, docs/RESULTS.md)."""
+    def init_memory(self, task: TaskSpec) -> MetricMemory:
+        return MetricMemory(retinal=task.retinal)
+
+    def plan(self, obs: Observation, memory: MetricMemory, cert):
+        return plan(self.cfg, obs, memory)
+
+    def safety(self, memory: MetricMemory, p) -> Safety:
+        return safety(self.cfg, memory, p)
+
+    def act(self, obs: Observation, memory: MetricMemory, p, lim) -> tuple[Command, MetricMemory]:
+        return decide(self.cfg, obs, memory, p)
+
+    def commanded(self, memory: MetricMemory, cmd: Command) -> MetricMemory:
+        return memory  # (it keeps no record of its own commands)
+
+    def needs_shadow(self, memory: MetricMemory, obs: Observation) -> bool:
+        """Only once a retinal target's tip was triangulated: a floating target's tip is dead-reckoned from the joints
+        while the shadow hides, but a retinal one's last triangulation is too uncertain to descend on."""
         return bool(memory.retinal) and memory.triangulated > 0 and not uses_kinematics(self.cfg, memory.retinal)
 
-    def never_needs_shadow(self, obs: Observation) -> bool:
-        """Does this episode's tip come from the joints alone (``kinematics``, or ``auto`` on a target marked
-        retinal)? Then the robust wrapper's at-target degenerate-light check does not stop it."""
-        return uses_kinematics(self.cfg, marks_retinal(obs.target, obs.target_shadow, obs.size, self.cfg.retinal_px))
+    def waits_for_shadow(self, memory: MetricMemory) -> bool:
+        return False
 
-    def init_memory(self, obs: Observation) -> MetricMemory:
-        return MetricMemory()
-
-    def decide(self, obs: Observation, memory: MetricMemory) -> tuple[Command, MetricMemory]:
-        return decide(self.cfg, obs, memory)
+    def never_needs_shadow(self, task: TaskSpec) -> bool:
+        """Does this episode's tip come from the joints alone (``kinematics``, or ``auto`` on a retinal target)?"""
+        return uses_kinematics(self.cfg, task.retinal)

@@ -25,7 +25,7 @@ Phases, in order (each frame's command names its branch in ``Command.phase``):
    overlap, which is what the safety check guards against) — for at most ``lost_patience`` frames in a
    row, then ``lost``.
 
-Known trap kept on purpose (DESIGN §6): a 0.5° ΔH step moves the cannula line by more than σ_align^dis,
+Known trap kept on purpose (docs/ARCHITECTURE.md, Known traps): a 0.5° ΔH step moves the cannula line by more than σ_align^dis,
 so the distance test dithers ±ΔH near the target. ``PaperMemory.h_flips`` counts the sign changes.
 
 Hot path: plain floats and ``math`` only (≈ µs per call); pixel thresholds are scaled once per frame
@@ -40,11 +40,11 @@ from functools import lru_cache
 
 from eyels.control.base import check, config_from_mapping, scale_px
 from eyels.control.base import fast_replace as replace
-from eyels.contracts import Command
+from eyels.contracts import Command, Observation, TaskSpec
+from eyels.control.shield import Safety
 from eyels.geometry import segment_points_distance
-from eyels.contracts import Observation
 
-#: Image rows grow with −y (DESIGN §2), so the frame is a mirrored top view: a positive azimuth step
+#: Image rows grow with −y (docs/ARCHITECTURE.md, Frames), so the frame is a mirrored top view: a positive azimuth step
 #: (counter-clockwise seen from +z) turns the cannula's image clockwise. With the image cross product
 #: c = v_a × v_b (col·row − row·col), the target lies on the positive-azimuth side when c < 0.
 AZIMUTH_SIGN_FOR_NEGATIVE_IMAGE_CROSS = +1
@@ -251,9 +251,12 @@ def _hold(cfg: PaperConfig, mem: PaperMemory, reason: str) -> tuple[Command, Pap
 
 
 class PaperController:
-    """The paper's controller built from config (``controller/paper.yaml``)."""
+    """The paper's controller built from config (``controller=paper``): its own thresholds and steps, no estimate of
+    the retina (the shared shield's certificate guards it)."""
 
     name = "paper"
+    uses_esp = True  # it steers by p_esp = l_cs ∩ l_lp→t
+    moves_light = True
 
     def __init__(self, cfg: PaperConfig | None = None):
         self.cfg = (cfg or PaperConfig()).validate()
@@ -262,8 +265,29 @@ class PaperController:
     def from_config(cls, mapping) -> "PaperController":
         return cls(config_from_mapping(PaperConfig, mapping))
 
-    def init_memory(self, obs: Observation) -> PaperMemory:
+    def init_memory(self, task: TaskSpec) -> PaperMemory:
         return PaperMemory()
 
-    def decide(self, obs: Observation, memory: PaperMemory) -> tuple[Command, PaperMemory]:
+    def plan(self, obs: Observation, memory: PaperMemory, cert) -> tuple[PaperMemory, None]:
+        return memory, None
+
+    def safety(self, memory: PaperMemory, plan) -> Safety:
+        return Safety()
+
+    def act(self, obs: Observation, memory: PaperMemory, plan, lim) -> tuple[Command, PaperMemory]:
         return decide(self.cfg, obs, memory)
+
+    def commanded(self, memory: PaperMemory, cmd: Command) -> PaperMemory:
+        return memory  # (it keeps no record of its own commands)
+
+    def needs_shadow(self, memory: PaperMemory, obs: Observation) -> bool:
+        """Once a shadow was seen — unless it was last seen within σ_merge of the cannula's image (it vanished under
+        the cannula: the paper's own safety retreat handles that)."""
+        if not memory.shadow_seen:
+            return False
+        gap = memory.last_shadow_gap_px
+        return gap is None or gap > scale_px(self.cfg.sigma_merge, obs.size)
+
+    def waits_for_shadow(self, memory: PaperMemory) -> bool:
+        """Before its first shadow it descends blindly until one shows (the enabling shadow)."""
+        return not memory.shadow_seen

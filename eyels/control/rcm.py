@@ -1,6 +1,6 @@
 """RCM kinematics from the robot's own joint readings: tip offset, Jacobian, exact joint steps.
 
-Joints are the robot's readings (r mm, azimuth deg, polar deg) about its trocar (DESIGN §2). Every
+Joints are the robot's readings (r mm, azimuth deg, polar deg) about its trocar (docs/ARCHITECTURE.md, Frames). Every
 quantity here is *relative to the trocar* (``v = tip − trocar``, mm), so no 3-D scene truth is needed:
 the robot knows its own kinematics, not where the trocar sits in the eye. Assumption 3 of the paper
 (the vertical is aligned) makes ``v[2]`` the exact relative height of the tip.

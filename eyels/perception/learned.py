@@ -9,19 +9,18 @@ never a guess. An image goes in, never a scene.
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from eyels.config_keys import known_fields
+from eyels.config_keys import check_ranges, known_fields, num
 from eyels.contracts import HandMarks, TaskSpec
 from eyels.perception.features import (CANNULA_SHADOW, TARGET, FeatureConfig, box_components,
                                        claim_for_cannula_shadow, extract_features, observation_from_features,
                                        target_shadow_region)
 from eyels.contracts import Observation
-from eyels.perception.observation import marks_retinal
 from eyels.perception.segmenter import Segmenter, SegmenterError, zoom_margin_px, zoom_net
 from eyels.perception.shadow_dir import RHO_RANGE, SectorMemory
 MASK_SOURCES = ("net", "truth")
@@ -41,89 +40,90 @@ def resolve_checkpoint(path: str | Path) -> Path:
     return alt if alt.is_file() else p
 
 
-class LearnedPerception:
-    """Implements :class:`eyels.perception.base.Perception` with the segmenter.
+@dataclass(frozen=True)
+class LearnedConfig:
+    """``perception=learned``: the segmenter and the mask → tip extraction (one source of defaults: the measured best
+    learned setup). px at 1024 px."""
 
-    ``checkpoint``: the segmenter (``checkpoints/segmenter.pt``); ``backend``: 'torch' | 'onnx';
-    ``threads``: CPU threads of the net; ``onnx_path``: where to cache the exported ONNX model (None: in
-    memory); ``refine``: the fields of :class:`~eyels.perception.refine.RefineConfig` (None: off), the net's
-    probabilities refined against the frame's edges;
-    ``features``: overrides of :class:`~eyels.perception.features.FeatureConfig`. ``masks``: 'net' (the segmenter's) |
-    'truth' (the renderer's exact label mask, passed to :meth:`observe` by the closed loop: the mask → tip extraction
-    alone, as if the segmenter were perfect; a privileged ablation; no checkpoint is loaded).
-    ``static_target_shadow``: the target shadow's region is taken from the first frame after the marks
-    (its component at the marked point); later target-shadow pixels outside it that touch the cannula
-    shadow are cannula shadow (:func:`~eyels.perception.features.claim_for_cannula_shadow`), and the
-    cannula shadow's edges against it or the target are not used for its tip.
-    ``fast``: the segmenter's fast path (:class:`~eyels.perception.segmenter.Segmenter`; False: the bit-exact
-    path of the runs recorded before 2026-12-17).
-    ``shadow_tip_bias_px``: the segmenter's measured shadow-tip bias along the shadow's direction (px at
-    1024; > 0: the net's shadow is that much too long), subtracted from the shadow tips found from the band
-    (rim stubs are placed otherwise) while the target is a floating one (its marks apart). ``train/seg.py
-    mode=eval`` reports it as ``shadow_tip_px.along_median`` (px of the evaluated frames). Retinal targets keep
-    the raw tip: their retina is extrapolated from the shadow, and the raw tip's bias puts it too high, on
-    the safe side, where an over-correction puts it too low (a contact in servo's benchmark episode 58).
-    ``shadow_dir_sector_rho``: > 0 turns on the sector model of the shadow's direction
-    (:mod:`eyels.perception.shadow_dir`): a rim stub's direction, or a band's outside the sector between the
-    cannula's direction and the light tip's, becomes t + ρ·w, ρ from the episode's last band (this prior
-    before one); only the paper's p_esp reads the direction. 0: off.
-    ``zoom``: the windows around the tips found are segmented a second time at the frame's own resolution
-    (:meth:`~eyels.perception.segmenter.Segmenter.zoom_labels`) and the tips read again off those labels;
-    ``zoom_checkpoint``: that pass's net (None: ``checkpoint``'s), one trained on such crops (``train=zoom``).
-    ``floating_features``: overrides of ``features`` used while the target is a floating one (its marks apart),
-    e.g. a shadow cap accepted from less of its arc where the floating target hides part of it; a retinal
-    target's tips keep ``features`` (their retina is extrapolated from them). With ``hidden_cap`` in the
-    features in use, the target shadow's region is taken on the first frame after the marks (as for
-    ``static_target_shadow``) and passed to the extraction as ``cover``.
+    checkpoint: str = "checkpoints/segmenter.pt"  # relative paths: the working directory, then the repository root
+    masks: str = "net"  # net (the segmenter) | truth (the renderer's exact masks: the extraction alone)
+    backend: str = "torch"  # torch | onnx (ONNX Runtime; exported from the checkpoint on first use)
+    threads: int = num(1, 1, 64, integer=True)  # CPU threads of the net
+    fast: bool = True  # BatchNorm folded into the convs and a class-by-class argmax (labels equal up to near-ties)
+    onnx_path: str | None = None  # cache the exported ONNX model here (None: in memory)
+    refine: dict | None = None  # the net's probabilities refined against the frame's edges (RefineConfig; None: off)
+    zoom: bool = True  # segment the windows around the tips again at the frame's own resolution, read the tips again
+    zoom_checkpoint: str | None = "checkpoints/segmenter_zoom.pt"  # that pass's net (None: checkpoint's)
+    static_target_shadow: bool = True  # the target shadow's region from the first frame after the marks
+    shadow_tip_bias_px: float = num(1.6, -20.0, 20.0, "px at 1024")  # the net's shadow-tip bias, subtracted
+    #                                                                  for floating targets (train/seg.py mode=eval)
+    shadow_dir_sector_rho: float = num(0.95, 0.0, RHO_RANGE[1])  # the sector model of the shadow's direction (0: off)
+    features: dict = field(default_factory=lambda: {"min_partial_arc_deg": 45.0, "rim_stubs": True,
+                                                    "shadow_dir_edges": False, "light_line": True,
+                                                    "shaft_cap_fit": True, "stub_ellipse": True})
+    floating_features: dict = field(default_factory=lambda: {"min_partial_arc_deg": 20.0, "stub_ellipse": False,
+                                                             "stray_cannula_px": 40.0, "hidden_cap": False})
+
+    def validate(self) -> "LearnedConfig":
+        check_ranges(self, "perception", LearnedPerceptionError)
+        if self.masks not in MASK_SOURCES:
+            raise LearnedPerceptionError(f"perception.masks = {self.masks!r}: allowed {list(MASK_SOURCES)}")
+        return self
+
+
+class LearnedPerception:
+    """Implements :class:`eyels.perception.base.Perception` with the segmenter (settings: :class:`LearnedConfig`).
+
+    ``features``: overrides of :class:`~eyels.perception.features.FeatureConfig`; ``floating_features``: overrides of
+    those while the target is a floating one (a retinal target's retina is extrapolated from its tips).
+    ``static_target_shadow``: the target shadow's region is taken from the first frame after the marks (its
+    component at the marked point); later target-shadow pixels outside it that touch the cannula shadow are cannula
+    shadow, and the cannula shadow's edges against it or the target are not used for its tip.
+    ``shadow_tip_bias_px``: the net's measured shadow-tip bias along the shadow's direction, subtracted from the
+    band-placed tips of a floating target (a retinal target keeps the raw tip: its retina is extrapolated from the
+    shadow, and the raw bias puts it too high, on the safe side). ``zoom``: the windows around the tips found are
+    segmented a second time at the frame's own resolution and the tips read again off those labels.
+    ``masks=truth``: the renderer's exact label mask, passed to :meth:`observe` by the closed loop (a privileged
+    ablation: the extraction alone, as if the segmenter were perfect; no checkpoint is loaded).
     """
 
-    def __init__(self, checkpoint: str = "checkpoints/segmenter.pt", backend: str = "torch", threads: int = 1,
-                 onnx_path: str | None = None, features: dict | None = None,
-                 masks: str = "net", static_target_shadow: bool = False, shadow_tip_bias_px: float = 0.0,
-                 refine: dict | None = None, fast: bool = True, floating_features: dict | None = None,
-                 shadow_dir_sector_rho: float = 0.0, zoom: bool = False, zoom_checkpoint: str | None = None,
-                 **_ignored):
-        if _ignored:
-            raise LearnedPerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: checkpoint, "
-                                         "backend, threads, onnx_path, "
-                                         "features, floating_features, masks, static_target_shadow, "
-                                         "shadow_tip_bias_px, refine, fast, shadow_dir_sector_rho, zoom, "
-                                         "zoom_checkpoint")
-        if masks not in MASK_SOURCES:
-            raise LearnedPerceptionError(f"perception.masks = {masks!r}: allowed {list(MASK_SOURCES)}")
-        if not -20.0 <= float(shadow_tip_bias_px) <= 20.0:
-            raise LearnedPerceptionError(f"perception.shadow_tip_bias_px = {shadow_tip_bias_px}: allowed [-20, 20] px "
-                                         "at 1024 (the segmenter's along_median from train/seg.py mode=eval)")
-        if not 0.0 <= float(shadow_dir_sector_rho) <= RHO_RANGE[1]:
-            raise LearnedPerceptionError(f"perception.shadow_dir_sector_rho = {shadow_dir_sector_rho}: allowed "
-                                         f"[0, {RHO_RANGE[1]}] (0: off; the prior ratio ρ, eyels.perception.shadow_dir)")
-        d, _ = known_fields(FeatureConfig, features, "perception.features", LearnedPerceptionError)
-        self.fcfg = FeatureConfig(**d).validate()
-        fd, _ = known_fields(FeatureConfig, floating_features, "perception.floating_features", LearnedPerceptionError)
+    def __init__(self, **settings):
+        d, _ = known_fields(LearnedConfig, settings, "perception", LearnedPerceptionError)
+        try:
+            cfg = LearnedConfig(**d).validate()
+        except TypeError as e:
+            raise LearnedPerceptionError(f"perception: {e}") from None
+        self.cfg = cfg
+        fd, _ = known_fields(FeatureConfig, cfg.features, "perception.features", LearnedPerceptionError)
+        self.fcfg = FeatureConfig(**fd).validate()
+        fd, _ = known_fields(FeatureConfig, cfg.floating_features, "perception.floating_features",
+                             LearnedPerceptionError)
         self.fcfg_floating = replace(self.fcfg, **fd).validate()
-        self.masks = masks
-        self.segmenter = None if masks == "truth" else Segmenter(resolve_checkpoint(checkpoint), backend=backend,
-                                                                 threads=int(threads), onnx_path=onnx_path,
-                                                                 refine=refine, fast=bool(fast))
-        self.static_target_shadow = bool(static_target_shadow)
-        self.shadow_tip_bias_px = float(shadow_tip_bias_px)
+        self.masks = cfg.masks
+        self.segmenter = None if cfg.masks == "truth" else Segmenter(
+            resolve_checkpoint(cfg.checkpoint), backend=cfg.backend, threads=int(cfg.threads),
+            onnx_path=cfg.onnx_path, refine=cfg.refine, fast=bool(cfg.fast))
+        self.static_target_shadow = cfg.static_target_shadow
+        self.shadow_tip_bias_px = float(cfg.shadow_tip_bias_px)
         self._ts_region: np.ndarray | None = None  # static_target_shadow: dilated region, once taken
         self._ts_taken = False
-        self.shadow_dir_sector_rho = float(shadow_dir_sector_rho)
-        self.zoom = bool(zoom)
+        self.shadow_dir_sector_rho = float(cfg.shadow_dir_sector_rho)
+        self.zoom = cfg.zoom
         self.zoom_segmenter = self.segmenter
-        if self.zoom and zoom_checkpoint and self.segmenter is not None:
-            self.zoom_segmenter = zoom_net(resolve_checkpoint(zoom_checkpoint), self.segmenter,
-                                           "perception.zoom_checkpoint", backend=backend, threads=int(threads),
-                                           fast=bool(fast))
+        if self.zoom and cfg.zoom_checkpoint and self.segmenter is not None:
+            self.zoom_segmenter = zoom_net(resolve_checkpoint(cfg.zoom_checkpoint), self.segmenter,
+                                           "perception.zoom_checkpoint", backend=cfg.backend,
+                                           threads=int(cfg.threads), fast=bool(cfg.fast))
         self._sector: SectorMemory | None = None
         self._fov = None
+        self._retinal = False
         self.timings = {"segment": 0.0, "features": 0.0, "frames": 0}
 
     def reset(self, task: TaskSpec, marks: HandMarks | None = None, rng=None) -> None:
         """A new episode, or new marks (the light moved): the field of view, and no per-episode state."""
         v = task.view
         self._fov = (float(v.fov_center[0]), float(v.fov_center[1]), float(v.fov_radius_px))
+        self._retinal = task.retinal
         self._ts_region, self._ts_taken = None, False
         self._sector = SectorMemory(self.shadow_dir_sector_rho) if self.shadow_dir_sector_rho > 0 else None
 
@@ -138,7 +138,7 @@ class LearnedPerception:
         t1 = time.perf_counter()
         labels = labels if self.segmenter is None else self.segmenter.predict(frame)
         t2 = time.perf_counter()
-        retinal = marks_retinal(marks.target, marks.target_shadow, size)
+        retinal = self._retinal
         fcfg = self.fcfg if retinal else self.fcfg_floating
         net_labels = labels
         labels, feats = self._features(labels, marks, fcfg, size)

@@ -1,4 +1,4 @@
-"""The segmentation network: a compact U-Net for the five DESIGN §2 classes, and a factory by name.
+"""The segmentation network: a compact U-Net for the five classes of docs/ARCHITECTURE.md, Frames, and a factory by name.
 
 The net runs on a downscaled RGB frame (``input_size`` px square, e.g. 256 from 512) and returns
 per-class logits at its input size; :mod:`eyels.perception.segmenter` upsamples them to the frame.
@@ -15,7 +15,7 @@ from torch import nn
 from torch.nn import functional as F
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-#: DESIGN §2 segmentation classes, index = label value.
+#: Segmentation classes (docs/ARCHITECTURE.md, Frames), index = label value.
 CLASS_NAMES = ("background", "cannula", "cannula_shadow", "target", "target_shadow")
 NUM_CLASSES = len(CLASS_NAMES)
 

@@ -24,14 +24,24 @@ a noise-free run is bit-identical to the unwrapped perception.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from eyels.config_keys import check_ranges, num
 from eyels.contracts import HandMarks, Observation, TaskSpec
 
-#: the perception-config keys this wrapper owns (popped before the inner perception is built)
-NOISE_KEYS = ("noise_px", "drop_prob", "shadow_drop_prob", "dir_noise_deg")
+@dataclass(frozen=True)
+class NoiseConfig:
+    """The perception-config keys this wrapper owns (popped before the inner perception is built)."""
+
+    noise_px: float = num(0.0, 0.0, 50.0, "px")  # Gaussian std of the tip and shadow-tip keypoints (px of the frame)
+    drop_prob: float = num(0.0, 0.0, 1.0)  # probability a frame is dropped (cannula and shadow both missing)
+    shadow_drop_prob: float = num(0.0, 0.0, 1.0)  # probability the cannula shadow alone is missing
+    dir_noise_deg: float = num(0.0, 0.0, 45.0, "deg")  # Gaussian std of the tip / shadow direction
+
+
+NOISE_KEYS = tuple(f.name for f in fields(NoiseConfig))
 
 
 class NoisyPerceptionError(ValueError):
@@ -49,14 +59,8 @@ class NoisyPerception:
 
     def __init__(self, inner, noise_px: float = 0.0, drop_prob: float = 0.0, shadow_drop_prob: float = 0.0,
                  dir_noise_deg: float = 0.0):
-        for name, v in (("noise_px", noise_px), ("drop_prob", drop_prob), ("shadow_drop_prob", shadow_drop_prob),
-                        ("dir_noise_deg", dir_noise_deg)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise NoisyPerceptionError(f"perception.{name} = {v!r}: expected a number")
-        _check(0.0 <= noise_px <= 50.0, "noise_px", noise_px, "[0, 50] px")
-        _check(0.0 <= drop_prob <= 1.0, "drop_prob", drop_prob, "[0, 1]")
-        _check(0.0 <= shadow_drop_prob <= 1.0, "shadow_drop_prob", shadow_drop_prob, "[0, 1]")
-        _check(0.0 <= dir_noise_deg <= 45.0, "dir_noise_deg", dir_noise_deg, "[0, 45] deg")
+        check_ranges(NoiseConfig(noise_px, drop_prob, shadow_drop_prob, dir_noise_deg), "perception",
+                     NoisyPerceptionError)
         self.inner = inner
         self.noise_px = float(noise_px)
         self.drop_prob = float(drop_prob)

@@ -18,12 +18,12 @@ def marks_retinal(target, target_shadow, size: int, retinal_px: float = 1.0) -> 
 
 
 def without_stub_shadow(obs: Observation) -> Observation:
-    """``obs`` with a rim-stub shadow (``info["shadow_stub"]``, placed from its cap alone) as not visible.
+    """``obs`` with a stub shadow tip (``obs.shadow_stub``: placed without its cap's full fit) as not visible.
 
     For controllers that take the shadow tip as a depth measurement (servo, metric): a stub's tip lies
     1–4 px behind the true one, enough to put an extrapolated retina too low. Presence alone is what the
     paper's enabling shadow and the robust wrapper's guard need.
     """
-    if not obs.info.get("shadow_stub"):
+    if not obs.shadow_stub:
         return obs
     return replace(obs, shadow_tip=None, shadow_dir=None)

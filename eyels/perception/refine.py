@@ -26,7 +26,7 @@ import numpy as np
 
 REFINE_MODES = ("none", "guided")
 GUIDES = ("value", "grey")
-TARGET_PLANE = 2  # the target's index among the foreground planes (classes 1 … 4; DESIGN §2)
+TARGET_PLANE = 2  # the target's index among the foreground planes (classes 1 … 4; docs/ARCHITECTURE.md, Frames)
 
 
 @dataclass(frozen=True)

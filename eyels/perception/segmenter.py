@@ -76,7 +76,7 @@ class Segmenter:
     (:func:`~eyels.perception.model.fuse_conv_bn`) and the labels come from :func:`labels_from_logits`; both
     change the logits or their upsampling in the last bits only (a label flips at a near-tie pixel: 1 pixel in
     400 frames of the shipped net), for 3–25 % of the net's time and ~4 ms per 512 px frame. ``fast=False`` is
-    the bit-exact path of the runs recorded before 2026-12-17.
+    the bit-exact reference path.
     """
 
     def __init__(self, checkpoint: str | Path, backend: str = "torch", threads: int = 2,
@@ -179,7 +179,7 @@ class Segmenter:
         return out
 
     def predict(self, image: np.ndarray) -> np.ndarray:
-        """(H, W) uint8 label mask (DESIGN §2 classes) at the frame's size: argmax of the upsampled logits
+        """(H, W) uint8 label mask (classes of docs/ARCHITECTURE.md, Frames) at the frame's size: argmax of the upsampled logits
         (of the refined probabilities with ``refine`` on)."""
         if self.refine.mode != "none":
             return refined_labels(image, upsample_logits(self.logits(image), image.shape[:2]), self.refine)

@@ -64,7 +64,8 @@ class TemporalConfig:
     command_margin: float = 1.5  # × the commanded motion (actuation noise, backlash)
     history: int = 3  # per-frame bound = the largest of the last this many commands (covers latency ≤ history − 1)
     reacquire_frames: int = 3  # rejected measurements agreeing with each other this many frames in a row: new track
-    smooth: bool = True  # Kalman-filter each keypoint on the joint readings (image Jacobian learned online)
+    smooth: bool | None = None  # Kalman-filter each keypoint on the joint readings (image Jacobian learned online);
+    #                             None: unless the perception's keypoints are exact (the closed loop resolves it)
     meas_px: float = 2.0  # initial measurement-noise std (px at 1024); adapted online
     gate_sigma: float = 3.0  # the gate also admits this many std of the innovation noise
     model_frac: float = 0.2  # prediction error std as a fraction of the predicted image motion
@@ -72,8 +73,8 @@ class TemporalConfig:
     noise_adapt: float = 0.05  # rate of the measurement-noise estimate's updates
     clip_sigma: float = 1.5  # the filtered keypoint stays within this many noise std of the measurement (0: no clip)
     smooth_shadow: bool = True  # filter the shadow tip too (else it passes the gate raw)
-    jacobian: str = "joints"  # the image Jacobian over: joints (Δr mm, Δazimuth, Δpolar deg) | tip (the tip's offset, mm)
-    retinal_jacobian: str = "same"  # for a retinal target (the caller says which): same (as jacobian) | joints | tip
+    jacobian: str = "tip"  # the image Jacobian over: joints (Δr mm, Δazimuth, Δpolar deg) | tip (the tip's offset, mm)
+    retinal_jacobian: str = "joints"  # for a retinal target (the task says which): same (as jacobian) | joints | tip
 
     def validate(self) -> "TemporalConfig":
         def chk(cond, name, allowed):
@@ -104,8 +105,8 @@ def temporal_config_from(mapping: Mapping | None) -> TemporalConfig:
     d, known = known_fields(TemporalConfig, mapping, "temporal", TemporalConfigError)
     out = {}
     for k, v in d.items():
-        if isinstance(known[k].default, bool):
-            if not isinstance(v, bool):
+        if k == "smooth" or isinstance(known[k].default, bool):
+            if not isinstance(v, bool) and not (k == "smooth" and v is None):
                 raise TemporalConfigError(f"temporal.{k} = {v!r}: expected true/false")
             out[k] = v
         elif isinstance(known[k].default, str):

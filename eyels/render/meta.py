@@ -14,7 +14,7 @@ from eyels.scene import Scene
 
 
 def frame_meta(frame, image_rel: str, mask_rel: str) -> dict:
-    """The metadata record of one frame (issue 2 item 4 fields, plus label statistics).
+    """The metadata record of one frame (scene, poses, keypoints, plus label statistics).
 
     Fields: ``image``, ``mask`` (paths relative to the dataset folder), ``camera`` {z_mm, focal_px, size},
     ``light`` [x, y, z], ``light_probe`` {...}, ``rcm``, ``pose`` {r_mm, azimuth_deg, polar_deg},

@@ -246,7 +246,7 @@ def pixel_retina(scene: Scene, xy: np.ndarray) -> np.ndarray | None:
 
 
 def keypoints(scene: Scene) -> dict[str, Keypoint]:
-    """The six DESIGN §2 keypoints: exact projections with visibility flags (pure geometry).
+    """The six keypoints of docs/ARCHITECTURE.md, Frames: exact projections with visibility flags (pure geometry).
 
     visible = inside the circular field of view and not hidden behind the cannula (nor the light probe,
     nor the target's flap). The cannula shadow tip and a floating target's shadow also need to fall on

@@ -21,15 +21,14 @@ everything outside the field of view is black and background.
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from eyels import geometry as g
 import eyels.render.objects as ob
+from eyels.render.cache import LRU, CameraCache, load_photo
 from eyels.render.config import RenderConfig, RenderError, render_config_from
 from eyels.render.fundus import EXTENT_MM, fundus_texture, mean_colour
 from eyels.scene import Scene
@@ -37,7 +36,7 @@ from eyels.scene import Scene
 
 @dataclass
 class Frame:
-    """One rendered frame: RGB image, class map (DESIGN §2 classes), keypoints, and its scene."""
+    """One rendered frame: RGB image, class map (classes of docs/ARCHITECTURE.md, Frames), keypoints, and its scene."""
 
     image: np.ndarray  # (H, W, 3) uint8 RGB
     mask: np.ndarray  # (H, W) uint8 class ids
@@ -99,83 +98,6 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * (3.0 - 2.0 * x)
 
 
-# --------------------------------------------------------------------------- caches
-
-
-class _CameraCache:
-    """Per-camera static data: retina point behind every pixel, FOV mask, vignetting."""
-
-    def __init__(self, cam: g.Camera, eye_radius: float, visible_radius: float, vignetting: float):
-        n = cam.size
-        self.cam = cam
-        self.n = n
-        cols, rows = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
-        P = g.pixel_to_retina(cam, np.stack([cols, rows], -1), eye_radius).reshape(-1, 3)
-        fov = np.isfinite(P[:, 0]) & (P[:, 2] < 0.0) & g.in_visible_range(P, visible_radius)
-        P[~fov] = np.nan
-        self.P = P
-        self.Px, self.Py, self.Pz = (np.ascontiguousarray(P[:, i]) for i in range(3))
-        self.fov = fov
-        self.fov_u8 = fov.reshape(n, n).astype(np.uint8) * 255
-        self.fov3 = np.repeat(self.fov_u8[..., None], 3, axis=2)
-        rpx = g.fov_radius_px(cam, visible_radius, eye_radius)
-        rho = np.hypot(cols - cam.center, rows - cam.center) / rpx
-        self.vignette = np.clip(1.0 - vignetting * rho**2.2, 0.0, 1.0).astype(np.float32).reshape(-1)
-        self.canvas = np.zeros((n, n), np.uint8)  # scratch for footprints (kept zero between uses)
-        self.rpx = rpx
-
-    def comps(self, idx: np.ndarray):
-        """Retina points of pixels ``idx`` as (x, y, z) component arrays."""
-        return self.Px[idx], self.Py[idx], self.Pz[idx]
-
-    def footprint(self, draw) -> np.ndarray:
-        """Flat pixel indices (inside the FOV) of what ``draw(canvas) -> bbox`` paints; clears it again."""
-        bbox = draw(self.canvas)
-        if bbox is None:
-            return np.zeros(0, np.int64)
-        c0, r0, c1, r1 = bbox
-        c0, r0 = max(0, int(c0)), max(0, int(r0))
-        c1, r1 = min(self.n, int(math.ceil(c1)) + 1), min(self.n, int(math.ceil(r1)) + 1)
-        if c1 <= c0 or r1 <= r0:
-            self.canvas[:] = 0
-            return np.zeros(0, np.int64)
-        sub = self.canvas[r0:r1, c0:c1]
-        nz = cv2.findNonZero(sub)
-        sub[:] = 0
-        if nz is None:
-            return np.zeros(0, np.int64)
-        nz = nz.reshape(-1, 2)
-        idx = (nz[:, 1].astype(np.int64) + r0) * self.n + (nz[:, 0] + c0)
-        return idx[self.fov[idx]]
-
-
-class _LRU(OrderedDict):
-    def __init__(self, cap: int):
-        super().__init__()
-        self.cap = cap
-
-    def get_or(self, key, make):
-        if key in self:
-            self.move_to_end(key)
-            return self[key]
-        v = make()
-        self[key] = v
-        while len(self) > self.cap:
-            self.popitem(last=False)
-        return v
-
-
-def _load_photo(path: str) -> np.ndarray:
-    p = Path(str(path)).expanduser()
-    if not p.is_file():
-        raise RenderError(f"render.texture_path = {str(path)!r} is out of range: an existing image file")
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if img is None or img.size == 0 or min(img.shape[:2]) < 16:
-        raise RenderError(f"render.texture_path = {str(path)!r} is out of range: a readable image file "
-                          "(PNG/JPEG/TIFF/BMP, at least 16×16 px)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
-
-
 # --------------------------------------------------------------------------- the renderer
 
 
@@ -188,27 +110,27 @@ class Renderer:
 
     def __init__(self, cfg: RenderConfig | dict | None = None):
         self.cfg = render_config_from(cfg)
-        self._photo = _load_photo(self.cfg.texture_path) if self.cfg.texture_path else None
+        self._photo = load_photo(self.cfg.texture_path) if self.cfg.texture_path else None
         self._cams: dict = {}
-        self._albedo = _LRU(self.cfg.texture_cache)
-        self._lit = _LRU(self.cfg.texture_cache)
+        self._albedo = LRU(self.cfg.texture_cache)
+        self._lit = LRU(self.cfg.texture_cache)
         self._noise: dict = {}
 
     # ---------------------------------------------------------------- static layers
 
-    def _camera(self, scene: Scene) -> _CameraCache:
+    def _camera(self, scene: Scene) -> CameraCache:
         cam = scene.camera
         key = (cam.size, cam.z_mm, cam.focal_px, scene.eye_radius, scene.visible_radius)
         cc = self._cams.get(key)
         if cc is None:
             if len(self._cams) >= 4:
                 self._cams.pop(next(iter(self._cams)))
-            cc = _CameraCache(cam, scene.eye_radius, scene.visible_radius, self.cfg.vignetting)
+            cc = CameraCache(cam, scene.eye_radius, scene.visible_radius, self.cfg.vignetting)
             cc.key = key
             self._cams[key] = cc
         return cc
 
-    def _albedo_for(self, scene: Scene, cc: _CameraCache):
+    def _albedo_for(self, scene: Scene, cc: CameraCache):
         key = (cc.key, None if self._photo is not None else int(scene.texture_seed))
 
         def make():
@@ -254,7 +176,7 @@ class Renderer:
             e = e * np.clip(_dot(normals, ldir), 0.0, None)
         return e
 
-    def _lit_for(self, scene: Scene, cc: _CameraCache):
+    def _lit_for(self, scene: Scene, cc: CameraCache):
         lkey = (tuple(scene.light.position), tuple(scene.light.axis), scene.light.half_angle_deg)
         key = (cc.key, None if self._photo is not None else int(scene.texture_seed), lkey)
 
@@ -328,7 +250,7 @@ class Renderer:
         m = pad + 2
         return (xy[:, 0].min() - m, xy[:, 1].min() - m, xy[:, 0].max() + m, xy[:, 1].max() + m)
 
-    def _capsule_footprint(self, cc: _CameraCache, a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
+    def _capsule_footprint(self, cc: CameraCache, a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
         cam = cc.cam
         k = np.linspace(0.0, 1.0, 4)[:, None]  # a 3-D segment projects to a straight line
         X = a + k * (b - a)
@@ -336,7 +258,7 @@ class Renderer:
         hw = cam.focal_px * radius / (cam.z_mm - X[:, 2]) + 2.0
         return cc.footprint(lambda cv: self._draw_tube(cv, xy, hw))
 
-    def _shadow_footprint(self, cc: _CameraCache, scene: Scene, a: np.ndarray, b: np.ndarray,
+    def _shadow_footprint(self, cc: CameraCache, scene: Scene, a: np.ndarray, b: np.ndarray,
                           radius: float) -> np.ndarray:
         cam = cc.cam
         L = scene.L

@@ -2,5 +2,5 @@
 
 ``env`` the Gymnasium environment ``EyeLS/Landing-v0``; ``robot`` the simulated RCM robot; ``light_probe`` the
 light probe's kinematics and degenerate-light scenes; ``marks`` the surgeon's simulated hand marks; ``scoring`` the
-DESIGN metrics against the truth; ``oracle`` the privileged oracle perception (exact projections).
+metrics (docs/ARCHITECTURE.md) against the truth; ``oracle`` the privileged oracle perception (exact projections).
 """

@@ -20,7 +20,7 @@ Reward: the step's progress towards the goal (mm of 3-D tip–goal distance gain
 ``standoff_mm`` above a retinal one), minus ``contact_penalty`` at a contact, plus ``success_bonus`` at success.
 ``terminated`` on contact (tip clearance ≤ 0) or success (the tip within ``success_radius_mm`` of the goal; 0: only
 a declared arrival, :meth:`EyeEnv.declare`); ``truncated`` once ``max_steps`` steps are spent. At the end ``info``
-carries ``outcome``, ``reason`` and ``episode`` (the DESIGN metrics, for scoring; never for a controller).
+carries ``outcome``, ``reason`` and ``episode`` (the metrics of docs/ARCHITECTURE.md, for scoring; never for a controller).
 
 ``info`` at reset carries the :class:`~eyels.contracts.TaskSpec`: the target's kind as the surgeon states it, and the
 view. :meth:`EyeEnv.truth` is the privileged door to the 3-D scene, for the oracle perception and for scoring only.
@@ -46,6 +46,8 @@ from eyels.sim.robot import RobotConfig, SimRobot, robot_config_from
 from eyels.sim.scoring import final_metrics, shaft_clearance_f, tip_clearance_f
 
 OUTCOMES = ("success", "stuck", "contact", "lost")
+#: the hand marks of an observation
+MARKS = ("target", "target_shadow", "light_tip", "trocar", "light_trocar")
 #: per-step action bounds: (d_r_mm, d_azimuth_deg, d_polar_deg), for either instrument
 ACTION_BOUND = np.array([2.0, 15.0, 15.0])
 
@@ -62,7 +64,8 @@ class EnvConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
     max_steps: int | None = 1500  # truncation after this many steps (None: never; the closed loop keeps its own)
-    mark_error_px: float = 0.0  # Gaussian error of every hand mark (px of the frame)
+    mark_error_px: float = 0.0  # Gaussian error of every hand mark (px of the frame; a retinal target is one mark)
+    light_margin_mm: float = 1.0  # the light probe's tip stays this far inside the eye (a step beyond is refused)
     frames: bool = True  # render the frame into the observation (False: oracle runs skip the renderer)
     light_probe: bool = False  # six action entries: the last three command the light probe's joints
     success_radius_mm: float = 0.05  # success: the tip this close to the goal (0: only a declared arrival)
@@ -129,7 +132,7 @@ class EyeEnv(gym.Env):
         self.cfg.scene.validate()
         n = int(self.cfg.scene.image_size)
         obs = {"joints": _joint_box(), "light_joints": _joint_box(),
-               "marks": spaces.Dict({k: _px_box(n) for k in ("target", "target_shadow", "light_tip", "trocar")})}
+               "marks": spaces.Dict({k: _px_box(n) for k in MARKS})}
         if self.cfg.frames:
             obs["frame"] = spaces.Box(0, 255, (n, n, 3), np.uint8)
         self.observation_space = spaces.Dict(obs)
@@ -192,7 +195,8 @@ class EyeEnv(gym.Env):
         cam = scene.camera
         view = View(int(cam.size), (float(cam.center), float(cam.center)),
                     float(g.fov_radius_px(cam, scene.visible_radius, scene.eye_radius)))
-        self._task = TaskSpec(TargetKind(scene.target.kind), view)
+        self._task = TaskSpec(TargetKind(scene.target.kind), view,
+                              tuple(float(a - b) for a, b in zip(scene.light.trocar, scene.rcm)))
         info = {"task": self._task, "episode_index": k, "seed": base}
         if self._contact():
             self._finish("contact", "tip touches the retina at the start")
@@ -215,7 +219,7 @@ class EyeEnv(gym.Env):
         dr, daz, dpol = clipped[:3]
         self._robot.move_joints(dr, dpol, daz)
         if self.cfg.light_probe and any(v != 0.0 for v in clipped[3:]):
-            self.move_light(*clipped[3:])
+            info["light_refused"] = not self.move_light(*clipped[3:])
         self._steps += 1
         d_goal = self._goal_distance()
         reward = self._d_goal - d_goal
@@ -238,7 +242,7 @@ class EyeEnv(gym.Env):
 
     def declare(self, outcome: str, reason: str = "") -> dict:
         """End the episode on a controller's verdict (``success``: arrival declared; ``lost``: gave up; ``stuck``:
-        the caller's step budget spent); returns the end ``info`` (outcome, reason, DESIGN metrics)."""
+        the caller's step budget spent); returns the end ``info`` (outcome, reason, metrics)."""
         if outcome not in ("success", "lost", "stuck"):
             raise ValueError(f"EyeEnv.declare: outcome {outcome!r}; allowed 'success', 'lost', 'stuck'")
         if self._scene is None:
@@ -253,7 +257,7 @@ class EyeEnv(gym.Env):
         return self._done
 
     def end_info(self) -> dict:
-        """The ended episode's ``info``: outcome, reason and ``episode`` (the DESIGN metrics, for scoring)."""
+        """The ended episode's ``info``: outcome, reason and ``episode`` (the metrics of docs/ARCHITECTURE.md, for scoring)."""
         if not self._done:
             raise RuntimeError("EyeEnv.end_info: the episode has not ended")
         return self._end_info()
@@ -270,13 +274,18 @@ class EyeEnv(gym.Env):
         return self._frame.image
 
     # ------------------------------------------------------------------ the light probe
-    def move_light(self, d_r_mm: float = 0.0, d_azimuth_deg: float = 0.0, d_polar_deg: float = 0.0) -> None:
-        """Step the light probe's joints about its trocar, its beam re-aimed at the same retina point; the marks
-        the light moves (light tip, a floating target's shadow) are taken again."""
+    def move_light(self, d_r_mm: float = 0.0, d_azimuth_deg: float = 0.0, d_polar_deg: float = 0.0) -> bool:
+        """Step the light probe's joints about its trocar, its beam re-aimed at the same retina point, and take the
+        marks again. A step that would bring its tip within ``light_margin_mm`` of the eye wall is refused (False):
+        the light stays."""
         sc = self._scene
         pose = g.step_pose(light_joints(sc.light), d_r_mm, d_polar_deg, d_azimuth_deg)
-        self.set_light(moved_light(sc.light, pose, aim_point(sc.light, sc.eye_radius)))
+        new = moved_light(sc.light, pose, aim_point(sc.light, sc.eye_radius))
         self._light_steps += 1
+        if float(np.linalg.norm(new.position)) > sc.eye_radius - self.cfg.light_margin_mm or pose.r_mm <= 0.0:
+            return False
+        self.set_light(new)
+        return True
 
     def set_light(self, light: LightProbe) -> None:
         """Place the light probe (privileged: the light-placement oracle) and take the marks again."""
@@ -316,8 +325,7 @@ class EyeEnv(gym.Env):
         m = self._marks
         obs = {"joints": np.array(self._robot.joints(), dtype=np.float64),
                "light_joints": self._light_joints.copy(),
-               "marks": {"target": m.target.copy(), "target_shadow": m.target_shadow.copy(),
-                         "light_tip": m.light_tip.copy(), "trocar": m.trocar.copy()}}
+               "marks": {k: getattr(m, k).copy() for k in MARKS}}
         if self.cfg.frames:
             self._frame = self._render_frame()
             obs["frame"] = self._frame.image.copy()

@@ -24,4 +24,6 @@ def hand_marks(scene: Scene, rng: np.random.Generator | None = None, error_px: f
         if rng is None:
             raise ValueError("hand_marks: error_px > 0 needs an rng")
         pts = pts + rng.normal(0.0, error_px, pts.shape)
-    return HandMarks(*pts)
+        if scene.target.kind == "retinal":
+            pts[1] = pts[0]  # a retinal target is one mark: its shadow is the target itself
+    return HandMarks(*pts, light_trocar=g.project(cam, np.asarray(scene.light.trocar, float)))

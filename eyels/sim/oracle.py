@@ -17,11 +17,13 @@ Only pixels go into the Observation; the 3-D truth stays in the scene. Hot path 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from eyels import geometry as g
-from eyels.contracts import HandMarks, Observation, TaskSpec
+from eyels.config_keys import check_ranges, known_fields, num
+from eyels.contracts import HandMarks, Observation, ShadowQuality, TaskSpec
 from eyels.sim.marks import hand_marks
 
 
@@ -65,6 +67,16 @@ def segment_segment_distance_f(p0, p1, q0, q1) -> float:
     return math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
+@dataclass(frozen=True)
+class OracleConfig:
+    """``perception=oracle``: mm."""
+
+    occlusion: bool = True  # hide the shadow tip when the cannula capsule is in front of it
+    shadow_dir_back_mm: float = num(0.5, 1e-3, 5.0, "mm")  # the shadow's direction from the point this far back
+    tip_dir_back_mm: float = num(1.0, 1e-3, 5.0, "mm")  # the cannula's direction from the point this far back
+    cannula_radius_mm: float = num(g.CANNULA_RADIUS_MM, 0.0, 1.0, "mm")  # the capsule of the occlusion test
+
+
 class OraclePerception:
     """Exact image-space measurements of the environment's scene (privileged; see the module doc).
 
@@ -73,21 +85,18 @@ class OraclePerception:
 
     privileged = True
 
-    def __init__(self, occlusion: bool = True, shadow_dir_back_mm: float = 0.5, tip_dir_back_mm: float = 1.0,
-                 cannula_radius_mm: float = g.CANNULA_RADIUS_MM, **_ignored):
-        if _ignored:
-            raise OraclePerceptionError(f"unknown perception option(s) {sorted(_ignored)}; allowed: occlusion, "
-                                        "shadow_dir_back_mm, tip_dir_back_mm, cannula_radius_mm")
-        if not 0.0 < shadow_dir_back_mm <= 5.0:
-            raise OraclePerceptionError(f"perception.shadow_dir_back_mm = {shadow_dir_back_mm}: allowed (0, 5] mm")
-        if not 0.0 < tip_dir_back_mm <= 5.0:
-            raise OraclePerceptionError(f"perception.tip_dir_back_mm = {tip_dir_back_mm}: allowed (0, 5] mm")
-        if not 0.0 <= cannula_radius_mm <= 1.0:
-            raise OraclePerceptionError(f"perception.cannula_radius_mm = {cannula_radius_mm}: allowed [0, 1] mm")
-        self.occlusion = bool(occlusion)
-        self.shadow_dir_back_mm = float(shadow_dir_back_mm)
-        self.tip_dir_back_mm = float(tip_dir_back_mm)
-        self.cannula_radius_mm = float(cannula_radius_mm)
+    def __init__(self, **settings):
+        d, _ = known_fields(OracleConfig, settings, "perception", OraclePerceptionError)
+        try:
+            cfg = OracleConfig(**d)
+        except TypeError as e:
+            raise OraclePerceptionError(f"perception: {e}") from None
+        check_ranges(cfg, "perception", OraclePerceptionError)
+        self.cfg = cfg
+        self.occlusion = bool(cfg.occlusion)
+        self.shadow_dir_back_mm = float(cfg.shadow_dir_back_mm)
+        self.tip_dir_back_mm = float(cfg.tip_dir_back_mm)
+        self.cannula_radius_mm = float(cfg.cannula_radius_mm)
         self._env = None
         self._scene_key = None
 
@@ -167,7 +176,9 @@ class OraclePerception:
                 reason = "degenerate"  # shaft points at the light: its shadow is a point
         return Observation(size=size, tip=tip_px, tip_dir=tip_dir, shadow_tip=s_px, shadow_dir=s_dir,
                            target=marks.target, target_shadow=marks.target_shadow, light_tip=marks.light_tip,
-                           trocar=marks.trocar, joints=joints, info={"shadow_hidden": reason} if reason else {})
+                           trocar=marks.trocar, joints=joints, info={"shadow_hidden": reason} if reason else {},
+                           shadow_quality=ShadowQuality.FULL if s_px is not None else None,
+                           light_trocar=marks.light_trocar)
 
     def _shadow_hidden(self, S, tip) -> str | None:
         """Why the shadow tip at S (mm) is not visible, or None when it is."""

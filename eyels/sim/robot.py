@@ -1,6 +1,6 @@
 """The RCM robot: the small interface a real driver implements, and a simulated one.
 
-A cannula pose is (insertion r mm, azimuth deg, polar deg) about the fixed trocar (DESIGN §2). The
+A cannula pose is (insertion r mm, azimuth deg, polar deg) about the fixed trocar (docs/ARCHITECTURE.md, Frames). The
 simulated robot executes step :class:`~eyels.contracts.Command` s, clamps them to its joint
 limits, and can add actuation noise (relative, per executed step), backlash (dead band on direction
 reversal, per axis) and latency (a command takes effect ``latency_frames`` frames later).

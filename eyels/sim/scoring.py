@@ -1,4 +1,4 @@
-"""Episode scoring against the scene's 3-D truth (DESIGN metrics): clearances, final errors.
+"""Episode scoring against the scene's 3-D truth (docs/ARCHITECTURE.md, Metrics): clearances, final errors.
 
 Per episode, at the arrival step (or the last step): ``dz`` = tip_z − target_z (signed mm),
 ``clearance`` = tip_z − retina_z(tip_x, tip_y), ``dxy`` lateral and ``d3`` 3-D tip–target distance;

@@ -9,7 +9,7 @@ so an oracle run on 1926 targets and a learned run on 500 compare on the same 50
         [--each-own] [--out docs/ablation.md]
 
 A ``DIR:LABEL`` argument overrides the row's label (default ``controller × perception`` from summary.json).
-Distances are in mm, as in DESIGN §3; the metric statistics follow :func:`eyels.metrics.summarize`
+Distances are in mm, as in docs/ARCHITECTURE.md, Metrics; the metric statistics follow :func:`eyels.metrics.summarize`
 (successful episodes only), the minima are over every episode.
 """
 

@@ -50,7 +50,7 @@ def _row(what: str, value: float, unit: str, target: float | None = None, higher
 
 
 def bench_render() -> list[Row]:
-    """Rendering with labels, one core (issue 2: ≥ 60 fps at 512 px, ≥ 15 fps at 1024 px)."""
+    """Rendering with labels, one core (targets: ≥ 60 fps at 512 px, ≥ 15 fps at 1024 px)."""
 
     rows = []
     for size, n, target in ((512, 300, 60.0), (1024, 80, 15.0)):
@@ -61,7 +61,7 @@ def bench_render() -> list[Row]:
 
 
 def bench_closed_loop() -> list[Row]:
-    """The full 1926-target oracle run with the paper's controller on 2 cores (issue 3: ≤ 5 min)."""
+    """The full 1926-target oracle run with the paper's controller on 2 cores (target: ≤ 5 min)."""
 
     m = benchmark(n_targets=1926, n_jobs=2)
     return [
@@ -72,7 +72,7 @@ def bench_closed_loop() -> list[Row]:
 
 
 def bench_segmenter() -> list[Row]:
-    """Segmenter inference (torch and ONNX Runtime) and the whole learned-loop step (issue 4)."""
+    """Segmenter inference (torch and ONNX Runtime) and the whole learned-loop step."""
 
     by_backend = {b: measure_inference(backend=b, threads=2, n_frames=200) for b in ("torch", "onnx")}
     rows = [_row(f"segmenter inference ({b}), input {m['input_size']} px, 2 threads", m["fps"], "frames/s", 100.0)

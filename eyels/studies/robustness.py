@@ -1,4 +1,4 @@
-"""Robustness sweeps (issue 5 item 5): ``paper`` and ``servo`` under perturbed scenes, perception and robots.
+"""Robustness sweeps: ``paper`` and ``servo`` under perturbed scenes, perception and robots.
 
 ``python -m eyels.studies.robustness --n 300 --out outputs/robustness --plot docs/img/robustness.png``
 

@@ -231,7 +231,7 @@ def build_augment(cfg: dict | None, size: int):
     """albumentations 2.0.8 pipeline (photometric, noise, blur, small affine; strict=True). None = no aug.
 
     No RandomShadow (it paints unlabeled shadows) and no elastic / grid distortion (they bend the
-    straight cannula), DESIGN §6.
+    straight cannula) (docs/ARCHITECTURE.md, Known traps).
     """
     if not cfg or not cfg.get("enabled", True):
         return None

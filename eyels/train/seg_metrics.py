@@ -1,4 +1,4 @@
-"""Segmenter metrics (DESIGN §3): per-class IoU and Dice (torchmetrics), COCO mask mAP (pycocotools),
+"""Segmenter metrics (docs/ARCHITECTURE.md, Metrics): per-class IoU and Dice (torchmetrics), COCO mask mAP (pycocotools),
 keypoint errors (px).
 
 IoU and Dice are *global*: pixels of every frame are pooled per class (torchmetrics

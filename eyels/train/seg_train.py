@@ -429,7 +429,7 @@ def model_card(metrics: dict, meta: dict, cfg_yaml: str, ckpt: Path, model_cfg: 
     return f"""# Segmenter model card (`{ckpt.name}`)
 
 A compact U-Net (`eyels.perception.model.UNet`, {meta['parameters']:,} parameters, no pretrained weights) for the
-five DESIGN §2 classes, run on the frame area-resized to {size}×{size}; its logits are upsampled bilinearly to the
+five classes of docs/ARCHITECTURE.md, Frames, run on the frame area-resized to {size}×{size}; its logits are upsampled bilinearly to the
 frame. Tips come from the masks (`eyels.perception.features`), not from a keypoint head.{refined}
 
 Model config: `{json.dumps(model_cfg)}`
