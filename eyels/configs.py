@@ -59,7 +59,8 @@ def node(cls: type, name: str | None = None, extra: tuple = ()) -> type:
                 out.append((f.name, sub_node | None, field(default=None)))
             else:
                 vals = {g.name: getattr(default, g.name) for g in fields(sub)}
-                out.append((f.name, sub_node, field(default_factory=lambda s=sub_node, v=vals: _build(s, v))))
+                typ = sub_node | None if type(None) in typing.get_args(t) else sub_node  # (null switches it off)
+                out.append((f.name, typ, field(default_factory=lambda s=sub_node, v=vals: _build(s, v))))
             continue
         if f.default_factory is not MISSING:
             out.append((f.name, t, field(default_factory=f.default_factory)))

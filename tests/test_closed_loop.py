@@ -208,6 +208,26 @@ def test_scalar_clearances_match_geometry():
         assert shaft_clearance_f(tuple(rcm), tuple(tip)) == pytest.approx(g.shaft_clearance(rcm, tip))
 
 
+def _plain(node) -> dict:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(node, resolve=True)
+
+
+def _assert_defaults(composed: dict, cls, path: str) -> None:
+    """Every field of dataclass ``cls`` composed with its default (nested dataclasses field by field)."""
+    from dataclasses import fields, is_dataclass
+
+    d = cls()
+    for f in fields(cls):
+        assert f.name in composed, f"{path}.{f.name}"
+        v, want = composed[f.name], getattr(d, f.name)
+        if is_dataclass(want):
+            _assert_defaults(v, type(want), f"{path}.{f.name}")
+        else:
+            assert v == (list(want) if isinstance(want, tuple) else want), (f"{path}.{f.name}", v, want)
+
+
 def test_every_config_composes():
     for ov in ([], ["eval=benchmark"], ["experiment=paper_oracle"], ["experiment=paper_oracle_no_occlusion"],
                ["experiment=paper_oracle_trocar_estimated"]):
@@ -216,75 +236,77 @@ def test_every_config_composes():
         assert "render" in cfg
     b = compose_config(["experiment=paper_oracle"])
     assert b.eval.num_targets == 1926 and b.eval.seed == 1926 and b.eval.benchmark
+    assert b.controller.robust.enabled is False and compose_config([]).controller.robust.enabled is True
     assert compose_config(["experiment=paper_oracle_no_occlusion"]).perception.occlusion is False
-    c = compose_config(["experiment=servo_learned_calibrated"])
-    assert c.controller.name == "servo" and c.perception._target_.endswith("LearnedPerception") and c.eval.benchmark
-    assert c.perception.shadow_tip_bias_px > 0 and c.perception.static_target_shadow
-    assert c.controller.two_fits_max_alt_unc_mm > 0
-    assert c.controller.along_line_samples and c.controller.floating_endgame
-    assert c.perception.features.shaft_cap_fit and c.controller.probe_missing_axes and c.controller.floating_stub_shadow
-    assert c.perception.floating_features.min_partial_arc_deg < c.perception.features.min_partial_arc_deg
-    assert c.controller.floating_across_px > c.controller.on_ray_px and c.controller.floating_guard_patience > 0
-    assert c.controller.waypoint_max_frac < compose_config(["controller=servo"]).controller.waypoint_max_frac
-    assert c.controller.robust.light_control.start_room_px > 0 and c.controller.robust.light_control.mode == "auto"
-    assert c.controller.retinal_stub_px > 0 and c.perception.features.stub_ellipse
-    assert c.controller.retinal_across_px > c.controller.on_ray_px
-    assert compose_config(["controller=servo"]).controller.retinal_stub_px == 0
-    assert c.perception.zoom and c.perception.zoom_checkpoint and not compose_config(["perception=learned"]).perception.zoom
-    assert c.controller.min_clearance_mm > compose_config(["controller=servo"]).controller.min_clearance_mm
-    assert c.controller.retinal_cert_check and not compose_config(["controller=servo"]).controller.retinal_cert_check
-    lrn, auto = compose_config(["perception=learned"]).perception, compose_config(["light_control=auto"])
-    assert c.perception.floating_features.stray_cannula_px > 0 and not c.perception.features.get("stray_cannula_px")
-    assert lrn.floating_features.stray_cannula_px == 0 and not lrn.features.get("stray_cannula_px")
-    lc, lc0 = c.controller.robust.light_control, auto.controller.robust.light_control
-    assert lc.start_rim_px > 0 and lc.walk_through_steps > 0 and lc0.start_rim_px == 0 and lc0.walk_through_steps == 0
-    assert lc.probe_clear_px == 60.0 and lc0.probe_clear_px == 0.0
-    assert not c.perception.features.get("occluded_tip_px")  # measured, not set (docs/RESULTS.md, 2026-12-24 #4)
-    servo0 = compose_config(["controller=servo"]).controller
-    assert c.controller.sample_patience > 0 and servo0.sample_patience == 0
-    # the retinal floor's uncertainty grows with the fit's extrapolation (benchmark 513's contact)
-    assert c.controller.extrap_unc_frac > 0 and servo0.extrap_unc_frac == 0
-    # retinal light-ray fits in the microscope's perspective: measured, not set (a contact on all 1926, 2026-12-24 #5)
-    assert c.controller.retinal_perspective_mm == servo0.retinal_perspective_mm == 0.0 and not c.controller.endgame_samples
-    # a floating endgame's shadow seen beyond the target shadow lowers the goal (2026-12-24 #6): the experiment only
-    assert c.controller.floating_endgame_shadow_px == 12.0 and servo0.floating_endgame_shadow_px == 0.0
-    # tight light-ray samples with exact keypoints (robustness light (−1, 2, −3) scene 203): the default, not for the net
-    assert servo0.tight_samples and not c.controller.tight_samples
-    # measured, not kept (exact masks: retinal contacts): off in the experiment as in the defaults
-    assert c.controller.retinal_noise_floor_px == servo0.retinal_noise_floor_px == 0
-    # the tip-space filter Jacobian for floating targets only; the defaults keep the joint-space one for all
-    t, t0 = c.controller.robust.temporal, auto.controller.robust.temporal
-    assert (t.jacobian, t.retinal_jacobian) == ("tip", "joints") and (t0.jacobian, t0.retinal_jacobian) == ("joints", "same")
-    # a needed keypoint held longer before the episode is lost (held-out 2027: two landings more)
-    assert c.controller.robust.hold_patience == 24 and auto.controller.robust.hold_patience == 8
-    payload, _ = make_payload(c)  # the options reach the controller and perception configs they name (unknown keys fail)
-    assert payload["controller"]["robust"]["temporal"]["jacobian"] == "tip"
-    assert payload["controller"]["robust"]["temporal"]["retinal_jacobian"] == "joints"
+    assert compose_config(["experiment=paper_oracle_trocar_estimated"]).perception.trocar == "estimated"
     m = compose_config(["experiment=metric_learned"])
     assert m.controller.name == "metric" and m.perception._target_.endswith("LearnedPerception") and m.eval.benchmark
-    assert m.controller.tip_source == "auto" and m.controller.offset_window > 1 and m.controller.offset_arm > 1
-    assert m.controller.offset_freeze_px > 0 and m.controller.offset_rim_px > 0
-    assert m.controller.max_ray_gap_mm > 0 and m.controller.arrive_check_px > 0
-    d = compose_config(["controller=metric"]).controller  # each off by default
-    assert d.offset_freeze_px == 0 and d.max_ray_gap_mm == 0 and d.arrive_check_px == 0
-    make_payload(m)
+    from eyels.control.metric import MetricConfig
+    from eyels.perception.learned import LearnedConfig
+
+    mc = _plain(m.controller)
+    _assert_defaults(mc, MetricConfig, "controller")  # the experiment sets the perception only
+    assert mc["tip_source"] == "auto" and mc["offset_window"] > 1 and mc["offset_arm"] > 1
+    assert m.perception.features == {**LearnedConfig().features, "cannula_neck_frac": 0.5}
+    payload, _ = make_payload(m)  # the options reach the controller and perception configs they name
+    assert payload["perception"]["features"]["cannula_neck_frac"] == 0.5
 
 
-def test_the_demo_is_the_calibrated_experiment_on_its_own_targets():
-    """make demo runs experiment=servo_learned_calibrated on 8 random targets of seed 7 (not the benchmark set);
-    experiment=demo_servo_defaults the same targets on servo's own defaults."""
-    from omegaconf import OmegaConf
+def test_servo_with_learned_perception_is_the_dataclass_defaults():
+    """The best learned servo (formerly experiment=servo_learned_calibrated) is the defaults: perception=learned
+    controller=servo composes to LearnedConfig, ServoConfig, RobustConfig and ShieldConfig as they are."""
+    from eyels.control.robust import RobustConfig
+    from eyels.control.servo import ServoConfig
+    from eyels.control.shield import ShieldConfig
+    from eyels.perception.learned import LearnedConfig
+    from eyels.runner import TaskConfig
 
-    d, c = compose_config(["experiment=demo"]), compose_config(["experiment=servo_learned_calibrated"])
+    c = compose_config(["perception=learned", "controller=servo"])
+    ctrl, per = _plain(c.controller), _plain(c.perception)
+    assert ctrl["name"] == "servo" and per["_target_"] == "eyels.perception.learned.LearnedPerception"
+    _assert_defaults(ctrl, ServoConfig, "controller")
+    _assert_defaults(ctrl["robust"], RobustConfig, "controller.robust")
+    _assert_defaults(ctrl["shield"], ShieldConfig, "controller.shield")
+    _assert_defaults(per, LearnedConfig, "perception")
+    _assert_defaults(per, TaskConfig, "perception")
+    assert set(ctrl) == {f for f in ServoConfig.__dataclass_fields__} | {"name", "robust", "shield"}
+    # the calibrated values are those defaults (docs/RESULTS.md has the measurements)
+    assert per["zoom"] and per["zoom_checkpoint"] == "checkpoints/segmenter_zoom.pt" and per["static_target_shadow"]
+    assert per["shadow_tip_bias_px"] == 1.6 and per["floating_features"]["min_partial_arc_deg"] == 20.0
+    assert per["floating_features"]["stray_cannula_px"] == 40.0 and not per["features"]["shadow_dir_edges"]
+    assert (ctrl["min_clearance_mm"], ctrl["two_fits_max_alt_unc_mm"], ctrl["waypoint_max_frac"]) == (0.08, 0.5, 0.5)
+    assert (ctrl["floating_across_px"], ctrl["retinal_across_px"], ctrl["retinal_stub_px"]) == (16.0, 20.0, 60.0)
+    assert (ctrl["extrap_unc_frac"], ctrl["endgame_shadow_px"], ctrl["sample_patience"]) == (0.15, 12.0, 200)
+    r = ctrl["robust"]
+    assert r["hold_patience"] == 24 and (r["temporal"]["jacobian"], r["temporal"]["retinal_jacobian"]) == ("tip",
+                                                                                                           "joints")
+    lc = r["light_control"]
+    assert (lc["mode"], lc["start_room_px"], lc["start_rim_px"], lc["walk_through_steps"], lc["probe_clear_px"]) == (
+        "auto", 100.0, 50.0, 5, 60.0)
+    # a command-line override reaches the built components; an unknown key fails by name
+    payload, _ = make_payload(compose_config(["perception=learned", "controller=servo", "controller.standoff_mm=0.2",
+                                              "perception.zoom=false"]))
+    assert payload["controller"]["standoff_mm"] == 0.2 and payload["perception"]["zoom"] is False
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match="no_such_key"):
+        compose_config(["perception=learned", "controller=servo", "controller.no_such_key=1"])
+
+
+def test_the_demo_is_servo_with_learned_perception_on_its_own_targets():
+    """make demo runs perception=learned controller=servo (their defaults) on 8 random targets of seed 7 (not the
+    benchmark set)."""
+    from eyels.runner import EvalConfig
+
+    d, c = compose_config(["experiment=demo"]), compose_config(["perception=learned", "controller=servo"])
     assert (d.eval.num_targets, d.eval.seed, d.eval.benchmark, d.eval.max_steps, d.eval.resume) == (8, 7, False, 600, False)
+    ev = _plain(d.eval)
+    assert {k for k, v in ev.items() if v != getattr(EvalConfig(), k)} == {"num_targets", "seed", "max_steps",
+                                                                           "resume", "n_jobs"}
     assert d.out_dir == "outputs/demo"
     for key in ("controller", "perception", "robot", "render", "scene"):
-        assert OmegaConf.to_container(d[key]) == OmegaConf.to_container(c[key]), key
-    s = compose_config(["experiment=demo_servo_defaults"])
-    assert (s.eval.num_targets, s.eval.seed, s.eval.benchmark, s.eval.max_steps) == (8, 7, False, 600)
-    servo0 = compose_config(["controller=servo", "perception=learned"])
-    assert OmegaConf.to_container(s.controller) == OmegaConf.to_container(servo0.controller)
-    assert not s.perception.zoom and s.controller.floating_endgame_shadow_px == 0.0
+        assert _plain(d[key]) == _plain(c[key]), key
+    assert not compose_config(["experiment=demo", "perception.zoom=false"]).perception.zoom  # still overridable
 
 
 def test_bad_eval_config_fails_early(tmp_path):

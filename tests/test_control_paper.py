@@ -15,8 +15,11 @@ import pytest
 
 from eyels import geometry as g
 from eyels.control.base import ControlConfigError
+from eyels.control import rcm
 from eyels.control.registry import make_controller
-from eyels.contracts import Command
+from eyels.control.robust import RobustController
+from eyels.control.shield import Safety
+from eyels.contracts import Command, TargetKind, TaskSpec, View
 from eyels.control.paper import PaperConfig, PaperController, PaperMemory, decide, horizontal_correction
 from helpers import SceneOracle
 from eyels.scene import SceneConfig, episode_rng, sample_scene
@@ -280,7 +283,8 @@ def test_distance_alignment_dithers_with_paper_steps():
 
 def test_registry_and_config_errors():
     c = make_controller({"name": "paper", "sigma_app": 10})
-    assert isinstance(c, PaperController) and c.cfg.sigma_app == 10.0
+    assert isinstance(c, RobustController) and c.name == "paper"  # every core inside the shared agent
+    assert isinstance(c.core, PaperController) and c.core.cfg.sigma_app == 10.0
     with pytest.raises(ControlConfigError, match="valid names: .*paper"):
         make_controller({"name": "nope"})
     with pytest.raises(ControlConfigError, match="sigma_ap"):
@@ -310,3 +314,64 @@ def test_blind_retreat_under_the_cannula_is_bounded():
         c, mem = decide(cfg, o, mem)
         phases.append(c.phase)
     assert phases == ["safety"] * 3 + ["lost"] and "under the cannula" in c.abort
+
+
+TASK = TaskSpec(TargetKind.FLOATING, View(512, (255.5, 255.5), 243.2))
+
+
+def test_core_protocol():
+    """The paper's core: no estimate of the retina (no floor: the shield's certificate guards it), it acts by
+    :func:`decide`, keeps no record of what the shield let through, steers by p_esp, and its light may be moved."""
+    core = PaperController()
+    assert core.uses_esp is True and core.moves_light is True
+    mem = core.init_memory(TASK)
+    assert mem == PaperMemory()
+    o = _synthetic(tip=(100.0, 250.0), tip_dir=(1.0, 0.0), cs=None, cs_dir=None, target=(300.0, 250.0),
+                   ts=(310.0, 300.0), lp=(300.0, 20.0), trocar=(-200.0, 250.0))
+    mem2, plan = core.plan(o, mem, None)
+    assert mem2 is mem and plan is None
+    assert core.safety(mem, plan) == Safety() and core.safety(mem, plan).floor_z == -math.inf
+    assert core.act(o, mem, plan, None) == decide(core.cfg, o, mem)
+    assert core.commanded(ALG1, Command(d_r_mm=-0.1, phase="guard")) is ALG1
+
+
+def test_needs_and_waits_for_the_shadow():
+    """A missing shadow stops the paper (the shared hold) once one was seen — unless it was last seen within
+    σ_merge of the cannula's image, where the paper's own safety retreat handles it; before its first shadow it
+    waits for one (descends blindly: the enabling shadow)."""
+    core = PaperController()
+    o = _synthetic(tip=(200.0, 250.0), tip_dir=(1.0, 0.0), cs=None, cs_dir=None, target=(260.0, 250.0),
+                   ts=(262.0, 300.0), lp=(300.0, 20.0), trocar=(-200.0, 250.0))
+    assert core.needs_shadow(PaperMemory(shadow_seen=True, last_shadow_gap_px=200.0), o)
+    assert core.needs_shadow(PaperMemory(shadow_seen=True), o)  # seen, gap unknown
+    assert not core.needs_shadow(PaperMemory(shadow_seen=True, last_shadow_gap_px=5.0), o)
+    assert not core.needs_shadow(PaperMemory(), o)
+    # σ_merge = 40 px at 1024: a 30 px gap is beyond it at 512 px, within it at 1024 px
+    seen30 = PaperMemory(shadow_seen=True, last_shadow_gap_px=30.0)
+    assert core.needs_shadow(seen30, o) and not core.needs_shadow(seen30, replace(o, size=1024))
+    assert core.waits_for_shadow(PaperMemory()) and not core.waits_for_shadow(ALG1)
+
+
+def test_robust_disabled_is_the_paper_as_published():
+    """``controller.robust.enabled: false`` runs the core alone: the commands are :func:`decide`'s, frame by frame,
+    where the shared agent's shield changes them (the tip's image by the light tip's, no shadow seen yet: no blind
+    descent is certified, the enabling shadow's ΔV down and ΔR in are cut to a level step)."""
+    o = _synthetic(tip=(250.0, 250.0), tip_dir=(1.0, 0.0), cs=None, cs_dir=None, target=(300.0, 250.0),
+                   ts=(310.0, 300.0), lp=(230.0, 290.0), trocar=(-200.0, 250.0))  # tip–light tip 45 px (< 50 at 512)
+    o = replace(o, joints=(10.0, 0.0, 40.0))
+    published = make_controller({"name": "paper", "robust": {"enabled": False}})
+    shared = make_controller({"name": "paper"})
+    m_pub, m_sh, mem = published.init_memory(TASK), shared.init_memory(TASK), PaperMemory()
+    for _ in range(3):
+        want, mem = decide(CFG, o, mem)
+        got, m_pub = published.decide(o, m_pub)
+        assert got == want and want.phase == "enable_shadow" and want.d_polar_deg > 0 and want.d_r_mm > 0
+        assert m_pub.inner == mem
+        cmd, m_sh = shared.decide(o, m_sh)
+        assert cmd.phase == "guard" and cmd != want
+        q = o.joints
+        after = rcm.tip_offset((q[0] + cmd.d_r_mm, q[1] + cmd.d_azimuth_deg, q[2] + cmd.d_polar_deg))
+        assert after[2] == pytest.approx(rcm.tip_offset(q)[2], abs=1e-6)  # no descent
+        wanted = rcm.tip_offset((q[0] + want.d_r_mm, q[1] + want.d_azimuth_deg, q[2] + want.d_polar_deg))
+        assert wanted[2] < rcm.tip_offset(q)[2] - 0.05  # the paper's step descends ...
+        np.testing.assert_allclose(after[:2], wanted[:2], atol=1e-9)  # ... the shield keeps its lateral part only

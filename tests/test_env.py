@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import eyels  # noqa: F401  (registers EyeLS/Landing-v0)
-from eyels.contracts import TargetKind, TaskSpec
+from eyels.contracts import HandMarks, TargetKind, TaskSpec
 from eyels.sim.env import EnvConfig, EnvConfigError, EyeEnv
+from eyels.sim.marks import hand_marks
 
 SMALL = {"scene": {"image_size": 128}}
 
@@ -45,12 +48,30 @@ def test_reset_is_deterministic_per_seed_and_episode():
 
 
 def test_the_observation_carries_no_3d_truth():
+    """Joint readings and hand marks (image points, px) only: no 3-D position of the scene crosses the boundary."""
     env = EyeEnv(EnvConfig(frames=False))
     obs, info = env.reset(seed=0)
     assert set(obs) == {"joints", "light_joints", "marks"}
-    assert set(obs["marks"]) == {"target", "target_shadow", "light_tip", "trocar"}
+    # the marks are the surgeon's: every HandMarks field (the light probe's trocar too), each one image point
+    assert set(obs["marks"]) == {f.name for f in fields(HandMarks)}
     assert all(v.shape == (2,) for v in obs["marks"].values())
+    m = hand_marks(env.truth())
+    for k, v in obs["marks"].items():
+        np.testing.assert_allclose(v, getattr(m, k))  # the projections, px of the frame
+    # the joint readings are the two robots' own (r mm, azimuth deg, polar deg), not positions
+    np.testing.assert_allclose(obs["joints"], env._robot.joints())
+    assert obs["joints"].shape == obs["light_joints"].shape == (3,)
+    # no value of the observation is (or contains) a 3-D point of the scene
+    sc = env.truth()
+    points = [np.asarray(p, float) for p in (sc.tip, sc.target.xyz, sc.L, sc.rcm, sc.light.trocar)]
+    values = [obs["joints"], obs["light_joints"], *obs["marks"].values()]
+    for v in values:
+        for p in points:
+            assert not np.isin(np.round(p, 6), np.round(v, 6)).any(), (v, p)
     assert set(info) == {"task", "episode_index", "seed"}
+    assert isinstance(info["task"], TaskSpec)
+    # the task states the kind, the view and the robots' registration (a relative offset, not a scene point)
+    assert not any(np.allclose(info["task"].light_trocar_mm, p) for p in points)
 
 
 def test_contact_terminates_with_a_penalty_and_the_metrics():

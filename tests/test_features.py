@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from eyels.perception.features import (CANNULA, CANNULA_SHADOW, TARGET, TARGET_SHADOW, FeatureConfig,
-                                       _axis_from_trocar, _line_from_stub, _shaft_line, boundary_points,
-                                       claim_for_cannula_shadow, claim_stray_cannula,
-                                       extract_features, extract_line, fit_circle, largest_component,
-                                       observation_from_features, shadow_behind_cover, target_shadow_region)
-from eyels.contracts import HandMarks
+from eyels.perception.features import extract_features, observation_from_features, shadow_behind_cover
+from eyels.perception.lines import FeatureConfig, _line_from_stub, _shaft_line, axis_from_trocar, extract_line
+from eyels.perception.masks import (CANNULA, CANNULA_SHADOW, TARGET, TARGET_SHADOW, boundary_points,
+                                    claim_for_cannula_shadow, claim_stray_cannula, fit_circle, largest_component,
+                                    target_shadow_region)
+from eyels.contracts import HandMarks, ShadowQuality
 
 
 def capsule(size: int, tip, angle_deg: float, hw: float, length: float) -> np.ndarray:
@@ -386,7 +386,10 @@ def test_observation_uses_hand_marks_and_measured_tips():
     obs = observation_from_features(f, marks, 512)
     assert obs.cannula_visible and not obs.shadow_visible
     assert np.linalg.norm(obs.tip - tip) < 0.5 and np.allclose(obs.target, [1, 2])
-    assert obs.info["shadow_stub"] is False
+    assert obs.shadow_quality is None and not obs.shadow_stub and obs.shadow_gap_px is None  # no shadow tip: not said
+    assert np.allclose(obs.light_tip, [5, 6]) and np.allclose(obs.trocar, marks.trocar) and obs.light_trocar is None
+    gap = observation_from_features(f, marks, 512, shadow_gap_px=7.5)  # the learned perception's masks' gap
+    assert gap.shadow_gap_px == 7.5 and "shadow_gap_px" not in gap.info
 
 
 def test_a_stub_shadow_is_present_for_the_paper_and_absent_for_depth_controllers():
@@ -397,11 +400,14 @@ def test_a_stub_shadow_is_present_for_the_paper_and_absent_for_depth_controllers
     line = LineFeature(np.array([100.0, 200.0]), np.array([1.0, 0.0]), 12.0, 500, 0.3)
     stub = LineFeature(np.array([60.0, 300.0]), np.array([0.0, -1.0]), 20.0, 400, 0.4, stub_kind="rim")
     obs = observation_from_features(Features(line, stub, None, None), marks, 512)
-    assert obs.shadow_visible and obs.info["shadow_stub"] is True and obs.info["shadow_stub_kind"] == "rim"
+    assert obs.shadow_visible and obs.shadow_stub and obs.shadow_quality is ShadowQuality.RIM
     bare = without_stub_shadow(obs)
     assert not bare.shadow_visible and bare.cannula_visible
     full = observation_from_features(Features(line, line, None, None), marks, 512)
-    assert without_stub_shadow(full) is full and full.info["shadow_stub_kind"] == ""
+    assert without_stub_shadow(full) is full and full.shadow_quality is ShadowQuality.FULL and not full.shadow_stub
+    for kind in ("light_line", "light_line_cap", "hidden_cap"):  # every stub kind is typed, and a stub
+        q = observation_from_features(Features(line, replace(stub, stub_kind=kind), None, None), marks, 512)
+        assert q.shadow_quality is ShadowQuality(kind) and q.shadow_stub and not without_stub_shadow(q).shadow_visible
 
 
 @pytest.fixture(scope="module")
@@ -496,33 +502,22 @@ def test_gt_masks_within_1px_with_the_neck_trim(rendered):
 
 
 @pytest.mark.parametrize("ang", [10.0, 135.0, 250.0])
-def test_a_cannula_cut_by_the_light_probe_keeps_its_tip_past_the_probe(ang):
+def test_a_cannula_cut_by_the_light_probe_is_not_continued_past_the_probe(ang):
+    """The light probe across the shaft: the tip is never placed past the probe (the option that looked for it there,
+    occluded_tip_px, was measured and removed: docs/RESULTS.md, 2026-12-24 #4)."""
     tip, hw, gap = np.array([300.0, 256.0]), 12.0, 22.0
     d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
-    n = np.array([-d[1], d[0]])
     m = capsule(512, tip, ang, hw, 260)
     yy, xx = np.mgrid[0:512, 0:512]
     s = (xx - tip[0]) * d[0] + (yy - tip[1]) * d[1]
     probe = (s > -2.0 * hw - gap) & (s < -2.0 * hw)  # a band across the shaft, 2 half-widths behind the tip
-    cut = m & ~probe
-    labels = np.where(cut, CANNULA, 0)
     trocar = _trocar(tip, ang)
-    off = extract_features(labels, trocar, blobs=False)
-    assert off.tip is None or np.linalg.norm(off.tip.tip - tip) > 20.0  # the tip placed at the probe's edge, or none
-    on = extract_features(labels, trocar, cfg=FeatureConfig(occluded_tip_px=80.0), blobs=False)
-    assert on.tip is not None and np.linalg.norm(on.tip.tip - tip) < 1.0 and on.tip.direction @ d > 0.999
-    # a piece off the shaft's line, or past a wider gap than the option allows, is not the shaft's continuation
-    aside = np.where(m & ~probe & (s < -2.0 * hw) | capsule(512, tip + 3.0 * hw * n, ang, hw, 2.0 * hw), CANNULA, 0)
-    side = extract_features(aside, trocar, cfg=FeatureConfig(occluded_tip_px=80.0), blobs=False)
-    assert side.tip is None or np.linalg.norm(side.tip.tip - tip) > 20.0
-    far = extract_features(labels, trocar, cfg=FeatureConfig(occluded_tip_px=15.0), blobs=False)
-    assert far.tip is None or np.linalg.norm(far.tip.tip - tip) > 20.0
-    # an uncut cannula: the option changes nothing
-    whole = np.where(m, CANNULA, 0)
-    with_option = extract_features(whole, trocar, cfg=FeatureConfig(occluded_tip_px=80.0), blobs=False)
-    np.testing.assert_allclose(with_option.tip.tip, extract_features(whole, trocar, blobs=False).tip.tip, atol=1e-12)
-    with pytest.raises(ValueError, match="occluded_tip_px"):
-        FeatureConfig(occluded_tip_px=-1.0).validate()
+    cut = extract_features(np.where(m & ~probe, CANNULA, 0), trocar, blobs=False)
+    assert cut.tip is None or np.linalg.norm(cut.tip.tip - tip) > 20.0  # the tip placed at the probe's edge, or none
+    whole = extract_features(np.where(m, CANNULA, 0), trocar, blobs=False)  # uncut: the tip itself
+    assert whole.tip is not None and np.linalg.norm(whole.tip.tip - tip) < 1.0
+    with pytest.raises(TypeError, match="occluded_tip_px"):
+        FeatureConfig(occluded_tip_px=80.0)
 
 
 @pytest.mark.parametrize("ang", [0.0, 12.0, 26.565, 44.6, 45.0, 135.0, 243.435, 315.0])
@@ -532,7 +527,7 @@ def test_the_shaft_half_width_along_pixel_diagonals(ang, hw):
     tip = np.array([300.3, 256.2])
     rows, cols = np.nonzero(capsule(512, tip, ang, hw, 260))
     xy = np.stack([cols, rows], 1).astype(float)
-    shaft = _shaft_line(xy, _axis_from_trocar(xy, _trocar(tip, ang)))
+    shaft = _shaft_line(xy, axis_from_trocar(xy, _trocar(tip, ang)))
     assert shaft is not None and abs(shaft[2] - hw) < 0.4
     d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
     assert shaft[1] @ d > math.cos(math.radians(0.5))

@@ -2,21 +2,24 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from eyels.perception.learned import LearnedPerception, LearnedPerceptionError
+from eyels.closed_loop import compose_config
+from eyels.perception.features import FeatureConfig
+from eyels.perception.learned import LearnedConfig, LearnedPerception, LearnedPerceptionError
 from eyels.render import Renderer
 from eyels.perception.model import build_model
 from eyels.contracts import Observation
 from eyels.perception.segmenter import SegmenterError
 from eyels.perception.checkpoint import save_checkpoint
-from eyels.runner import split_task
+from eyels.runner import build_perception
 from eyels.scene import SceneConfig, episode_rng, sample_scene
 from helpers import SceneLearned
 
@@ -32,16 +35,33 @@ def tiny_ckpt(tmp_path):
     return tmp_path / "tiny.pt"
 
 
+@lru_cache(maxsize=1)
+def _learned_cfg() -> dict:
+    """perception=learned as the closed loop composes it (the LearnedConfig defaults, the task and noise keys)."""
+    return OmegaConf.to_container(compose_config(["perception=learned"]).perception, resolve=True)
+
+
 def _perception(**over):
-    """perception=learned built as the closed loop builds it, fed frames of the tests' own scenes."""
-    cfg = OmegaConf.load(ROOT / "configs" / "perception" / "learned.yaml")
-    cfg = OmegaConf.merge(cfg, over)
-    own, _ = split_task(OmegaConf.to_container(cfg, resolve=True))
-    return SceneLearned(instantiate(own, _convert_="all"))
+    """perception=learned built as the closed loop builds it (``over`` merged into the composed config, dicts key by
+    key), fed frames of the tests' own scenes."""
+    cfg = OmegaConf.to_container(OmegaConf.merge(OmegaConf.create(_learned_cfg()), over), resolve=True)
+    return SceneLearned(build_perception(cfg))
+
+
+def test_the_composed_config_is_the_dataclass_defaults():
+    cfg = _learned_cfg()
+    assert cfg["_target_"] == "eyels.perception.learned.LearnedPerception"
+    d = LearnedConfig()
+    for k in LearnedConfig.__dataclass_fields__:
+        assert cfg[k] == getattr(d, k), k
+    # the measured best learned setup is the default: the zoom net, the static target shadow, the shadow-tip bias
+    assert d.zoom and d.zoom_checkpoint == "checkpoints/segmenter_zoom.pt" and d.static_target_shadow
+    assert d.shadow_tip_bias_px == pytest.approx(1.6)
+    assert not d.features["shadow_dir_edges"] and d.floating_features["stray_cannula_px"] == 40.0
 
 
 def test_instantiate_reset_observe(tiny_ckpt):
-    p = _perception(checkpoint=str(tiny_ckpt), threads=1)
+    p = _perception(checkpoint=str(tiny_ckpt), threads=1, zoom_checkpoint=None)  # (the zoom pass with tiny's net)
     assert isinstance(p.inner, LearnedPerception)
     rng = episode_rng(3, 0)
     scene = sample_scene(rng, SceneConfig())
@@ -55,8 +75,16 @@ def test_instantiate_reset_observe(tiny_ckpt):
     np.testing.assert_allclose(obs.target, m.target)
     np.testing.assert_allclose(obs.trocar, m.trocar)
     assert p.timings["frames"] == 1 and p.timings["segment"] > 0
-    assert p.fcfg.shadow_dir_edges and p.fcfg.light_line and p.fcfg.rim_stubs  # perception=learned's extraction
-    assert p.fcfg_floating.hidden_cap and not p.fcfg.hidden_cap  # ... and the hidden cap for floating targets only
+    assert p.zoom and p.zoom_segmenter is p.segmenter and p.static_target_shadow
+    # perception=learned's extraction: FeatureConfig with LearnedConfig's features, floating_features on top of them
+    d = LearnedConfig()
+    assert p.fcfg == replace(FeatureConfig(), **d.features)
+    assert p.fcfg_floating == replace(p.fcfg, **d.floating_features)
+    assert p.fcfg.light_line and p.fcfg.rim_stubs and p.fcfg.shaft_cap_fit and not p.fcfg.shadow_dir_edges
+    assert p.fcfg.stub_ellipse and not p.fcfg_floating.stub_ellipse  # the cap's ellipse for retinal stubs only
+    assert p.fcfg.min_partial_arc_deg == 45.0 and p.fcfg_floating.min_partial_arc_deg == 20.0
+    assert p.fcfg_floating.stray_cannula_px == 40.0 and p.fcfg.stray_cannula_px == 0.0  # floating targets only
+    assert not p.fcfg.hidden_cap and not p.fcfg_floating.hidden_cap
     p.set_trocar([1.0, 2.0])  # (an estimated trocar: the closed loop passes it in the marks)
     assert np.allclose(p.observe(scene, rng).trocar, [1, 2])
 
@@ -90,7 +118,8 @@ def test_truth_masks_and_the_shadow_gap():
         LearnedPerception(masks="magic")
 
 
-@pytest.mark.parametrize("opts", [{"static_target_shadow": True}, {"floating_features": {"hidden_cap": True}}])
+@pytest.mark.parametrize("opts", [{"static_target_shadow": True},  # (the default)
+                                  {"static_target_shadow": False, "floating_features": {"hidden_cap": True}}])
 def test_static_target_shadow_region_is_taken_once_per_marks(opts):
     p = _perception(masks="truth", checkpoint="-", **opts)
     for k in range(20):  # a floating target whose shadow is in view
@@ -107,14 +136,15 @@ def test_static_target_shadow_region_is_taken_once_per_marks(opts):
     assert p._ts_region is region  # kept, not re-taken every frame
     p.reset(scene, rng)
     assert p._ts_region is None and not p._ts_taken  # new marks: taken again from the next frame
-    plain = _perception(masks="truth", checkpoint="-", floating_features={"hidden_cap": False})  # neither: no region
+    plain = _perception(masks="truth", checkpoint="-", static_target_shadow=False,  # neither: no region
+                        floating_features={"hidden_cap": False})
     plain.reset(scene, rng)
     plain.observe(scene, np.random.default_rng(0))
     assert not plain._ts_taken and plain._ts_region is None
 
 
 def test_shadow_tip_bias_moves_floating_targets_band_tips_back_along_the_shadow():
-    plain = _perception(masks="truth", checkpoint="-")
+    plain = _perception(masks="truth", checkpoint="-", shadow_tip_bias_px=0.0)
     biased = _perception(masks="truth", checkpoint="-", shadow_tip_bias_px=3.0)
     from eyels.train.seg_data import sample_pose_variety
 
@@ -126,7 +156,7 @@ def test_shadow_tip_bias_moves_floating_targets_band_tips_back_along_the_shadow(
             continue
         plain.reset(scene, rng)
         a = plain.observe(scene, np.random.default_rng(0))
-        if a.shadow_tip is None or a.info["shadow_stub"]:
+        if a.shadow_tip is None or a.shadow_stub:
             continue
         seen.add(scene.target.kind)
         biased.reset(scene, rng)
@@ -177,12 +207,17 @@ def test_errors(tiny_ckpt, tmp_path):
         LearnedPerception(checkpoint=str(tmp_path / "missing.pt"))
     with pytest.raises(Exception, match="not found"):  # through Hydra, as the closed loop builds it
         _perception(checkpoint=str(tmp_path / "missing.pt"))
-    with pytest.raises(LearnedPerceptionError, match="unknown perception option.*trocar"):
+    with pytest.raises(LearnedPerceptionError, match=r"unknown perception config key\(s\) \['trocar'\]"):
         LearnedPerception(checkpoint=str(tiny_ckpt), trocar="given")  # (the closed loop's key, not the perception's)
     with pytest.raises(LearnedPerceptionError, match="unknown"):
         LearnedPerception(checkpoint=str(tiny_ckpt), colour="red")
     with pytest.raises(LearnedPerceptionError, match="features"):
         LearnedPerception(checkpoint=str(tiny_ckpt), features={"nope": 1})
+    if (ROOT / LearnedConfig.zoom_checkpoint).is_file():  # the default zoom net is loaded, and must share the input
+        with pytest.raises(Exception, match="zoom_checkpoint .* runs at 256 px, the segmenter at 128 px"):
+            _perception(checkpoint=str(tiny_ckpt))
+        off = _perception(checkpoint=str(tiny_ckpt), zoom=False)  # no zoom pass: the zoom net is not loaded
+        assert not off.zoom and off.zoom_segmenter is off.segmenter
 
 
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped checkpoint")
@@ -230,8 +265,8 @@ def test_the_zoom_pass_relabels_around_the_tips_found_and_reads_the_tips_again(t
     monkeypatch.setattr(Renderer, "render", render)
     monkeypatch.setattr(Segmenter, "predict", predict)
     monkeypatch.setattr(Segmenter, "zoom_labels", zoom_labels)
-    plain, zoom = _perception(checkpoint=str(tiny_ckpt), threads=1), _perception(checkpoint=str(tiny_ckpt), threads=1,
-                                                                                 zoom=True)
+    plain = _perception(checkpoint=str(tiny_ckpt), threads=1, zoom=False)
+    zoom = _perception(checkpoint=str(tiny_ckpt), threads=1, zoom=True, zoom_checkpoint=None)
     from eyels.train.seg_data import sample_pose_variety
 
     for k in range(40):

@@ -73,7 +73,9 @@ def test_loop_runs_replace_the_recorded_runs_and_learned_runs_key_on_their_check
     with pytest.raises(ValueError, match="empty"):
         runs_key([])
     k1, k2 = _tiny_ckpt(tmp_path / "a.pt", 0), _tiny_ckpt(tmp_path / "b.pt", 1)
-    learned = lambda p: [["perception=learned", "controller=servo", f"perception.checkpoint={p}"]]  # noqa: E731
+    # (the tiny nets run at 128 px: the zoom pass with their own weights, not the shipped 256 px zoom net)
+    learned = lambda p: [["perception=learned", "controller=servo", f"perception.checkpoint={p}",  # noqa: E731
+                          "perception.zoom_checkpoint=null"]]
     assert runs_key(paper) == [[paper[0], None]]
     assert runs_key(learned(k1))[0][1] != runs_key(learned(k2))[0][1]
     assert runs_key(learned(k1)) == runs_key(learned(k1))

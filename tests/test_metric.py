@@ -10,9 +10,14 @@ import pytest
 from eyels import geometry as g
 from eyels import scene as S
 from eyels.runner import run_scene
+from eyels.contracts import Command, TargetKind, TaskSpec, View
+from eyels.control import rcm
 from eyels.control.base import ControlConfigError
 from eyels.control.registry import make_controller
-from eyels.control.metric import MetricConfig, MetricMemory, decide, episode_constants, tip_estimate
+from eyels.control.metric import (MetricConfig, MetricController, MetricMemory, decide, episode_constants, plan,
+                                  safety, tip_estimate)
+from eyels.control.robust import RobustController
+from eyels.control.shield import Safety
 from eyels.sim.oracle import OraclePerception
 from eyels.sim.robot import SimRobot
 from helpers import SceneOracle
@@ -39,6 +44,20 @@ def _pose_above_target(scene: S.Scene, h: float) -> g.Pose:
     return g.pose_from_tip(np.asarray(scene.rcm), t)
 
 
+#: each refinement off (the metric controller as first published), so a test turns on the one it is about
+BARE = MetricConfig(tip_source="triangulate", offset_window=1, offset_arm=1, offset_rim_px=0.0, offset_freeze_px=0.0,
+                    max_ray_gap_mm=0.0, arrive_check_px=0.0)
+
+
+def _task(scene: S.Scene) -> TaskSpec:
+    size = int(scene.camera.size)
+    return TaskSpec(TargetKind(scene.target.kind), View(size, ((size - 1) / 2.0,) * 2, 0.95 * size / 2.0))
+
+
+def replace_kind(task: TaskSpec, kind: TargetKind) -> TaskSpec:
+    return dataclasses.replace(task, kind=kind)
+
+
 def _floating_above(h: float = 2.0):
     """The first floating benchmark scene, its oracle observation with the tip ``h`` mm above the target, and that
     tip's true position (mm)."""
@@ -47,8 +66,19 @@ def _floating_above(h: float = 2.0):
     return scene, _obs_at(scene, pose), g.tip_position(np.asarray(scene.rcm), pose)
 
 
+def test_defaults_are_the_refined_metric_controller():
+    """The defaults are the former ``experiment=metric_learned`` settings: each refinement on."""
+    cfg = MetricConfig()
+    assert (cfg.tip_source, cfg.offset_window, cfg.offset_arm) == ("auto", 5, 3)
+    assert (cfg.offset_rim_px, cfg.offset_freeze_px, cfg.max_ray_gap_mm, cfg.arrive_check_px) == (40.0, 60.0, 0.5, 40.0)
+    assert make_controller({"name": "metric"}).core.cfg == cfg
+
+
 def test_config_validation_names_the_key():
-    assert make_controller({"name": "metric", "light_xyz": [1, 5.5, -1]}).cfg.light_xyz == (1.0, 5.5, -1.0)
+    c = make_controller({"name": "metric", "light_xyz": [1, 5.5, -1]})
+    assert isinstance(c, RobustController) and isinstance(c.core, MetricController)
+    assert c.core.cfg.light_xyz == (1.0, 5.5, -1.0)
+    assert c.core.moves_light is False and c.core.uses_esp is False  # calibrated to the light: never moved
     with pytest.raises(ControlConfigError, match="light_error_mm"):
         make_controller({"name": "metric", "light_error_mm": -0.1})
     with pytest.raises(ControlConfigError, match="offset_gate_mm"):
@@ -72,27 +102,43 @@ def test_episode_constants_recover_trocar_and_targets():
     for k in _kind("floating", 2) + _kind("retinal", 2):
         scene = _scene(k)
         obs = _obs_at(scene, scene.pose)
-        mem = episode_constants(cfg, obs)
+        retinal = scene.target.kind == "retinal"
+        mem = episode_constants(cfg, obs, retinal)
         np.testing.assert_allclose(mem.trocar, scene.rcm, atol=1e-6)
         np.testing.assert_allclose(mem.target, scene.target.xyz, atol=1e-6)
-        assert mem.retinal == (scene.target.kind == "retinal")
+        assert mem.retinal == retinal
+
+
+def test_the_targets_kind_comes_from_the_task_not_the_marks():
+    """A floating target stated retinal is placed where its pixel's ray meets the retina (its shadow mark unread);
+    the core's memory takes the kind from the task at reset."""
+    scene = _scene(_kind("floating", 1)[0])
+    obs = _obs_at(scene, scene.pose)
+    as_retinal = episode_constants(MetricConfig(), obs, True)
+    assert as_retinal.retinal and abs(g.tip_clearance(np.asarray(as_retinal.target))) < 1e-6
+    assert float(np.linalg.norm(np.asarray(as_retinal.target) - scene.target.xyz)) > 0.5
+    core = MetricController()
+    assert core.init_memory(_task(scene)).retinal is False
+    assert core.init_memory(replace_kind(_task(scene), TargetKind.RETINAL)).retinal is True
+    mem, _ = plan(MetricConfig(), obs, core.init_memory(replace_kind(_task(scene), TargetKind.RETINAL)))
+    np.testing.assert_allclose(mem.target, as_retinal.target, atol=1e-9)
 
 
 def test_triangulated_tip_matches_the_truth_and_moves_with_the_light_error():
     _, obs, truth = _floating_above()
     assert obs.shadow_visible
-    cfg = MetricConfig()
-    mem = episode_constants(cfg, obs)
+    cfg = BARE
+    mem = episode_constants(cfg, obs, False)
     P, mem2, fresh = tip_estimate(cfg, obs, mem)
     assert fresh and mem2.triangulated == 1
     np.testing.assert_allclose(P, truth, atol=1e-6)
     # a 1 mm light calibration error moves the triangulated tip (the first one passes the gate);
     # kinematics does not care
     bad = dataclasses.replace(cfg, light_error_mm=1.0, light_error_dir=(0.0, 1.0, 0.0))
-    P_bad, _, _ = tip_estimate(bad, obs, episode_constants(bad, obs))
+    P_bad, _, _ = tip_estimate(bad, obs, episode_constants(bad, obs, False))
     assert 0.05 < float(np.linalg.norm(P_bad - truth)) < 2.0
     kin = dataclasses.replace(bad, tip_source="kinematics")
-    P_kin, _, fresh_kin = tip_estimate(kin, obs, episode_constants(kin, obs))
+    P_kin, _, fresh_kin = tip_estimate(kin, obs, episode_constants(kin, obs, False))
     assert not fresh_kin
     np.testing.assert_allclose(P_kin, truth, atol=1e-6)
 
@@ -101,7 +147,7 @@ def test_hidden_shadow_dead_reckons_from_the_last_triangulation():
     scene = _scene(_kind("floating", 1)[0])
     cfg = MetricConfig()
     obs = _obs_at(scene, _pose_above_target(scene, 2.0))
-    mem = dataclasses.replace(episode_constants(cfg, obs), offset=(0.0, 0.0, 0.25))
+    mem = dataclasses.replace(episode_constants(cfg, obs, False), offset=(0.0, 0.0, 0.25))
     hidden = dataclasses.replace(obs, shadow_tip=None, shadow_dir=None)
     P, _, fresh = tip_estimate(cfg, hidden, mem)
     truth = g.tip_position(np.asarray(scene.rcm), _pose_above_target(scene, 2.0))
@@ -114,7 +160,7 @@ def test_guard_limits_the_descent_near_the_retina():
     cfg = MetricConfig()
     pose = _pose_above_target(scene, 0.3)
     obs = _obs_at(scene, pose)
-    cmd, mem = decide(cfg, obs, MetricMemory())
+    cmd, mem = decide(cfg, obs, MetricMemory(retinal=True))
     assert cmd.phase == "guard"  # 0.2 mm to descend, but at most half the 0.25 mm margin above the floor
     robot = SimRobot(scene.rcm, pose)
     robot.move(cmd)
@@ -126,7 +172,7 @@ def test_holds_then_aborts_without_the_cannula():
     scene = _scene(0)
     obs = dataclasses.replace(_obs_at(scene, scene.pose), tip=None, tip_dir=None)
     cfg = MetricConfig(lost_patience=2)
-    cmd, mem = decide(cfg, obs, MetricMemory())
+    cmd, mem = decide(cfg, obs, MetricMemory(retinal=scene.target.kind == "retinal"))
     assert cmd.phase == "hold" and not cmd.is_motion
     cmd, mem = decide(cfg, obs, mem)
     assert cmd.abort and "cannula" in cmd.abort
@@ -148,9 +194,14 @@ def test_converges_with_exact_calibration(kind):
 def test_light_error_degrades_retinal_standoff_of_a_triangulated_tip_only(tip_source):
     k = _kind("retinal", 1)[0]
     out = []
+    bare = {f.name: getattr(BARE, f.name) for f in dataclasses.fields(BARE) if f.name not in ("light_xyz",
+                                                                                              "light_error_dir")}
+    # a triangulated retinal tip needs its shadow (the shared agent holds when it hides under the cannula at the
+    # end, then lost): the core alone shows what the light error does to it
+    robust = {"enabled": tip_source != "triangulate"}
     for err in (0.0, 1.0):
-        res = run_scene(_scene(k), make_controller({"name": "metric", "light_error_mm": err, "tip_source": tip_source,
-                                                    "light_error_dir": [0.0, 1.0, 0.0]}),
+        res = run_scene(_scene(k), make_controller({"name": "metric", **bare, "light_error_mm": err, "robust": robust,
+                                                    "tip_source": tip_source, "light_error_dir": [0.0, 1.0, 0.0]}),
                         OraclePerception(), max_steps=200)
         out.append(abs(res.metrics["clearance"] - 0.10) if res.outcome == "success" else np.inf)
     if tip_source == "triangulate":
@@ -167,8 +218,8 @@ def _shifted_shadow(obs, px: float):
 
 def test_offset_gate_rejects_a_jump_then_reacquires_when_it_persists():
     _, obs, truth = _floating_above()
-    cfg = MetricConfig()
-    mem = episode_constants(cfg, obs)
+    cfg = BARE
+    mem = episode_constants(cfg, obs, False)
     _, mem, fresh = tip_estimate(cfg, obs, mem)
     assert fresh and np.linalg.norm(mem.offset) < 1e-6
     bad = _shifted_shadow(obs, 15.0)
@@ -182,7 +233,7 @@ def test_offset_gate_rejects_a_jump_then_reacquires_when_it_persists():
     assert fresh and mem.rejected == ()
     np.testing.assert_allclose(P, truth + jump, atol=1e-6)
     off = dataclasses.replace(cfg, offset_gate_mm=0.0)  # gate off: the old behaviour, every triangulation taken
-    P, _, fresh = tip_estimate(off, bad, episode_constants(off, obs))
+    P, _, fresh = tip_estimate(off, bad, episode_constants(off, obs, False))
     assert fresh
     np.testing.assert_allclose(P, truth + jump, atol=1e-6)
 
@@ -191,8 +242,8 @@ def test_offset_gate_armed_late_lets_good_triangulations_replace_a_bad_first_one
     _, obs, truth = _floating_above()
     bad = _shifted_shadow(obs, 15.0)  # the first triangulation off by more than the gate
     for arm, recovered in ((1, False), (2, True)):
-        cfg = dataclasses.replace(MetricConfig(), offset_arm=arm)
-        mem = episode_constants(cfg, obs)
+        cfg = dataclasses.replace(BARE, offset_arm=arm)
+        mem = episode_constants(cfg, obs, False)
         _, mem, fresh = tip_estimate(cfg, bad, mem)
         assert fresh and float(np.linalg.norm(mem.offset)) > cfg.offset_gate_mm
         P, mem, fresh = tip_estimate(cfg, obs, mem)  # a good one: rejected by an armed gate, taken by one not armed
@@ -202,15 +253,15 @@ def test_offset_gate_armed_late_lets_good_triangulations_replace_a_bad_first_one
 
 def test_offset_freeze_holds_the_offset_while_the_shadow_tip_is_near_the_target_shadow():
     _, obs, truth = _floating_above()
-    cfg = dataclasses.replace(MetricConfig(), offset_freeze_px=60.0, offset_gate_mm=0.0)
+    cfg = dataclasses.replace(BARE, offset_freeze_px=60.0, offset_gate_mm=0.0)
     scale = obs.size / 1024.0
     bad = _shifted_shadow(obs, 3.0)
     near = dataclasses.replace(bad, target_shadow=tuple(np.asarray(bad.shadow_tip) + [40.0 * scale, 0.0]))
     far = dataclasses.replace(bad, target_shadow=tuple(np.asarray(bad.shadow_tip) + [80.0 * scale, 0.0]))
-    mem = episode_constants(cfg, near)
+    mem = episode_constants(cfg, near, False)
     _, mem, fresh = tip_estimate(cfg, near, mem)
     assert fresh  # the first triangulation is taken even near the target shadow
-    _, mem, _ = tip_estimate(cfg, obs, episode_constants(cfg, obs))  # a good first one, then:
+    _, mem, _ = tip_estimate(cfg, obs, episode_constants(cfg, obs, False))  # a good first one, then:
     P, mem2, fresh = tip_estimate(cfg, near, mem)
     assert not fresh and mem2.offset == mem.offset  # frozen: the joints carry the good offset
     np.testing.assert_allclose(P, truth, atol=1e-6)
@@ -225,31 +276,36 @@ def test_auto_tip_source_uses_the_joints_for_retinal_targets_and_the_light_for_f
         obs = _obs_at(scene, pose)
         assert obs.shadow_visible
         truth = g.tip_position(np.asarray(scene.rcm), pose)
-        ctrl = make_controller({"name": "metric", "tip_source": "auto"})
-        mem = episode_constants(ctrl.cfg, obs)
+        retinal = kind == "retinal"
+        ctrl = make_controller({"name": "metric", "tip_source": "auto"}).core
+        mem = episode_constants(ctrl.cfg, obs, retinal)
         P, mem, fresh = tip_estimate(ctrl.cfg, _shifted_shadow(obs, 6.0), mem)
         assert fresh is not kinematic
         assert (float(np.linalg.norm(P - truth)) < 1e-6) is kinematic  # a misplaced shadow moves only a triangulation
-        # the robust wrapper holds on a missing shadow only for a retinal target's triangulated tip
-        assert ctrl.needs_shadow(mem) is False
-        tri = make_controller({"name": "metric", "tip_source": "triangulate"})
-        _, mem_t, _ = tip_estimate(tri.cfg, obs, episode_constants(tri.cfg, obs))
-        assert tri.needs_shadow(mem_t) is kinematic
-        assert tri.needs_shadow(episode_constants(tri.cfg, obs)) is False  # no shadow seen yet
+        # the shared agent holds on a missing shadow only for a retinal target's triangulated tip
+        assert ctrl.needs_shadow(mem, obs) is False
+        assert ctrl.never_needs_shadow(_task(scene)) is kinematic
+        tri = make_controller({"name": "metric", "tip_source": "triangulate"}).core
+        _, mem_t, _ = tip_estimate(tri.cfg, obs, episode_constants(tri.cfg, obs, retinal))
+        assert tri.needs_shadow(mem_t, obs) is kinematic
+        assert tri.needs_shadow(episode_constants(tri.cfg, obs, retinal), obs) is False  # no shadow seen yet
+        assert tri.never_needs_shadow(_task(scene)) is False and tri.waits_for_shadow(mem_t) is False
 
 
 def test_offset_rim_skips_triangulations_of_a_shadow_tip_at_the_view_rim():
     _, obs, _ = _floating_above()
-    cfg = dataclasses.replace(MetricConfig(), offset_rim_px=40.0)
-    mem = episode_constants(cfg, obs)
+    cfg = dataclasses.replace(BARE, offset_rim_px=40.0)
+    mem = episode_constants(cfg, obs, False)
     c, r = mem.camera.center, g.fov_radius_px(mem.camera)
     scale = obs.size / 1024.0
     for inset, taken in ((20.0, False), (60.0, True)):  # px at 1024 inside the rim
         at = dataclasses.replace(obs, shadow_tip=(c + r - inset * scale, c))
         _, m, fresh = tip_estimate(cfg, at, mem)
         assert fresh is taken and (m.triangulated == 1) is taken
+    _, m, fresh = tip_estimate(BARE, dataclasses.replace(obs, shadow_tip=(c + r - 20.0 * scale, c)), mem)
+    assert fresh  # off: taken
     _, m, fresh = tip_estimate(MetricConfig(), dataclasses.replace(obs, shadow_tip=(c + r - 20.0 * scale, c)), mem)
-    assert fresh  # off by default
+    assert not fresh  # on by default (40 px)
 
 
 def _across_shadow(obs, px: float):
@@ -261,8 +317,8 @@ def _across_shadow(obs, px: float):
 
 def test_max_ray_gap_refuses_a_shadow_pixel_off_the_tips_light_line():
     _, obs, truth = _floating_above()
-    cfg = dataclasses.replace(MetricConfig(), max_ray_gap_mm=0.5, offset_gate_mm=0.0)
-    mem = episode_constants(cfg, obs)
+    cfg = dataclasses.replace(BARE, max_ray_gap_mm=0.5, offset_gate_mm=0.0)
+    mem = episode_constants(cfg, obs, False)
     tri = g.triangulate(mem.camera, obs.tip, obs.shadow_tip, cfg.light, cfg.eye_radius_mm, cfg.min_sin)
     assert tri.gap_mm < 1e-6  # exact keypoints: the camera ray and the light ray meet at the tip
     _, mem, fresh = tip_estimate(cfg, obs, mem)
@@ -276,22 +332,69 @@ def test_max_ray_gap_refuses_a_shadow_pixel_off_the_tips_light_line():
     np.testing.assert_allclose(P, truth, atol=1e-6)
     near = _across_shadow(obs, 1.0)  # a keypoint's inconsistency of a pixel is still taken
     assert tip_estimate(cfg, near, mem)[2]
-    assert tip_estimate(dataclasses.replace(cfg, max_ray_gap_mm=0.0), far, mem)[2]  # off (the default): taken
+    assert tip_estimate(dataclasses.replace(cfg, max_ray_gap_mm=0.0), far, mem)[2]  # off: taken
+    assert MetricConfig().max_ray_gap_mm == 0.5 and not tip_estimate(MetricConfig(), far, mem)[2]  # on by default
     with pytest.raises(ControlConfigError, match="max_ray_gap_mm"):
         make_controller({"name": "metric", "max_ray_gap_mm": -1})
 
 
 def test_arrive_check_refuses_an_arrival_the_tips_image_contradicts():
     _, obs, _ = _floating_above(0.0)  # the tip at the target: an arrival
-    base = dataclasses.replace(MetricConfig(), tip_source="kinematics")
+    base = dataclasses.replace(BARE, tip_source="kinematics")
     cmd, _ = decide(base, obs, MetricMemory())
     assert cmd.arrive
     chk = dataclasses.replace(base, arrive_check_px=40.0)
     assert decide(chk, obs, MetricMemory())[0].arrive  # the image agrees (the oracle's tip is on the goal's pixel)
     shift = 30.0 * obs.size / 512.0  # 60 px at 1024: the estimate says "arrived", the camera sees the tip elsewhere
     off = dataclasses.replace(obs, tip=(obs.tip[0] + shift, obs.tip[1]))
-    assert decide(base, off, MetricMemory())[0].arrive  # off (the default): the estimate alone decides
+    assert decide(base, off, MetricMemory())[0].arrive  # off: the estimate alone decides
+    assert decide(dataclasses.replace(MetricConfig(), tip_source="kinematics"), off, MetricMemory())[0].abort  # default
     cmd, mem = decide(chk, off, MetricMemory())
     assert not cmd.arrive and "arrival refused" in cmd.abort and mem.phase == "lost"
     with pytest.raises(ControlConfigError, match="arrive_check_px"):
         make_controller({"name": "metric", "arrive_check_px": -1})
+
+
+def test_safety_reports_the_calibrated_sphere_below_the_tip_as_the_floor():
+    """The floor (trocar frame, mm): the calibrated sphere under the estimated tip plus ``min_clearance_mm``; the
+    shadow hides by design (the floor governs without it). A verdict (no estimate) reports none."""
+    for kind in ("retinal", "floating"):
+        scene = _scene(_kind(kind, 1)[0])
+        obs = _obs_at(scene, _pose_above_target(scene, 0.8))
+        cfg = MetricConfig()
+        mem, p = plan(cfg, obs, MetricMemory(retinal=kind == "retinal"))
+        P = np.asarray(p[0])
+        truth = g.tip_position(np.asarray(scene.rcm), _pose_above_target(scene, 0.8))
+        np.testing.assert_allclose(P, truth, atol=1e-6)
+        sf = safety(cfg, mem, p)
+        assert sf.expect_hidden is True
+        want = float(g.retina_z(P[0], P[1])) + cfg.min_clearance_mm - scene.rcm[2]
+        assert sf.floor_z == pytest.approx(want, abs=1e-9)
+        z = float(rcm.tip_offset(tuple(obs.joints))[2])
+        assert z - sf.floor_z == pytest.approx(g.tip_clearance(truth) - cfg.min_clearance_mm, abs=1e-6)
+        assert MetricController(cfg).safety(mem, p) == sf
+    assert safety(cfg, mem, Command(phase="hold")) == Safety()
+
+
+def test_the_shield_holds_metric_to_its_floor():
+    """With its own guard loosened (descent_frac 0.95) the metric core plans 0.2 mm down from 0.3 mm above a retinal
+    target (goal: 0.1 mm standoff); the shared shield allows half the margin above its reported floor (0.125 mm):
+    phase guard. The core alone takes the whole step."""
+    scene = _scene(_kind("retinal", 1)[0])
+    pose = _pose_above_target(scene, 0.3)
+    obs = _obs_at(scene, pose)
+    loose = {"name": "metric", "descent_frac": 0.95}
+    task = _task(scene)
+
+    def after(cmd):
+        robot = SimRobot(scene.rcm, pose)
+        robot.move(cmd)
+        return g.tip_clearance(np.asarray(robot.tip()))
+
+    alone = make_controller({**loose, "robust": {"enabled": False}})
+    cmd, _ = alone.decide(obs, alone.init_memory(task))
+    assert cmd.phase == "servo" and after(cmd) == pytest.approx(0.1, abs=1e-3)
+    shared = make_controller(loose)
+    cmd, m = shared.decide(obs, shared.init_memory(task))
+    assert cmd.phase == "guard"
+    assert after(cmd) == pytest.approx(0.3 - 0.5 * (0.3 - 0.05), abs=1e-3)

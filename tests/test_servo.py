@@ -1,38 +1,77 @@
-"""The servo controller: helpers, each safety/phase branch on constructed observations, convergence."""
+"""The servo controller: helpers, each phase / safety branch on constructed observations (the core inside the
+shield), the phase table, and convergence on benchmark scenes."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from eyels import geometry as g
 from eyels import scene as S
-from eyels.runner import run_scene
+from eyels.contracts import Command, Observation, ShadowQuality, TargetKind, TaskSpec, View
+from eyels.control import depth, jacobian, rcm
 from eyels.control.base import ControlConfigError
 from eyels.control.registry import make_controller
-from eyels.control import depth, jacobian, rcm
-from eyels.control.servo import (ServoConfig, ServoMemory, decide, extrapolation_unc, hidden_below_px, noise_floor_px,
-                                 ray_exit_distance)
-from eyels.contracts import Observation
+from eyels.control.servo import TRANSITIONS, Phase, ServoConfig, ServoController, ServoMemory, keeps_stub
+from eyels.control.servo import law
+from eyels.control.servo.estimator import estimate, on_ray
+from eyels.control.servo.fit import extrapolation_unc, gap_floor, ray_fit, retinal_floor
+from eyels.control.servo.phases import cert_check, next_phase
+from eyels.control.shield import (Certificate, Limits, ShieldConfig, ShieldMemory, apply, certify, hidden_below_px,
+                                  limits)
+from eyels.geometry import ray_exit_distance
+from eyels.runner import run_scene
 from eyels.sim.oracle import OraclePerception
 from eyels.sim.robot import SimRobot
-from helpers import SceneOracle
+from eyels.studies.robustness import light_scene
+from helpers import SceneOracle, task_of
 
 CFG = ServoConfig()
+SHIELD = ShieldConfig()
 JOINTS = (12.0, -5.0, 40.0)
+VIEW = View(512, (255.5, 255.5), 243.2)
+FLOATING, RETINAL = TaskSpec(TargetKind.FLOATING, VIEW), TaskSpec(TargetKind.RETINAL, VIEW)
+K_MAX = SHIELD.k_max_px_per_mm * 512 / 1024  # the shield's px per mm of height at 512 px
 
 
 def _obs(tip=(200.0, 250.0), shadow=None, joints=JOINTS, target=(260.0, 280.0), ts=(300.0, 330.0),
-         light=(297.0, 25.0), trocar=(-230.0, 255.0), size=512) -> Observation:
+         light=(297.0, 25.0), trocar=(-230.0, 255.0), size=512, quality=None, gap_px=None) -> Observation:
     return Observation(size=size, tip=None if tip is None else np.array(tip, float),
                        tip_dir=None if tip is None else np.array([1.0, 0.0]),
                        shadow_tip=None if shadow is None else np.array(shadow, float),
                        shadow_dir=None if shadow is None else np.array([1.0, 0.0]),
                        target=np.array(target, float), target_shadow=np.array(ts, float),
-                       light_tip=np.array(light, float), trocar=np.array(trocar, float), joints=joints)
+                       light_tip=np.array(light, float), trocar=np.array(trocar, float), joints=joints,
+                       shadow_quality=quality, shadow_gap_px=gap_px)
+
+
+@dataclass
+class Step:
+    cmd: Command  # what left the shield
+    mem: ServoMemory
+    smem: ShieldMemory
+    lim: Limits | None
+    core: Command  # what the core's law asked for
+
+
+def _step(obs: Observation, mem: ServoMemory, smem: ShieldMemory = ShieldMemory(), cfg: ServoConfig = CFG,
+          shield: ShieldConfig = SHIELD) -> Step:
+    """One frame of the core servo inside the shield, as :class:`RobustController` runs it past its gate: certify,
+    plan, the limits of the plan's safety, the phase's law, the shield's cut (and the core told of it)."""
+    core = ServoController(cfg)
+    cert, smem = certify(shield, smem, obs)
+    mem, p = core.plan(obs, mem, cert)
+    z = None if obs.joints is None else float(rcm.tip_offset(obs.joints)[2])
+    lim = limits(shield, cert, core.safety(mem, p), z)
+    raw, mem = core.act(obs, mem, p, lim)
+    out = apply(shield, raw, obs.joints, lim)
+    if out is not raw:
+        mem = core.commanded(mem, out)
+    return Step(out, mem, smem, lim, raw)
 
 
 def _benchmark_scene(k: int) -> S.Scene:
@@ -42,6 +81,39 @@ def _benchmark_scene(k: int) -> S.Scene:
 def _first_of_kind(kind: str, n: int) -> list[int]:
     out = [k for k in range(40) if _benchmark_scene(k).target.kind == kind]
     return out[:n]
+
+
+def _after(q, cmd):
+    return (q[0] + cmd.d_r_mm, q[1] + cmd.d_azimuth_deg, q[2] + cmd.d_polar_deg)
+
+
+def _tip_step(cmd, q=JOINTS) -> np.ndarray:
+    """The tip's displacement (mm, trocar frame) that ``cmd`` makes from ``q``."""
+    return rcm.tip_offset(_after(q, cmd)) - rcm.tip_offset(q)
+
+
+def _probed_memory(retinal: bool = False, **kw) -> ServoMemory:
+    """A memory whose tip Jacobian is known (≈ an orthographic microscope, 41 px/mm)."""
+    A = np.array([[41.0, 0.0, 0.5], [0.0, -41.0, 0.1]])
+    return ServoMemory(retinal=retinal, A=tuple(A.ravel()), probes_a=((0,) * 3,) * 3, **kw)
+
+
+def _shadow_probed_memory(retinal: bool = False, **kw) -> ServoMemory:
+    """``_probed_memory`` with the shadow's Jacobian known too and the shadow seen (``kw``: more fields)."""
+    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
+    return dataclasses.replace(_probed_memory(retinal), B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3,
+                               shadow_seen=True, **kw)
+
+
+def _seen_shield(gap: float, shield: ShieldConfig = SHIELD, q=JOINTS, tip=(255.0, 200.0)) -> ShieldMemory:
+    """The shield's memory of a shadow seen ``gap`` px beyond the tip along the light line at joints ``q`` (which
+    certified gap / k_max mm there)."""
+    tip = np.asarray(tip, float)
+    u = g.unit_2d(tip - np.array([297.0, 25.0]))
+    cert, smem = certify(shield, ShieldMemory(), _obs(tip=tuple(tip), shadow=tuple(tip + gap * u), joints=q))
+    assert cert.visible and cert.h == pytest.approx(gap / K_MAX)
+    return smem
+
 
 
 # --------------------------------------------------------------------------- helpers
@@ -118,8 +190,6 @@ def test_fit_ray_end_in_perspective_recovers_a_straight_line_seen_by_a_pinhole()
     affine = depth.fit_ray_end(P, d, quadratic_min_n=10**9)
     assert abs(affine.end[2] - end[2]) > 0.02  # the perspective bends the line: the affine end is 0.035 mm off
     assert abs(depth.fit_ray_end(P, d, quadratic_min_n=10**9, perspective_mm=2 * Z).end[2] - end[2]) > 0.01
-    with pytest.raises(ControlConfigError, match="retinal_perspective_mm"):
-        ServoConfig(retinal_perspective_mm=5.0).validate()
 
 
 def test_ray_exit_and_hidden_below():
@@ -134,116 +204,199 @@ def test_ray_exit_and_hidden_below():
     assert hidden_below_px(tip, u, np.array([-200.0, 200.0]), occ) == pytest.approx(occ / math.sin(0.5))
 
 
+def test_waypoint_reach_bounds():
+    t = np.array([255.5, 200.0])
+    far, near = t + np.array([0.0, -200.0]), t + np.array([0.0, -80.0])  # the light tip's image, px at 512
+    assert law.waypoint_reach(CFG, 512, t, far) == pytest.approx(0.3 * 200.0)  # waypoint_frac
+    assert law.waypoint_reach(CFG, 512, t, near) == pytest.approx(40.0)  # at most waypoint_max_frac (0.5) of the way
+    wide = dataclasses.replace(CFG, waypoint_max_frac=0.9)
+    assert law.waypoint_reach(wide, 512, t, near) == pytest.approx(50.0)  # waypoint_min_px (100 at 1024)
+    assert law.waypoint_reach(wide, 512, t, far) == pytest.approx(0.3 * 200.0)
+
+
+def test_on_ray_bounds_along_the_light_line_tightly_and_across_it_loosely():
+    u = np.array([0.6, 0.8])
+    across = np.array([-0.8, 0.6])
+    # a 5 px offset across the line: a keypoint inconsistency, within the loose bound
+    assert on_ray(5.0 * across, u, 2.0, 6.0)
+    assert not on_ray(7.0 * across, u, 2.0, 6.0)  # beyond the loose one
+    # along the line it is a depth error: the tight bound
+    assert not on_ray(3.0 * u, u, 2.0, 6.0)
+    assert on_ray(1.5 * u + 1.0 * across, u, 2.0, 6.0)
+
+
+def test_probe_axis_probes_the_axis_no_recorded_move_covers():
+    z, x, y = ((0.0, 0.0, -0.2), (0.0, 0.0)), ((0.2, 0.0, 0.0), (0.0, 0.0)), ((0.0, -0.2, 0.0), (0.0, 0.0))
+    assert law.probe_axis((), 0, 0.2) == 0
+    assert law.probe_axis((z, x), 2, 0.2) == 2  # y is missing
+    # z, x, z (a y probe lost the shadow, the round began again): y, not z as k % 3 would give
+    assert law.probe_axis((z, x, z), 3, 0.2) == 2
+    assert law.probe_axis((x, y), 5, 0.2) == 0
+    assert law.probe_axis((z, x, y), 4, 0.2) == 1  # all covered: the plain round
+
+
 # --------------------------------------------------------------------------- config
 
 
 def test_config_is_validated_by_name():
-    assert make_controller({"name": "servo"}).name == "servo"
+    ctrl = make_controller({"name": "servo"})
+    assert ctrl.name == "servo" and isinstance(ctrl.core, ServoController)
     with pytest.raises(ControlConfigError, match="standoff_mm"):
         make_controller({"name": "servo", "standoff_mm": -1.0})
     with pytest.raises(ControlConfigError, match="unknown controller config key"):
         make_controller({"name": "servo", "stand_off": 0.1})
-    with pytest.raises(ControlConfigError, match="max_step_mm"):
-        ServoConfig(max_step_mm=5.0).validate()
+    with pytest.raises(ControlConfigError, match="max_step_mm"):  # the step bound is the shield's
+        make_controller({"name": "servo", "shield": {"max_step_mm": 5.0}})
     with pytest.raises(ControlConfigError, match="waypoint_max_frac"):
         ServoConfig(waypoint_max_frac=0.2).validate()  # below waypoint_frac
+    with pytest.raises(ControlConfigError, match="min_clearance_mm"):
+        ServoConfig(standoff_mm=0.05, min_clearance_mm=0.08).validate()  # a floor above the standoff
+    with pytest.raises(ControlConfigError, match="sample_patience"):
+        ServoConfig(sample_patience=3).validate()
+    with pytest.raises(ControlConfigError, match="retreat_lateral_frac"):
+        ServoConfig(retreat_lateral_frac=-0.1).validate()
+    assert make_controller({"name": "servo", "shield": {"max_step_mm": 0.2}}).shield.max_step_mm == 0.2
 
 
-def test_waypoint_reach_bounds():
-    from eyels.control.servo import _waypoint_reach
+@pytest.mark.parametrize("key", ["noise_px", "filter_gain", "retinal_perspective_mm", "endgame_samples",
+                                 "retinal_noise_floor_px", "occluded_tip_px", "dead_reckoning", "tight_samples",
+                                 "floating_endgame_shadow_px", "floating_guard_patience", "max_step_mm"])
+def test_deleted_and_renamed_options_fail_by_name(key):
+    with pytest.raises(ControlConfigError, match=key):
+        make_controller({"name": "servo", key: 1.0})
 
-    t = np.array([255.5, 200.0])
-    far, near = t + np.array([0.0, -200.0]), t + np.array([0.0, -80.0])  # the light tip's image, px at 512
-    assert _waypoint_reach(CFG, 512, t, far) == pytest.approx(0.3 * 200.0)  # waypoint_frac
-    assert _waypoint_reach(CFG, 512, t, near) == pytest.approx(50.0)  # waypoint_min_px (100 at 1024)
-    half = dataclasses.replace(CFG, waypoint_max_frac=0.5)
-    assert _waypoint_reach(half, 512, t, near) == pytest.approx(40.0)  # at most half-way to the light
-    assert _waypoint_reach(half, 512, t, far) == pytest.approx(0.3 * 200.0)
+
+def test_the_target_kind_comes_from_the_task_not_the_marks():
+    ctrl = ServoController()
+    assert ctrl.init_memory(RETINAL).retinal and not ctrl.init_memory(FLOATING).retinal
+    wrapped = make_controller({"name": "servo"})
+    assert wrapped.init_memory(RETINAL).inner.retinal and not wrapped.init_memory(FLOATING).inner.retinal
 
 
 # --------------------------------------------------------------------------- branches on constructed frames
 
 
+def test_the_core_inside_the_shield_is_what_the_wrapper_runs():
+    """``_step`` (the core, then the shield) gives the robust wrapper's command, gate and light control off: on a
+    search frame, a retreat and a retinal slide the shield cuts at the floor."""
+    ctrl = make_controller({"name": "servo", "robust": {"temporal": {"enabled": False},
+                                                        "light_control": {"mode": "off"}}})
+    v = rcm.tip_offset(JOINTS)
+    samples = _ray_samples(v + np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04]), (-60.0, -45.0, -32.0, -24.0))
+    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
+    u_t = (target - light) / np.linalg.norm(target - light)
+    ts_r = target + np.array([0.0, 0.3])
+    cases = [(_obs(tip=(255.0, 200.0)), _probed_memory(), ShieldMemory(), "enable_shadow"),
+             (_obs(tip=(255.0, 200.0)), _probed_memory(shadow_seen=True, phase="slide", shadow_gone=1),
+              _seen_shield(10.0), "retreat"),
+             (_obs(tip=(255.0, 250.0), shadow=tuple(ts_r + 20.0 * u_t), ts=tuple(ts_r)),
+              _shadow_probed_memory(True, samples=samples, phase="slide", latency=0), _seen_shield(120.0), "guard")]
+    for obs, mem, smem, phase in cases:
+        s = _step(obs, mem, smem)
+        rmem = dataclasses.replace(ctrl.init_memory(RETINAL if mem.retinal else FLOATING), inner=mem, shield=smem,
+                                   frames=5, shadow_seen=mem.shadow_seen)
+        cmd, out = ctrl.decide(obs, rmem)
+        assert s.cmd.phase == phase and cmd == s.cmd and out.inner == s.mem and out.shield == s.smem
+
+
 def test_needs_joint_readings():
-    cmd, _ = decide(CFG, _obs(joints=None), ServoMemory())
-    assert cmd.abort and "joint" in cmd.abort
+    s = _step(_obs(joints=None), ServoMemory())
+    assert s.cmd.abort and "joint" in s.cmd.abort
 
 
 def test_missing_cannula_holds_then_gives_up():
     mem = ServoMemory()
-    for i in range(CFG.lost_patience - 1):
-        cmd, mem = decide(CFG, _obs(tip=None), mem)
-        assert cmd.phase == "hold" and not cmd.is_motion and cmd.abort is None
-    cmd, mem = decide(CFG, _obs(tip=None), mem)
+    for _ in range(CFG.lost_patience - 1):
+        s = _step(_obs(tip=None), mem)
+        mem = s.mem
+        assert s.cmd.phase == "hold" and not s.cmd.is_motion and s.cmd.abort is None
+    s = _step(_obs(tip=None), mem)
+    assert s.cmd.abort and "cannula not visible" in s.cmd.abort
+
+
+def test_the_wrapper_holds_a_missing_cannula_for_hold_patience_frames():
+    ctrl = make_controller({"name": "servo", "robust": {"hold_patience": 3}})
+    mem = ctrl.init_memory(FLOATING)
+    for _ in range(2):
+        cmd, mem = ctrl.decide(_obs(tip=None), mem)
+        assert cmd.phase == "hold" and not cmd.is_motion and not cmd.abort
+    cmd, _ = ctrl.decide(_obs(tip=None), mem)
     assert cmd.abort and "cannula not visible" in cmd.abort
 
 
-def _after(q, cmd):
-    return (q[0] + cmd.d_r_mm, q[1] + cmd.d_azimuth_deg, q[2] + cmd.d_polar_deg)
+A_TRUE = np.array([[41.0, 0.0, 0.5], [0.0, -41.0, 0.1]])  # ≈ an orthographic microscope, 41 px/mm
+
+
+def _tip_px(q) -> tuple:
+    """The tip's image at joints ``q`` under ``A_TRUE`` ((200, 250) at ``JOINTS``)."""
+    return tuple(np.array([200.0, 250.0]) + A_TRUE @ (rcm.tip_offset(q) - rcm.tip_offset(JOINTS)))
 
 
 def test_first_three_frames_probe_down_then_sideways():
-    mem = ServoMemory()
-    cmds = []
-    q = JOINTS
+    mem, smem = ServoMemory(), ShieldMemory()
+    cmds, q = [], JOINTS
     for _ in range(3):
-        cmd, mem = decide(CFG, _obs(joints=q), mem)
-        cmds.append(cmd)
-        q = _after(q, cmd)
+        s = _step(_obs(tip=_tip_px(q), joints=q), mem, smem)
+        assert s.lim.max_down >= CFG.probe_mm  # the rim certifies the first probe's descent
+        mem, smem = s.mem, s.smem
+        cmds.append(s.cmd)
+        q = _after(q, s.cmd)
     assert [c.phase for c in cmds] == ["probe"] * 3
-    q = JOINTS
     # probe 1 lowers the tip, probes 2 and 3 keep its height
-    v0 = rcm.tip_offset(q)
-    v1 = rcm.tip_offset((q[0] + cmds[0].d_r_mm, q[1] + cmds[0].d_azimuth_deg, q[2] + cmds[0].d_polar_deg))
+    v0 = rcm.tip_offset(JOINTS)
+    v1 = rcm.tip_offset(_after(JOINTS, cmds[0]))
     assert v1[2] == pytest.approx(v0[2] - CFG.probe_mm, abs=1e-9)
-    v2 = rcm.tip_offset(_after(_after(q, cmds[0]), cmds[1]))
+    v2 = rcm.tip_offset(_after(_after(JOINTS, cmds[0]), cmds[1]))
     assert v2[2] == pytest.approx(v1[2], abs=1e-9) and abs(v2[0] - v1[0]) == pytest.approx(CFG.probe_mm)
+    # the fourth frame has the tip's Jacobian from the three moves
+    s = _step(_obs(tip=_tip_px(q), joints=q), mem, smem)
+    np.testing.assert_allclose(np.reshape(s.mem.A, (2, 3)), A_TRUE, atol=1e-6)
+    assert s.cmd.phase == "enable_shadow"
 
 
-def _tip_step(cmd) -> np.ndarray:
-    """The tip's displacement (mm, trocar frame) that ``cmd`` makes from ``JOINTS``."""
-    return rcm.tip_offset((JOINTS[0] + cmd.d_r_mm, JOINTS[1] + cmd.d_azimuth_deg, JOINTS[2] + cmd.d_polar_deg)) \
-        - rcm.tip_offset(JOINTS)
-
-
-def _probed_memory() -> ServoMemory:
-    """A memory whose tip Jacobian is known (≈ an orthographic microscope, 41 px/mm)."""
-    A = np.array([[41.0, 0.0, 0.5], [0.0, -41.0, 0.1]])
-    return ServoMemory(A=tuple(A.ravel()), probes_a=((0,) * 3,) * 3)
-
-
-def _shadow_probed_memory(**kw) -> ServoMemory:
-    """``_probed_memory`` with the shadow's Jacobian known too and the shadow seen (``kw``: more fields)."""
-    B = np.array([[60.0, 0.0, 20.0], [0.0, -60.0, 30.0]])
-    return dataclasses.replace(_probed_memory(), B=tuple(B.ravel()), probes_b=((0,) * 3,) * 3, shadow_seen=True, **kw)
+def test_the_first_probe_rises_where_no_descent_is_certified():
+    # the tip's image by the light tip's: its shadow could lie next to it at any height, nothing is certified
+    s = _step(_obs(tip=(290.0, 60.0)), ServoMemory())
+    assert s.lim.max_down == 0.0 and s.cmd.phase == "probe"
+    assert _tip_step(s.cmd)[2] == pytest.approx(CFG.probe_mm, abs=1e-9)
 
 
 def test_enabling_shadow_descends_only_as_far_as_certified():
     # tip in the middle of the field of view, shadow not visible: it must lie beyond the rim along the
     # light line (or hide under the cannula), so a bounded descent is certified
-    cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0)), _probed_memory())
-    assert cmd.phase == "enable_shadow"
-    dv = _tip_step(cmd)
-    assert -CFG.max_step_mm - 1e-9 <= dv[2] < 0.0
+    tip = np.array([255.0, 200.0])
+    s = _step(_obs(tip=tuple(tip)), _probed_memory())
+    assert s.cmd.phase == "enable_shadow"
+    u = g.unit_2d(tip - np.array([297.0, 25.0]))
+    h = ray_exit_distance(tip, u, 255.5, 0.95 * 256.0) / K_MAX
+    assert s.lim.max_down == pytest.approx(SHIELD.descent_frac * h)
+    dv = _tip_step(s.cmd)
+    assert -min(SHIELD.max_step_mm, SHIELD.descent_frac * h) - 1e-9 <= dv[2] < -0.1
+    assert float(np.linalg.norm(dv)) == pytest.approx(SHIELD.max_step_mm)  # (towards the waypoint, a full step)
     # at the rim the certificate vanishes: no descent
-    cmd, _ = decide(CFG, _obs(tip=(255.0, 495.0), light=(255.0, 100.0)), _probed_memory())
-    dv = _tip_step(cmd)
-    assert dv[2] >= -1e-12
+    s = _step(_obs(tip=(255.0, 495.0), light=(255.0, 100.0)), _probed_memory())
+    assert s.lim.max_down == 0.0 and _tip_step(s.cmd)[2] >= -1e-12
 
 
 def test_a_vanished_shadow_is_first_waited_for():
-    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=80.0, phase="slide")
-    cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
-    assert cmd.phase == "hold" and not cmd.is_motion  # one dropped frame: no blind motion
+    mem = _probed_memory(shadow_seen=True, last_gap=80.0, phase="slide")
+    s = _step(_obs(tip=(255.0, 200.0)), mem, _seen_shield(120.0))
+    assert s.cmd.phase == "hold" and not s.cmd.is_motion  # one dropped frame: no blind motion
+    # the next frame without it is no dropout: the search descends within the dead-reckoned certificate
+    s = _step(_obs(tip=(255.0, 200.0)), s.mem, s.smem)
+    assert s.cmd.phase == "shadow_lost" and _tip_step(s.cmd)[2] < 0.0
 
 
 def test_shadow_lost_close_to_the_tip_retreats_upwards():
-    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=10.0, phase="slide",
-                              shadow_gone=CFG.dropout_frames)
-    cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
-    assert cmd.phase == "retreat"
-    dv = _tip_step(cmd)
-    assert dv[2] > 0.0
+    mem = _probed_memory(shadow_seen=True, phase="slide", shadow_gone=CFG.dropout_frames)
+    s = _step(_obs(tip=(255.0, 200.0)), mem, _seen_shield(10.0))  # 10 px: 0.17 mm certified, below hidden_height_mm
+    assert s.lim.retreat and s.cmd.phase == "retreat"
+    assert _tip_step(s.cmd)[2] > 0.0
+    # the same shadow last seen far from the tip, or a tip certified above hidden_height_mm: no retreat
+    assert _step(_obs(tip=(255.0, 200.0)), mem, _seen_shield(120.0)).cmd.phase == "shadow_lost"
+    high = dataclasses.replace(SHIELD, hidden_height_mm=0.1).validate()
+    s = _step(_obs(tip=(255.0, 200.0)), mem, _seen_shield(10.0, high), shield=high)
+    assert s.cmd.phase == "shadow_lost" and not s.lim.retreat
 
 
 @pytest.mark.parametrize("frac", [0.0, 0.25])
@@ -253,131 +406,159 @@ def test_a_retreats_sideways_part_is_bounded_by_its_rise(frac):
     # part is at most frac x the rise (the camera ray is near the vertical), without it the Jacobian's answer stands
     cfg = dataclasses.replace(CFG, retreat_lateral_frac=frac).validate()
     A = np.array([[41.0, 0.0, 120.0], [0.0, -41.0, 60.0]])
-    mem = dataclasses.replace(_probed_memory(), A=tuple(A.ravel()), shadow_seen=True, last_gap=10.0, phase="slide",
+    mem = dataclasses.replace(_probed_memory(), A=tuple(A.ravel()), shadow_seen=True, phase="slide",
                               shadow_gone=CFG.dropout_frames)
-    cmd, _ = decide(cfg, _obs(tip=(255.0, 200.0)), mem)
-    assert cmd.phase == "retreat"
-    dv = _tip_step(cmd)
-    rise = 0.5 * CFG.max_step_mm
+    s = _step(_obs(tip=(255.0, 200.0)), mem, _seen_shield(10.0), cfg)
+    assert s.core.phase == "retreat"
+    dv = _tip_step(s.core)
+    rise = 0.5 * SHIELD.max_step_mm
     assert dv[2] == pytest.approx(rise, rel=1e-6)
     side = float(np.hypot(dv[0], dv[1]))
     if frac:
-        assert side == pytest.approx(frac * rise, rel=1e-6)
+        assert side == pytest.approx(frac * rise, rel=1e-6) and s.cmd == s.core
     else:
         assert side > 3.0 * rise
-    with pytest.raises(ControlConfigError, match="retreat_lateral_frac"):
-        ServoConfig(retreat_lateral_frac=-0.1).validate()
+        out = _tip_step(s.cmd)  # the shield bounds the step, still a rise
+        assert s.cmd.phase == "guard" and out[2] > 0.0 and np.linalg.norm(out) <= SHIELD.max_step_mm + 1e-9
 
 
 @pytest.mark.parametrize("seen", [True, False])
 def test_shadow_pixels_next_to_the_tip_without_a_shadow_tip_retreat(seen):
     # learned perception: the shadow's pixels merge with the cannula's (no shadow tip) 10 px from the tip —
-    # it is low, whatever the last seen gap (80 px) or the rim certificate say; 60 px away it is not
-    mem = dataclasses.replace(_probed_memory(), shadow_seen=seen, last_gap=80.0 if seen else None, phase="slide",
-                              shadow_gone=CFG.dropout_frames)
-    near, far = _obs(tip=(255.0, 200.0)), _obs(tip=(255.0, 200.0))
-    near.info["shadow_gap_px"], far.info["shadow_gap_px"] = 10.0, 60.0
-    cmd, _ = decide(CFG, near, mem)
-    assert cmd.phase == "retreat"
-    cmd, _ = decide(CFG, far, mem)
-    assert cmd.phase != "retreat"
+    # it is low, whatever the last seen gap (120 px) or the rim certificate say; 60 px away it is not
+    mem = _probed_memory(shadow_seen=seen, phase="slide", shadow_gone=CFG.dropout_frames)
+    smem = _seen_shield(120.0) if seen else ShieldMemory()
+    s = _step(_obs(tip=(255.0, 200.0), gap_px=10.0), mem, smem)
+    assert s.cmd.phase == "retreat" and _tip_step(s.cmd)[2] > 0.0
+    s = _step(_obs(tip=(255.0, 200.0), gap_px=60.0), mem, smem)
+    assert s.cmd.phase == ("shadow_lost" if seen else "enable_shadow") and _tip_step(s.cmd)[2] < 0.0
+
+
+def _rows(n: int) -> tuple:
+    """``n`` light-ray sample rows along a ray (11 columns: x y z, d, offset xyz, β, std mm, tip std px, gap px)."""
+    return tuple((0.1 * i, 0.0, 5.0 - 0.1 * i, -10.0 - i, 0.0, 0.0, 1.0, 0.05, 0.02, 0.5, 30.0 + i)
+                 for i in range(n))
 
 
 def test_repeated_retreats_without_samples_abort_as_degenerate_light():
-    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, last_gap=10.0, phase="slide",
-                              retreats=CFG.max_retreats, retreat_ref=None, shadow_gone=CFG.dropout_frames)
-    cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
-    assert cmd.abort and "degenerate light" in cmd.abort
+    obs, smem = _obs(tip=(255.0, 200.0)), _seen_shield(10.0)
+    mem = _probed_memory(shadow_seen=True, phase="slide", retreats=CFG.max_retreats, retreat_ref=None,
+                         shadow_gone=CFG.dropout_frames)
+    s = _step(obs, mem, smem)
+    assert s.cmd.abort and "degenerate light" in s.cmd.abort
     # a full sample window (max_samples): a new sample since the last retreat still restarts the count
-    rows = tuple((0.1 * i, 0.0, 5.0 - 0.1 * i, 0.0, 0.0, 0.0, 1.0, 0.05, 0.02, 0.5, 0.0)
-                 for i in range(CFG.max_samples + 1))
+    rows = _rows(CFG.max_samples + 1)
     full = dataclasses.replace(mem, samples=rows[1:])
-    cmd, m = decide(CFG, _obs(tip=(255.0, 200.0)), dataclasses.replace(full, retreat_ref=rows[-2]))
-    assert not cmd.abort and cmd.phase == "retreat" and m.retreats == 1
-    cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), dataclasses.replace(full, retreat_ref=rows[-1]))
-    assert cmd.abort and "degenerate light" in cmd.abort
+    s = _step(obs, dataclasses.replace(full, retreat_ref=rows[-2]), smem)
+    assert not s.cmd.abort and s.cmd.phase == "retreat" and s.mem.retreats == 1
+    s = _step(obs, dataclasses.replace(full, retreat_ref=rows[-1]), smem)
+    assert s.cmd.abort and "degenerate light" in s.cmd.abort
+    # the wrapper takes the core's degenerate-light verdict as its own (light control off: lost)
+    ctrl = make_controller({"name": "servo", "robust": {"temporal": {"enabled": False},
+                                                        "light_control": {"mode": "off"}}})
+    rmem = dataclasses.replace(ctrl.init_memory(FLOATING), inner=mem, shield=smem, frames=5, shadow_seen=True)
+    cmd, _ = ctrl.decide(obs, rmem)
+    assert cmd.abort and "degenerate light" in cmd.abort and cmd.phase == "lost"
 
 
-@pytest.mark.parametrize("patience", [0, 10])
 @pytest.mark.parametrize("shadow", [None, (330.0, 300.0)])
-def test_frames_without_a_new_light_ray_sample_abort_as_degenerate_light(patience, shadow):
+def test_frames_without_a_new_light_ray_sample_abort_as_degenerate_light(shadow):
     # the shadow seen and no new light-ray sample for sample_patience frames — a limit cycle of slide, shadow lost and
-    # search (benchmark 200 on exact masks: 490 cycles until the step budget ran out), or a slide held where the
-    # net's shadow tip lies across the light line (held-out 2028 episode 117: 1480 frames) — aborts as a degenerate
-    # light (the wrapper's light move); a new sample since, or the option off, does not
+    # search, or a slide held where the net's shadow tip lies across the light line — aborts as a degenerate light
+    # (the wrapper's light move); a new sample since does not
+    patience = 10
     cfg = dataclasses.replace(CFG, sample_patience=patience)
     mem = _shadow_probed_memory(last_gap=80.0, phase="slide", shadow_gone=0 if shadow else CFG.dropout_frames,
-                                unsampled=max(patience - 1, 0), unsampled_ref=None)
+                                unsampled=patience - 1, unsampled_ref=None)
     obs = _obs(tip=(255.0, 200.0), shadow=shadow)
-    cmd, m = decide(cfg, obs, mem)
-    if patience:
-        assert cmd.abort and "degenerate light" in cmd.abort and f"for {patience} frames" in cmd.abort
-    else:
-        assert cmd.abort is None and cmd.is_motion
-    fresh = dataclasses.replace(mem, samples=((0.0,) * 9,))  # a sample since the count's: it starts again
-    cmd, m = decide(cfg, obs, fresh)
-    assert cmd.abort is None and cmd.is_motion and m.unsampled == 0
-    with pytest.raises(ControlConfigError, match="sample_patience"):
-        dataclasses.replace(CFG, sample_patience=3).validate()
+    s = _step(obs, mem, _seen_shield(120.0), cfg)
+    assert s.cmd.abort and "degenerate light" in s.cmd.abort and f"for {patience} frames" in s.cmd.abort
+    fresh = dataclasses.replace(mem, samples=_rows(1))  # a sample since the count's: it starts again
+    s = _step(obs, fresh, _seen_shield(120.0), cfg)
+    assert s.cmd.abort is None and s.cmd.is_motion and s.mem.unsampled == 0
+    s = _step(obs, dataclasses.replace(mem, unsampled=patience - 3), _seen_shield(120.0), cfg)  # not yet
+    assert s.cmd.abort is None and s.mem.unsampled == patience - 2
 
 
 def test_a_joint_that_does_not_move_aborts():
     v = tuple(rcm.tip_offset(JOINTS))
-    mem = dataclasses.replace(_probed_memory(), prev=((255.0, 200.0), None, v, JOINTS), prev_dv=(0.3, 0.0, 0.0),
-                              stalled_frames=CFG.limit_patience - 1, latency=0)
-    cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
-    assert cmd.abort and "joint limit" in cmd.abort
+    mem = _probed_memory(prev=((255.0, 200.0), None, v, JOINTS), prev_dv=(0.3, 0.0, 0.0),
+                         stalled_frames=CFG.limit_patience - 1, latency=0)
+    s = _step(_obs(tip=(255.0, 200.0)), mem)
+    assert s.cmd.abort and "joint limit" in s.cmd.abort
     # the same frame after an executed command is fine
-    mem = dataclasses.replace(mem, prev_dv=(0.0, 0.0, 0.0))
-    cmd, _ = decide(CFG, _obs(tip=(255.0, 200.0)), mem)
-    assert cmd.abort is None
+    s = _step(_obs(tip=(255.0, 200.0)), dataclasses.replace(mem, prev_dv=(0.0, 0.0, 0.0)))
+    assert s.cmd.abort is None
+
+
+def test_a_step_the_shield_cut_is_what_the_core_expects_to_see_executed():
+    """A descent the shield shortens: the core records the shortened step (else it reads as a robot not following)."""
+    mem = _probed_memory(retinal=True)
+    shield = dataclasses.replace(SHIELD, max_step_mm=0.05).validate()
+    s = _step(_obs(tip=(255.0, 200.0)), mem, ShieldMemory(), CFG, shield)
+    assert s.core.phase == "enable_shadow"
+    assert s.mem.prev_dv == (s.cmd.d_r_mm, s.cmd.d_polar_deg, s.cmd.d_azimuth_deg)
+    assert float(np.linalg.norm(_tip_step(s.cmd))) <= 0.05 + 1e-9
+
+
+def _ray_samples(end, w1, ds) -> tuple:
+    """Exact light-ray sample rows along end + d·w1 (mm) at image distances ``ds`` (px): no offset, 0.02 mm std."""
+    return tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 40.0 - d) for d in ds)
 
 
 def test_endgame_never_goes_below_the_floor():
-    """Hidden shadow near the ray's end: descend towards the goal, never below end + min clearance."""
+    """Hidden shadow near the ray's end (a retinal target): descend towards the goal, never below end + min
+    clearance — the floor is the shield's, which governs alone while the shadow hides by design."""
     v = rcm.tip_offset(JOINTS)
     end = v - np.array([0.0, 0.0, 0.3])  # the ray's end 0.3 mm below the tip
     w1 = np.array([0.01, 0.0, -0.04])  # d < 0 before the end, so the samples lie above it
-    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02) for d in (-60.0, -45.0, -32.0, -24.0, -18.0))
-    mem = dataclasses.replace(_probed_memory(), shadow_seen=True, near_end=True, samples=samples, phase="slide")
-    cmd, mem = decide(CFG, _obs(tip=(255.0, 200.0), target=(255.0, 200.0), ts=(255.0, 200.0)), mem)
-    assert cmd.phase == "endgame" and mem.phase == "endgame"
-    dv = _tip_step(cmd)
-    floor = end[2] + CFG.min_clearance_mm
-    assert v[2] + dv[2] >= floor - 1e-9 and dv[2] < 0.0
-    assert mem.goal[2] == pytest.approx(end[2] + CFG.standoff_mm, abs=1e-3)
+    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0, -18.0))
+    mem = _shadow_probed_memory(retinal=True, near_end=True, samples=samples, phase="slide")
+    s = _step(_obs(tip=(255.0, 200.0), target=(255.0, 200.0), ts=(255.0, 200.0)), mem, _seen_shield(10.0))
+    assert s.cmd.phase == "endgame" and s.mem.phase == "endgame"
+    assert not s.lim.retreat and s.lim.floor_z >= end[2] + CFG.min_clearance_mm - 1e-9
+    dv = _tip_step(s.cmd)
+    assert v[2] + dv[2] >= end[2] + CFG.min_clearance_mm - 1e-9 and dv[2] < 0.0
+    assert -dv[2] <= s.lim.max_down + 1e-9
+    assert s.mem.goal[2] == pytest.approx(end[2] + CFG.standoff_mm, abs=1e-3)
+    # a floating target's endgame: its goal is the fit's end itself, and the shield's floor the one the tip–shadow
+    # gaps extrapolate to (no hand mark enters), which governs while the shadow hides by design
+    s = _step(_obs(tip=(255.0, 200.0), target=(255.0, 200.0), ts=(290.0, 250.0)),
+              dataclasses.replace(mem, retinal=False), _seen_shield(10.0))
+    assert s.cmd.phase == "endgame" and s.mem.goal[2] == pytest.approx(end[2], abs=1e-3)
+    assert s.lim.floor_z == pytest.approx(gap_floor(CFG, 10.0, samples)) and not s.lim.retreat
+    assert s.lim.cert.hidden  # (the certificate alone would have retreated)
 
 
 def test_a_light_ray_fit_too_uncertain_to_guard_licenses_no_descent():
-    """Mid-slide with measured noise and a light-ray fit too uncertain to set a retinal floor: the descent
-    is the visible gap's certificate, not unbounded (benchmark episode 255 touched the retina that way)."""
-    from eyels.control.servo import _ray_fit, _thresholds
-
-    cfg = ServoConfig(noise_px=2.0)  # expected keypoint noise: servo is noisy and careful
+    """Mid-slide with a rough robot (measured actuation noise: careful fits) and a light-ray fit too uncertain to set a
+    retinal floor: the descent is the visible gap's certificate, not unbounded."""
     v = rcm.tip_offset(JOINTS)
     end, w1 = v - np.array([0.0, 0.0, 4.0]), np.array([0.0, 0.0, -0.15])  # a steep ray, sampled far from its end
-    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02) for d in (-40.0, -30.0, -20.0))
-    fit, unc = _ray_fit(cfg, _thresholds(cfg, 512), samples, noisy=True)
-    assert fit is not None and fit.n == 3 and unc > cfg.noisy_max_unc_mm
-    mem = _shadow_probed_memory(samples=samples, phase="slide")
-    target = np.array([260.0, 280.0])  # retinal: the target shadow on the target
-    u_t = (target - np.array([297.0, 25.0])) / np.linalg.norm(target - np.array([297.0, 25.0]))
+    # three samples with measured noise (0.2 mm each, the tip 1 px), far from the end
+    samples = tuple((*r[:8], 0.2, 1.0, r[10]) for r in _ray_samples(end, w1, (-40.0, -30.0, -20.0)))
+    fit, unc = ray_fit(CFG, 10.0, samples, careful=True)
+    assert fit is not None and fit.n == 3 and unc > CFG.noisy_max_unc_mm
+    mem = _shadow_probed_memory(retinal=True, samples=samples, phase="slide", act_sq=6 * 0.2**2, act_n=6)
+    target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
+    u_t = (target - light) / np.linalg.norm(target - light)
     shadow = target + 20.0 * u_t  # beyond the target shadow along the light line: the servo wants to descend
-    cmd, _ = decide(cfg, _obs(tip=(255.0, 288.0), shadow=tuple(shadow), target=tuple(target), ts=tuple(target)), mem)
-    assert cmd.phase == "slide"
-    dv = _tip_step(cmd)
-    tip, light = np.array([255.0, 288.0]), np.array([297.0, 25.0])
+    tip = np.array([255.0, 288.0])
+    s = _step(_obs(tip=tuple(tip), shadow=tuple(shadow), target=tuple(target), ts=tuple(target)), mem)
+    assert s.cmd.phase in ("slide", "guard") and s.lim.floor_z == -math.inf
     gap = float((shadow - tip) @ ((tip - light) / np.linalg.norm(tip - light)))  # ≈ 11 px
-    h_cert = gap / (cfg.k_max_px_per_mm * 512 / 1024)
-    assert -cfg.descent_frac * h_cert - 1e-9 <= dv[2] < 0.0
+    h_cert = gap / K_MAX
+    dv = _tip_step(s.cmd)
+    assert -SHIELD.descent_frac * h_cert - 1e-9 <= dv[2] < 0.0
 
 
 def test_floating_arrival_when_both_errors_vanish():
     mem = _shadow_probed_memory()
-    cmd, _ = decide(CFG, _obs(tip=(260.0, 280.0), shadow=(300.0, 330.0)), mem)
-    assert cmd.arrive
-    cmd, _ = decide(CFG, _obs(tip=(262.0, 280.0), shadow=(300.0, 330.0)), mem)
-    assert not cmd.arrive and cmd.is_motion
+    assert _step(_obs(tip=(260.0, 280.0), shadow=(300.0, 330.0)), mem).cmd.arrive
+    s = _step(_obs(tip=(262.0, 280.0), shadow=(300.0, 330.0)), mem)
+    assert not s.cmd.arrive and s.cmd.is_motion
+    # a retinal target never arrives on the image: its shadow hides under the cannula, the endgame lands it
+    assert not _step(_obs(tip=(260.0, 280.0), shadow=(300.0, 330.0)), _shadow_probed_memory(True)).cmd.arrive
 
 
 def test_floating_arrival_ignores_a_shadow_bias_across_the_light_line_only():
@@ -386,111 +567,69 @@ def test_floating_arrival_ignores_a_shadow_bias_across_the_light_line_only():
     u = np.array([260.0 - 297.0, 280.0 - 25.0])
     u /= np.linalg.norm(u)
     across, ts = np.array([-u[1], u[0]]), np.array([300.0, 330.0])
-    cmd, _ = decide(CFG, _obs(tip=(260.0, 280.0), shadow=tuple(ts + 1.5 * across)), mem)
-    assert cmd.arrive
-    cmd, _ = decide(CFG, _obs(tip=(260.0, 280.0), shadow=tuple(ts + 1.5 * u)), mem)  # along: a depth error
-    assert not cmd.arrive
-    cmd, _ = decide(CFG, _obs(tip=(260.0, 280.0), shadow=tuple(ts + 10.0 * across)), mem)  # beyond on_ray_px
-    assert not cmd.arrive
+    assert _step(_obs(tip=(260.0, 280.0), shadow=tuple(ts + 1.5 * across)), mem).cmd.arrive
+    assert not _step(_obs(tip=(260.0, 280.0), shadow=tuple(ts + 1.5 * u)), mem).cmd.arrive  # along: a depth error
+    # beyond floating_across_px (16 px at 1024: 8 at 512)
+    assert not _step(_obs(tip=(260.0, 280.0), shadow=tuple(ts + 10.0 * across)), mem).cmd.arrive
 
 
-def test_along_line_samples_take_the_tight_threshold_along_the_light_line_only():
-    from eyels.control.servo import _on_ray
-
-    u = np.array([0.6, 0.8])
-    across = np.array([-0.8, 0.6])
-    # a 5 px offset across the line: a keypoint inconsistency, within the loose threshold
-    assert _on_ray(5.0 * across, u, 2.0, 6.0, along_only=True)
-    assert not _on_ray(5.0 * across, u, 2.0, 6.0, along_only=False)
-    assert not _on_ray(7.0 * across, u, 2.0, 6.0, along_only=True)  # beyond the loose one
-    # along the line it is a depth error: the tight threshold either way
-    assert not _on_ray(3.0 * u, u, 2.0, 6.0, along_only=True)
-    assert _on_ray(1.5 * u + 1.0 * across, u, 2.0, 6.0, along_only=True)
-
-
-@pytest.mark.parametrize("on", [False, True])
-def test_floating_endgame_counts_the_whole_light_ray_as_near_its_end(on):
-    # a floating target: the tip on the light line far above the target, its shadow on the target shadow,
-    # with a tip-shadow gap far beyond 3 × the occlusion radius
-    cfg = dataclasses.replace(CFG, floating_endgame=on)
-    mem = _shadow_probed_memory()
-    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
+@pytest.mark.parametrize("retinal", [False, True])
+def test_a_floating_targets_whole_light_ray_counts_as_near_its_end(retinal):
+    # the tip on the light line far above the target, its shadow on the target shadow, a tip-shadow gap far beyond
+    # 3 × the occlusion radius: near the ray's end for a floating target (its shadow never hides there), not for a
+    # retinal one (its shadow hides under the cannula by the end)
+    mem = _shadow_probed_memory(retinal)
+    light, target, ts = np.array([297.0, 25.0]), np.array([260.0, 280.0]), (300.0, 330.0)
+    if retinal:
+        ts = tuple(target)
     tip = target + 0.5 * (light - target)
-    _, mem = decide(cfg, _obs(tip=tuple(tip), shadow=(300.0, 330.0)), mem)
-    assert mem.last_gap > 3.0 * 34.0 / 2
-    assert mem.near_end is on
+    s = _step(_obs(tip=tuple(tip), shadow=ts, ts=ts), mem)
+    assert s.mem.last_gap > 3.0 * 34.0 / 2
+    assert s.mem.near_end is (not retinal)
 
 
-def test_probe_missing_axes_probes_the_axis_no_recorded_move_covers():
-    from eyels.control.servo import _probe_axis
-
-    z, x, y = ((0.0, 0.0, -0.2), (0.0, 0.0)), ((0.2, 0.0, 0.0), (0.0, 0.0)), ((0.0, -0.2, 0.0), (0.0, 0.0))
-    assert _probe_axis((), 0, 0.2) == 0
-    assert _probe_axis((z, x), 2, 0.2) == 2  # y is missing
-    # z, x, z (a y probe lost the shadow, the round began again): y, not z as k % 3 would give
-    assert _probe_axis((z, x, z), 3, 0.2) == 2
-    assert _probe_axis((x, y), 5, 0.2) == 0
-    assert _probe_axis((z, x, y), 4, 0.2) == 1  # all covered: the plain round
-
-
-@pytest.mark.parametrize("on", [False, True])
-def test_probe_missing_axes_keeps_moves_that_do_not_span_yet(on):
-    # three recorded shadow probes z, x, z: no Jacobian yet. Without the option they are dropped and probing
-    # starts over at z; with it they are kept and the next probe goes along y
-    cfg = dataclasses.replace(CFG, probe_missing_axes=on)
-    mem = _probed_memory()
+def test_probe_shadow_keeps_moves_that_do_not_span_yet_and_probes_the_missing_axis():
+    # three recorded shadow probes z, x, z: no Jacobian yet. They are kept and the next probe goes along y
     z, x = ((0.0, 0.0, -0.2), (0.0, 3.0)), ((0.2, 0.0, 0.0), (12.0, 0.0))
-    mem = dataclasses.replace(mem, probes_b=(z, x, z), probes_b_issued=3, shadow_seen=True)
-    cmd, mem = decide(cfg, _obs(tip=(200.0, 200.0), shadow=(240.0, 260.0)), mem)
-    assert cmd.phase == "probe_shadow" and mem.B is None
-    assert len(mem.probes_b) == (3 if on else 0)
-    dv = _tip_step(cmd)
-    assert bool(abs(dv[1]) > 0.1) is on and bool(abs(dv[2]) > 0.1) is (not on)
+    mem = _probed_memory(probes_b=(z, x, z), probes_b_issued=3, shadow_seen=True)
+    s = _step(_obs(tip=(200.0, 200.0), shadow=(240.0, 260.0)), mem)
+    assert s.cmd.phase == "probe_shadow" and s.mem.B is None
+    assert len(s.mem.probes_b) == 3 and s.mem.probes_b_issued == 4
+    dv = _tip_step(s.cmd)
+    assert abs(dv[1]) == pytest.approx(CFG.shadow_probe_mm) and abs(dv[2]) < 1e-9
 
 
-@pytest.mark.parametrize("on", [False, True])
-def test_floating_stub_shadow_counts_for_floating_targets_only(on):
-    from eyels.control.robust import RobustConfig, RobustController
-    from eyels.control.servo import ServoController, keeps_stub_shadow
-
-    cfg = dataclasses.replace(CFG, floating_stub_shadow=on)
-    stub = dataclasses.replace(_obs(shadow=(240.0, 300.0)), info={"shadow_stub": True})
-    retinal = dataclasses.replace(stub, target_shadow=stub.target.copy())
-    assert keeps_stub_shadow(cfg, stub) is on and keeps_stub_shadow(cfg, retinal) is False
-    _, mem = decide(cfg, stub, _probed_memory())
-    assert mem.shadow_seen is on
-    _, mem = decide(cfg, retinal, _probed_memory())
-    assert mem.shadow_seen is False
-    # the robust wrapper (on for learned perception) passes the stub on exactly when servo keeps it
-    seen = []
-    ctrl = RobustController(ServoController(cfg), RobustConfig())
-    inner_decide = ctrl.inner.decide
-    ctrl.inner.decide = lambda o, m: (seen.append(o.shadow_tip is not None), inner_decide(o, m))[1]
-    ctrl.decide(stub, ctrl.init_memory(stub))
-    assert seen == [on]
+def test_a_floating_targets_stub_shadow_counts_a_retinal_targets_only_by_the_target_shadow():
+    stub = _obs(shadow=(240.0, 300.0), quality=ShadowQuality.LIGHT_LINE_CAP)
+    assert keeps_stub(CFG, stub, retinal=False) and not keeps_stub(CFG, stub, retinal=True)
+    assert keeps_stub(CFG, _obs(shadow=(240.0, 300.0), quality=ShadowQuality.FULL), retinal=True)
+    assert _step(stub, _probed_memory()).mem.shadow_seen is True
+    assert _step(stub, _probed_memory(retinal=True)).mem.shadow_seen is False
+    # the wrapper passes the stub to the core, which keeps it exactly for the floating target
+    ctrl = make_controller({"name": "servo", "robust": {"temporal": {"enabled": False},
+                                                        "light_control": {"mode": "off"}}})
+    for task, seen in ((FLOATING, True), (RETINAL, False)):
+        m = ctrl.init_memory(task)
+        m = dataclasses.replace(m, inner=_probed_memory(task.retinal), frames=5)
+        _, m = ctrl.decide(stub, m)
+        assert m.inner.shadow_seen is seen
 
 
-def test_a_retinal_targets_rim_stub_counts_by_the_target_shadow_away_from_the_tip_with_the_option():
-    """Benchmark 55 / 441 / 453: a retinal target 20–35 px (at 512) inside the rim, where the shadow's band leaves
-    the view right behind its cap. With ``retinal_stub_px`` a rim stub counts while it lies that near the target
-    shadow and that far from the cannula tip (nearer the tip the cannula covers part of its cap; far from the
-    target shadow it is the shadow entering the view; a stub on the light line is no cap fit)."""
-    from eyels.control.servo import keeps_stub_shadow
-
-    base = _obs(tip=(200.0, 250.0), shadow=(255.0, 285.0), ts=(260.0, 280.0))  # 7 px from ts, 65 from the tip
-    rim = dataclasses.replace(base, info={"shadow_stub": True, "shadow_stub_kind": "rim"})
+def test_a_retinal_targets_rim_stub_counts_by_the_target_shadow_away_from_the_tip():
+    """A retinal target inside the rim, where the shadow's band leaves the view right behind its cap: a rim stub counts
+    while it lies within ``retinal_stub_px`` of the target shadow and that far from the cannula tip (nearer the tip
+    the cannula covers part of its cap; far from the target shadow it is the shadow entering the view; a stub on the
+    light line is no cap fit); ``retinal_stub_px`` 0: never."""
+    rim = _obs(tip=(200.0, 250.0), shadow=(255.0, 285.0), ts=(260.0, 280.0), quality=ShadowQuality.RIM)
     near_tip = dataclasses.replace(rim, tip=np.array([240.0, 275.0]))  # 18 px from the tip at 512: 36 at 1024
     far_ts = dataclasses.replace(rim, shadow_tip=np.array([300.0, 330.0]))  # 64 px from ts at 512
-    on_line = dataclasses.replace(rim, info={"shadow_stub": True, "shadow_stub_kind": "light_line"})
-    off = dataclasses.replace(CFG, floating_stub_shadow=True)
-    on = dataclasses.replace(off, retinal_stub_px=60.0)
-    assert keeps_stub_shadow(off, rim) is False and keeps_stub_shadow(on, rim) is True
-    assert not any(keeps_stub_shadow(on, o) for o in (near_tip, far_ts, on_line))
-    _, mem = decide(on, rim, _probed_memory())
-    assert mem.shadow_seen is True
-    _, mem = decide(on, on_line, _probed_memory())
-    assert mem.shadow_seen is False
-    with pytest.raises(ValueError, match="retinal_stub_px"):
+    on_line = dataclasses.replace(rim, shadow_quality=ShadowQuality.LIGHT_LINE)
+    assert keeps_stub(CFG, rim, retinal=True)
+    assert not keeps_stub(dataclasses.replace(CFG, retinal_stub_px=0.0), rim, retinal=True)
+    assert not any(keeps_stub(CFG, o, retinal=True) for o in (near_tip, far_ts, on_line))
+    assert _step(rim, _probed_memory(retinal=True)).mem.shadow_seen is True
+    assert _step(on_line, _probed_memory(retinal=True)).mem.shadow_seen is False
+    with pytest.raises(ControlConfigError, match="retinal_stub_px"):
         dataclasses.replace(CFG, retinal_stub_px=-1.0).validate()
 
 
@@ -502,66 +641,359 @@ def _light_line():
     return u, np.array([-u[1], u[0]]), target + np.array([0.0, 0.3]), target + 0.3 * (light - target)
 
 
+def test_samples_bound_the_shadows_along_line_error_tightly_and_its_across_line_part_loosely():
+    """With exact keypoints a sample's along-line shadow error is bounded by sample_px (2 px at 512, the depth error)
+    and its across-line part by the target kind's across bound (10 px at 512 for a retinal one)."""
+    u, across, ts_r, tip = _light_line()
+    mem = _shadow_probed_memory(retinal=True)
+
+    def new_samples(offset) -> int:
+        obs = _obs(tip=tuple(tip), shadow=tuple(ts_r + offset), ts=tuple(ts_r))
+        return len(_step(obs, mem).mem.samples) - len(mem.samples)
+
+    assert new_samples(4.0 * across) == 1
+    assert new_samples(4.0 * u) == 0
+    assert new_samples(1.0 * u) == 1
+    assert new_samples(12.0 * across) == 0
+
+
 def _across_line_frames() -> tuple[Observation, Observation]:
-    """A segmenter's keypoints with the shadow on the light line's depth but 7 px (at 512) across it, beyond
-    on_ray_px (6 px): (a floating target's frame with the tip on the target, a retinal target's frame with the tip
-    on the light line short of it)."""
+    """A segmenter's keypoints with the shadow on the light line's depth but 7 px (at 512) across it: (a floating
+    target's frame with the tip on the target, a retinal target's frame with the tip on the light line short of it)."""
     _, across, ts_r, tip = _light_line()
     floating = _obs(tip=(260.0, 280.0), shadow=tuple(np.array([300.0, 330.0]) + 7.0 * across))
     retinal = _obs(tip=tuple(tip), shadow=tuple(ts_r + 7.0 * across), ts=tuple(ts_r))
     return floating, retinal
 
 
-@pytest.mark.parametrize("kind,px", [("floating", 0.0), ("floating", 16.0), ("retinal", 0.0), ("retinal", 20.0)])
+@pytest.mark.parametrize("kind,px", [("floating", 1.0), ("floating", 16.0), ("retinal", 1.0), ("retinal", 20.0)])
 def test_an_across_line_bound_widens_one_kind_of_target_and_leaves_the_other_alone(kind, px):
-    # floating_across_px (benchmark 139 / 414): within 16 px at 1024 the floating target arrives.
-    # retinal_across_px (benchmark 143 / 154 / 401: by the target shadow the net's shadow tip lay 7–9 px at 512
-    # across the light line, no sample, no progress, 1500 frames): within 20 px the retinal frame is a sample
+    # floating_across_px: within 16 px at 1024 the floating target arrives. retinal_across_px (the net's shadow tip
+    # 7–9 px at 512 across the light line by the target shadow: no sample, no progress): within 20 px it is a sample
     key = f"{kind}_across_px"
-    cfg = dataclasses.replace(CFG, along_line_samples=True, tight_samples=True, **{key: px})
-    mem = _shadow_probed_memory()
+    cfg = dataclasses.replace(CFG, **{key: px})
     floating, retinal = _across_line_frames()
-    own, other = (floating, retinal) if kind == "floating" else (retinal, floating)
-    cmd, m = decide(cfg, own, mem)
+    f_mem, r_mem = _shadow_probed_memory(False), _shadow_probed_memory(True)
     if kind == "floating":
-        assert cmd.arrive is (px > 0)
+        assert _step(floating, f_mem, cfg=cfg).cmd.arrive is (px > 7.0 * 2)
+        other, o_mem = retinal, r_mem
     else:
-        assert len(m.samples) == len(mem.samples) + (1 if px else 0)
-    assert decide(cfg, other, mem) == decide(dataclasses.replace(cfg, **{key: 0.0}), other, mem)
+        assert len(_step(retinal, r_mem, cfg=cfg).mem.samples) == (1 if px > 7.0 * 2 else 0)
+        other, o_mem = floating, f_mem
+    a, b = _step(other, o_mem, cfg=cfg), _step(other, o_mem, cfg=dataclasses.replace(cfg, **{key: 1.0}))
+    assert (a.cmd, a.mem) == (b.cmd, b.mem)
     with pytest.raises(ValueError, match=key):
-        dataclasses.replace(cfg, **{key: -1.0}).validate()
+        dataclasses.replace(cfg, **{key: 0.5}).validate()
 
 
-@pytest.mark.parametrize("patience", [0, 2])
-def test_floating_guard_patience_sets_aside_a_floor_the_shadow_keeps_asking_to_pass(patience):
+@pytest.mark.parametrize("patience", [2, 1000])
+def test_guard_patience_sets_aside_a_floating_floor_the_shadow_keeps_asking_to_pass(patience):
     # a floating target whose light-ray fit ends 0.3 mm above the tip (its floor 0.2 mm above it), while the
-    # shadow lies beyond the target shadow along the light line: the image asks for descent, the floor holds
-    cfg = dataclasses.replace(CFG, floating_guard_patience=patience)
+    # shadow lies beyond the target shadow along the light line: the image asks for descent, the floor holds it
+    # (the slide rises to it) until guard_patience frames passed without a new light-ray sample
+    cfg = dataclasses.replace(CFG, guard_patience=patience)
     v = rcm.tip_offset(JOINTS)
     end, w1 = v + np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
-    samples = tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02) for d in (-60.0, -45.0, -32.0, -24.0, -18.0))
+    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0, -18.0))
     mem = _shadow_probed_memory(samples=samples, phase="slide", latency=0)  # (a robot without latency: no waits)
-    mem0 = mem
     light, target, ts = np.array([297.0, 25.0]), np.array([260.0, 280.0]), np.array([300.0, 330.0])
     u_t = (target - light) / np.linalg.norm(target - light)
     obs = _obs(tip=(255.0, 250.0), shadow=tuple(ts + 20.0 * u_t))
-    phases = []
+    rises, guarded = [], []
     for _ in range(4):
-        cmd, mem = decide(cfg, obs, mem)
-        phases.append(cmd.phase)
-    assert phases[:2] == ["guard", "guard"]
-    assert phases[2:] == (["slide", "slide"] if patience else ["guard", "guard"])
-    dv = _tip_step(cmd)
-    assert (dv[2] < 0.0) if patience else (dv[2] > 0.0)  # set aside: down, as the shadow asks; held: up to the floor
-    # a retinal target's floor is never set aside
+        s = _step(obs, mem, _seen_shield(120.0), cfg)
+        mem = dataclasses.replace(s.mem, prev=None, prev_dv=None)  # the same frame again (not a stalled robot)
+        rises.append(_tip_step(s.cmd)[2] > 0.0)
+        guarded.append(mem.guarded)
+    assert rises[:2] == [True, True] and guarded[:2] == [1, 2]
+    assert rises[2:] == ([False, False] if patience == 2 else [True, True])  # set aside: down, as the shadow asks
+
+
+def test_a_retinal_floor_is_the_shields_and_never_set_aside():
+    # the retinal twin of the floating case above: the floor (the fit's end + clearance) lies above the tip
+    cfg = dataclasses.replace(CFG, guard_patience=1)
+    v = rcm.tip_offset(JOINTS)
+    end, w1 = v + np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
+    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0, -18.0))
+    mem = _shadow_probed_memory(retinal=True, samples=samples, phase="slide", latency=0)
+    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
+    u_t = (target - light) / np.linalg.norm(target - light)
     ts_r = target + np.array([0.0, 0.3])
-    mem_r = mem0
-    obs_r = _obs(tip=(255.0, 250.0), shadow=tuple(ts_r + 20.0 * u_t), ts=tuple(ts_r))
-    phases = []
+    obs = _obs(tip=(255.0, 250.0), shadow=tuple(ts_r + 20.0 * u_t), ts=tuple(ts_r))
     for _ in range(4):
-        cmd, mem_r = decide(cfg, obs_r, mem_r)
-        phases.append(cmd.phase)
-    assert phases == ["guard"] * 4 and mem_r.guarded == 0  # (never counted: never set aside)
+        s = _step(obs, mem, _seen_shield(120.0), cfg)
+        mem = dataclasses.replace(s.mem, prev=None, prev_dv=None)
+        assert s.lim.floor_z > v[2] and s.cmd.phase == "guard"
+        assert rcm.tip_offset(_after(JOINTS, s.cmd))[2] >= s.lim.floor_z - 1e-9
+        assert mem.guarded == 0  # (never counted: never set aside)
+
+
+def _retinal_endgame():
+    """A retinal target's endgame: a light-ray fit ending 0.3 mm below the tip, from samples 24–60 px (0.96–2.4 mm
+    above that end); (end, samples, memory, target px, the light line's unit direction)."""
+    v = rcm.tip_offset(JOINTS)
+    end, w1 = v - np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
+    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0))
+    mem = _shadow_probed_memory(retinal=True, near_end=True, samples=samples, phase="endgame")
+    target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
+    return end, samples, mem, target, (target - light) / np.linalg.norm(target - light)
+
+
+def test_the_endgame_takes_no_light_ray_samples():
+    """Endgame, the tip's image on the target and its shadow 14 px beyond it along the light line: no sample (the
+    shadow's cap by the cannula is no depth measurement), and the endgame is sticky."""
+    end, samples, mem, target, u_t = _retinal_endgame()
+    s = _step(_obs(tip=tuple(target), shadow=tuple(target + 14.0 * u_t), target=tuple(target), ts=tuple(target)), mem,
+              _seen_shield(120.0))
+    assert len(s.mem.samples) == len(samples) and s.cmd.phase in ("endgame", "guard") and s.mem.phase == "endgame"
+    # the same frame in the slide is a sample
+    s = _step(_obs(tip=tuple(target + 0.5 * u_t), shadow=tuple(target + 0.5 * u_t), target=tuple(target),
+                   ts=tuple(target)), dataclasses.replace(mem, phase="slide", near_end=False), _seen_shield(120.0))
+    assert len(s.mem.samples) == len(samples) + 1
+
+
+def _floating_endgame():
+    """A floating target's endgame on a light-ray fit ending 0.3 mm below the tip (``_retinal_endgame``'s), its
+    target shadow 60 px beyond the target along the light line; (fit end, memory, target, target shadow, u_t)."""
+    end, _, mem, target, u_t = _retinal_endgame()
+    return end, dataclasses.replace(mem, retinal=False), target, target + 60.0 * u_t, u_t
+
+
+def test_a_floating_endgame_shadow_seen_beyond_the_target_shadow_lowers_the_goal():
+    """Floating endgame, the tip's image on the target: a shadow 20 px (at 512) beyond the target shadow along the
+    light line puts the goal 20 / k_z below the tip (k_z from the shadow's Jacobian: below the fit's 0.3), and the next
+    frame without a shadow keeps it; off (``endgame_shadow_px`` 0), or with the shadow short of the target shadow, or
+    a stub, the goal stays the fit's end."""
+    end, mem, target, ts, u_t = _floating_endgame()
+    v = rcm.tip_offset(JOINTS)
+    smem = _seen_shield(120.0)
+    beyond = _obs(tip=tuple(target), shadow=tuple(ts + 20.0 * u_t), target=tuple(target), ts=tuple(ts),
+                  quality=ShadowQuality.FULL)
+    out = _step(beyond, mem, smem).mem
+    k_z = 20.0 / (v[2] - out.goal[2])
+    assert out.endgame_goal_z == pytest.approx(out.goal[2]) and out.goal[2] < end[2] - 0.1
+    assert 20.0 < k_z < 60.0  # (B's k_z along the camera ray: a plausible px per mm)
+    later = _step(_obs(tip=tuple(target), shadow=None, target=tuple(target), ts=tuple(ts)),
+                  dataclasses.replace(out, prev=None, prev_dv=None), smem).mem
+    assert later.goal[2] == pytest.approx(out.goal[2])
+    off = _step(beyond, mem, smem, dataclasses.replace(CFG, endgame_shadow_px=0.0)).mem
+    assert off.goal[2] == pytest.approx(end[2]) and off.endgame_goal_z is None
+    short = _obs(tip=tuple(target), shadow=tuple(ts - 20.0 * u_t), target=tuple(target), ts=tuple(ts),
+                 quality=ShadowQuality.FULL)
+    s_out = _step(short, mem, smem).mem
+    assert s_out.goal[2] == pytest.approx(end[2]) and s_out.endgame_goal_z is None
+    stub = dataclasses.replace(beyond, shadow_quality=ShadowQuality.LIGHT_LINE_CAP)
+    assert _step(stub, mem, smem).mem.goal[2] == pytest.approx(end[2])
+    with pytest.raises(ControlConfigError, match="endgame_shadow_px"):
+        dataclasses.replace(CFG, endgame_shadow_px=-1.0).validate()
+
+
+def test_a_floating_endgame_shadow_of_unstated_quality_is_a_full_fit():
+    end, mem, target, ts, u_t = _floating_endgame()
+    beyond = _obs(tip=tuple(target), shadow=tuple(ts + 20.0 * u_t), target=tuple(target), ts=tuple(ts))
+    assert beyond.shadow_quality is None and not beyond.shadow_stub
+    assert _step(beyond, mem, _seen_shield(120.0)).mem.endgame_goal_z is not None
+
+
+@pytest.mark.parametrize("below_mm", [0.1, 1.5])
+def test_a_retinal_light_ray_fit_ending_above_the_certified_retina_is_dropped(below_mm):
+    """A retinal target, its shadow 60 px from the tip (at 512: the retina at least 60 / k_max = 1 mm below the tip):
+    a light-ray fit ending 0.1 mm below the tip is wrong — no goal, no floor, the slide goes on on the certificate;
+    one ending 1.5 mm below stands."""
+    v = rcm.tip_offset(JOINTS)
+    end, w1 = v - np.array([0.0, 0.0, below_mm]), np.array([0.0, 0.0, -below_mm / 60.0])  # the tip's at d = -60
+    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0))
+    fit, _ = ray_fit(CFG, 10.0, samples)
+    np.testing.assert_allclose(fit.end, end, atol=1e-9)  # (a good fit of its samples: the certificate drops it)
+    mem = _shadow_probed_memory(retinal=True, samples=samples, phase="slide")
+    target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
+    u_t = (target - light) / np.linalg.norm(target - light)
+    tip = target - 60.0 * u_t  # on the light line, 60 px short of the target; its shadow on the target
+    s = _step(_obs(tip=tuple(tip), shadow=tuple(target), target=tuple(target), ts=tuple(target)), mem)
+    dropped = below_mm < 1.0
+    assert (s.mem.goal is None) is dropped
+    assert (s.lim.floor_z == -math.inf) is dropped
+    if not dropped:
+        assert s.lim.floor_z == pytest.approx(end[2] + CFG.min_clearance_mm, abs=0.1)
+
+
+def test_extrapolation_unc_is_a_fraction_of_the_extrapolated_height_ramped_by_the_nearest_sample():
+    """``extrapolation_unc``: ``extrap_unc_frac`` × the height below the lowest sample (1 mm here: the samples
+    descend 0.01 mm per px, the nearest 100 px from the end, a 50 px span: no ramp), a quarter of it with the
+    nearest sample at 1/8 of a 100 px span (2 · 12.5 / 100), and 0 when off."""
+    end, w1 = np.array([0.0, 0.0, -10.0]), np.array([0.0, 0.0, 0.01])
+    far = _ray_samples(end, w1, (100.0, 125.0, 150.0))
+    near = _ray_samples(end, w1, (12.5, 60.0, 112.5))
+    on = dataclasses.replace(CFG, extrap_unc_frac=0.15)
+    for samples, want in ((far, 0.15 * 1.0), (near, 0.15 * 0.125 * 0.25)):
+        S_ = np.array(samples)
+        fit = depth.fit_ray_end(S_[:, :3], S_[:, 3], quadratic_min_n=10**9)
+        assert extrapolation_unc(on, samples, fit) == pytest.approx(want, rel=1e-6)
+        assert extrapolation_unc(dataclasses.replace(CFG, extrap_unc_frac=0.0), samples, fit) == 0.0
+    with pytest.raises(ControlConfigError, match="extrap_unc_frac"):
+        dataclasses.replace(CFG, extrap_unc_frac=1.5).validate()
+
+
+def test_retinal_floor_lies_above_both_light_ray_fits_and_the_extrapolation_with_measured_noise():
+    """A curved light ray sampled far from its end: the careful (linear) fit ends lower than the plain (quadratic)
+    one. With measured keypoint noise (σ above ``two_fits_sigma_px``) the floor lies above both, and at least
+    ``extrap_unc_frac`` of the extrapolated height above the end; without noise it is the fit's own."""
+    end = np.array([1.0, -2.0, -17.5])
+    w1, w2 = np.array([0.0, 0.0, -0.01]), np.array([0.0, 0.0, 1e-4])  # steeper far from the end
+    d = -np.array([80.0, 70.0, 60.0, 50.0, 40.0, 30.0])
+    P = end + d[:, None] * w1 + (d * d)[:, None] * w2
+    samples = tuple((*p, float(q), 0.0, 0.0, 0.0, 0.01, 0.001, 0.05, 40.0 - q) for p, q in zip(P, d))
+    cfg = dataclasses.replace(CFG, extrap_unc_frac=0.0)
+    wfit, noise = 10.0, 0.15  # (fit_weight_px and two_fits_sigma_px at 512)
+    careful, unc_c = ray_fit(cfg, wfit, samples, careful=True)
+    plain, unc_p = ray_fit(cfg, wfit, samples, careful=False)
+    assert careful.end[2] + unc_c < plain.end[2] + unc_p  # the linear fit extrapolates too low here
+    base = float(careful.end[2]) + cfg.min_clearance_mm
+    both = retinal_floor(cfg, wfit, samples, True, careful, unc_c, sigma=0.5, noise_px=noise)
+    assert both == pytest.approx(float(plain.end[2]) + unc_p + cfg.min_clearance_mm)
+    assert retinal_floor(cfg, wfit, samples, True, careful, unc_c, sigma=0.05, noise_px=noise) == \
+        pytest.approx(base + unc_c)  # exact keypoints: the fit's own
+    # an other fit less certain than two_fits_max_alt_unc_mm is not used; within it, it is
+    tight = dataclasses.replace(cfg, two_fits_max_alt_unc_mm=0.5 * unc_p)
+    assert retinal_floor(tight, wfit, samples, True, careful, unc_c, 0.5, noise) == pytest.approx(base + unc_c)
+    loose = dataclasses.replace(cfg, two_fits_max_alt_unc_mm=2.0 * unc_p)
+    assert retinal_floor(loose, wfit, samples, True, careful, unc_c, 0.5, noise) == pytest.approx(both)
+    # the plain fit already the higher: unchanged
+    assert retinal_floor(cfg, wfit, samples, False, plain, unc_p, 0.5, noise) == \
+        pytest.approx(float(plain.end[2]) + unc_p + cfg.min_clearance_mm)
+    # extrap_unc_frac: with measured noise the floor lies that fraction of the extrapolated height above the end
+    frac = dataclasses.replace(cfg, extrap_unc_frac=0.5, two_fits_max_alt_unc_mm=1e-9)
+    height = float(P[:, 2].min() - careful.end[2])
+    floor = retinal_floor(frac, wfit, samples, True, careful, unc_c, 0.5, noise)
+    extra = extrapolation_unc(frac, samples, careful)
+    assert extra == pytest.approx(0.5 * height * min(1.0, 2 * 30.0 / careful.span_px)) and extra > unc_c + 0.05
+    assert floor == pytest.approx(base + extra)
+    assert retinal_floor(frac, wfit, samples, True, careful, unc_c, 0.05, noise) == pytest.approx(base + unc_c)
+    with pytest.raises(ControlConfigError, match="two_fits_max_alt_unc_mm"):
+        ServoConfig(two_fits_max_alt_unc_mm=-1.0).validate()
+
+
+# --------------------------------------------------------------------------- the phase table
+
+
+def _est(mem: ServoMemory, obs: Observation):
+    out, est = estimate(CFG, obs, mem)
+    assert not isinstance(est, Command), est
+    return out, est
+
+
+def _situations():
+    """(previous phase, memory, observation, certificate) of a few constructed frames, one or more per phase."""
+    v = rcm.tip_offset(JOINTS)
+    end, w1 = v - np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
+    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0, -18.0))
+    few = _ray_samples(end, w1, (-30.0, -26.0, -22.0))  # spanning little of what is left: widen
+    light, target = np.array([297.0, 25.0]), np.array([260.0, 280.0])
+    u_t = (target - light) / np.linalg.norm(target - light)
+    free, hidden, none = Certificate(2.0, True), Certificate(0.0, False, True), Certificate(1.0)
+    sh_on = _obs(tip=(255.0, 200.0), shadow=(300.0, 330.0))
+    no_sh = _obs(tip=(255.0, 200.0))
+    at = _obs(tip=(260.0, 280.0), shadow=(300.0, 330.0))
+    end_frame = _obs(tip=tuple(target), target=tuple(target), ts=tuple(target))
+    return [
+        (Phase.PROBE, ServoMemory(), no_sh, none),
+        (Phase.PROBE, _probed_memory(phase="probe"), no_sh, none),
+        (Phase.PROBE, _probed_memory(phase="probe"), sh_on, free),
+        (Phase.PROBE, _probed_memory(phase="probe"), _obs(tip=(255.0, 200.0), gap_px=5.0), hidden),
+        (Phase.ENABLE_SHADOW, _probed_memory(phase="enable_shadow"), no_sh, none),
+        (Phase.ENABLE_SHADOW, _probed_memory(phase="enable_shadow"), sh_on, free),
+        (Phase.ENABLE_SHADOW, _probed_memory(phase="enable_shadow"), no_sh, hidden),
+        (Phase.PROBE_SHADOW, _probed_memory(phase="probe_shadow", shadow_seen=True), sh_on, free),
+        (Phase.PROBE_SHADOW, _shadow_probed_memory(phase="probe_shadow"), sh_on, free),
+        (Phase.PROBE_SHADOW, _shadow_probed_memory(phase="probe_shadow", shadow_gone=1), no_sh, none),
+        (Phase.SLIDE, _shadow_probed_memory(phase="slide"), sh_on, free),
+        (Phase.SLIDE, _shadow_probed_memory(phase="slide"), at, free),
+        (Phase.SLIDE, _shadow_probed_memory(phase="slide"), no_sh, none),
+        (Phase.SLIDE, _shadow_probed_memory(phase="slide", shadow_gone=1), no_sh, hidden),
+        (Phase.SLIDE, _shadow_probed_memory(True, phase="slide", near_end=True, samples=samples), end_frame, none),
+        (Phase.SLIDE, _shadow_probed_memory(True, phase="slide", near_end=True, samples=few), end_frame, none),
+        (Phase.WIDEN, _shadow_probed_memory(True, phase="widen", near_end=True, samples=few), end_frame, none),
+        (Phase.WIDEN, _shadow_probed_memory(True, phase="widen", samples=few),
+         _obs(tip=tuple(target - 30 * u_t), shadow=tuple(target), target=tuple(target), ts=tuple(target)), free),
+        (Phase.ENDGAME, _shadow_probed_memory(True, phase="endgame", near_end=True, samples=samples), end_frame, none),
+        (Phase.SHADOW_LOST, _shadow_probed_memory(phase="shadow_lost", shadow_gone=3), no_sh, none),
+        (Phase.SHADOW_LOST, _shadow_probed_memory(phase="shadow_lost", shadow_gone=3), sh_on, free),
+        (Phase.RETREAT, _shadow_probed_memory(phase="retreat", shadow_gone=3), no_sh, hidden),
+        (Phase.RETREAT, _shadow_probed_memory(phase="retreat", shadow_gone=3), no_sh, none),
+        (Phase.HOLD, _shadow_probed_memory(phase="hold"), no_sh, none),
+        (Phase.HOLD, _shadow_probed_memory(phase="hold"), sh_on, free),
+        (Phase.ARRIVE, _shadow_probed_memory(phase="arrive"), at, free),
+    ]
+
+
+def _next(was: Phase, mem: ServoMemory, obs: Observation, cert: Certificate):
+    assert mem.phase == was.value
+    mem, est = _est(mem, obs)
+    est, mem = cert_check(CFG, mem, est, cert, obs.size)
+    return next_phase(CFG, mem, est, cert, obs.size)[0]
+
+
+def test_every_phase_next_phase_decides_is_one_the_table_allows_after_the_previous_one():
+    seen: dict[Phase, set] = {}
+    for i, (was, mem, obs, cert) in enumerate(_situations()):
+        phase = _next(was, mem, obs, cert)
+        assert not isinstance(phase, Command), (i, was, phase)
+        assert phase in TRANSITIONS[was], (i, was, phase)
+        seen.setdefault(was, set()).add(phase)
+    # the situations are not vacuous: every phase was a previous phase, and they lead to every phase
+    assert set(seen) == set(Phase)
+    assert set().union(*seen.values()) == set(Phase)
+
+
+def test_a_retreat_before_any_shadow_was_seen_may_go_back_to_enabling_it():
+    mem = _probed_memory(phase="retreat")  # (PROBE and ENABLE_SHADOW may retreat: the table says so)
+    phase = _next(Phase.RETREAT, mem, _obs(tip=(255.0, 200.0), gap_px=60.0), Certificate(1.0))
+    assert phase is Phase.ENABLE_SHADOW
+    assert phase in TRANSITIONS[Phase.RETREAT]
+
+
+def test_a_floating_target_may_arrive_on_the_frame_its_shadow_jacobian_is_complete():
+    mem = _shadow_probed_memory(phase="probe_shadow")
+    phase = _next(Phase.PROBE_SHADOW, mem, _obs(tip=(260.0, 280.0), shadow=(300.0, 330.0)), Certificate(2.0, True))
+    assert phase is Phase.ARRIVE
+    assert phase in TRANSITIONS[Phase.PROBE_SHADOW]
+
+
+def test_the_transition_table_is_closed_and_arrival_is_final():
+    assert set(TRANSITIONS) == set(Phase)
+    for was, nxt in TRANSITIONS.items():
+        assert nxt <= set(Phase) and was in nxt, was  # (a phase may last)
+    assert TRANSITIONS[Phase.ARRIVE] == {Phase.ARRIVE}
+    assert Phase.ENDGAME not in TRANSITIONS[Phase.PROBE] | TRANSITIONS[Phase.ENABLE_SHADOW]  # no endgame unseen
+
+
+def _drive(scene, ctrl, steps: int = 200):
+    """The closed loop of ``ctrl`` on ``scene`` with the oracle's view and an exact robot: (command, memory) per
+    frame, until arrival, a verdict or ``steps`` frames."""
+    op, rng = SceneOracle(), np.random.default_rng(0)
+    op.reset(scene, rng)
+    robot = SimRobot(scene.rcm, scene.pose)
+    mem = ctrl.init_memory(task_of(scene))
+    for _ in range(steps):
+        obs = dataclasses.replace(op.observe(scene.with_pose(robot.pose), rng), joints=robot.joints())
+        cmd, mem = ctrl.decide(obs, mem)
+        yield cmd, mem
+        if cmd.arrive or cmd.abort:
+            return
+        robot.move(cmd)
+
+
+@pytest.mark.parametrize("k", [0, 1])
+def test_a_closed_loop_only_takes_transitions_the_table_allows(k):
+    """On a benchmark scene (floating, retinal) the phase each frame leaves the servo in follows the table."""
+    frames = list(_drive(_benchmark_scene(k), make_controller({"name": "servo"})))
+    assert frames[-1][0].arrive
+    phases = [Phase(m.inner.phase) for _, m in frames]
+    for a, b in zip(phases, phases[1:]):
+        assert b in TRANSITIONS[a], (k, a, b)
+    assert {Phase.PROBE, Phase.PROBE_SHADOW, Phase.SLIDE, Phase.ARRIVE} <= set(phases)
+    if k == 1:  # (retinal: its shadow hides under the cannula at the end)
+        assert Phase.ENDGAME in phases
 
 
 # --------------------------------------------------------------------------- closed loop on benchmark scenes
@@ -597,21 +1029,11 @@ def test_extrapolated_retina_matches_the_truth():
     errs = []
     for k in _first_of_kind("retinal", 4):
         scene = _benchmark_scene(k)
-        op = SceneOracle()
-        rng = np.random.default_rng(0)
-        op.reset(scene, rng)
-        robot = SimRobot(scene.rcm, scene.pose)
-        ctrl = make_controller({"name": "servo"})
-        mem = ctrl.init_memory(None)
-        goal = None
-        for _ in range(200):
-            obs = dataclasses.replace(op.observe(scene.with_pose(robot.pose), rng), joints=robot.joints())
-            cmd, mem = ctrl.decide(obs, mem)
+        goal = cmd = None
+        for cmd, mem in _drive(scene, make_controller({"name": "servo"})):
             if mem.phase == "endgame" and goal is None:
                 goal = np.array(mem.goal)
-            if cmd.arrive or cmd.abort:
-                break
-            robot.move(cmd)
+        assert cmd.arrive, (k, cmd)
         assert goal is not None, k
         truth = np.asarray(scene.target.xyz) - np.asarray(scene.rcm) + [0.0, 0.0, CFG.standoff_mm]
         errs.append(abs(goal[2] - truth[2]))
@@ -627,230 +1049,11 @@ def test_unreachable_target_is_lost_not_stuck():
     assert res.outcome == "lost" and "joint limit" in res.reason
 
 
-def test_retinal_floor_lies_above_both_light_ray_fits_with_measured_noise():
-    """A curved light ray sampled far from its end: the careful (linear) fit ends lower than the plain
-    (quadratic) one. With measured keypoint noise the floor's uncertainty lifts it above both; without
-    noise (oracle keypoints) or with floor_two_fits off it is the fit's own."""
-    from eyels.control.servo import ServoConfig, _ray_fit, _thresholds, _two_fits_unc
-
-    end = np.array([1.0, -2.0, -17.5])
-    w1, w2 = np.array([0.0, 0.0, -0.01]), np.array([0.0, 0.0, 1e-4])  # steeper far from the end
-    d = -np.array([80.0, 70.0, 60.0, 50.0, 40.0, 30.0])
-    P = end + d[:, None] * w1 + (d * d)[:, None] * w2
-    samples = tuple((*p, float(q), 0.0, 0.0, 0.0, 0.01, 0.001, 0.05) for p, q in zip(P, d))
-    cfg = ServoConfig()
-    th = _thresholds(cfg, 512)
-    careful, unc_c = _ray_fit(cfg, th, samples, noisy=True)
-    plain, unc_p = _ray_fit(cfg, th, samples, noisy=False)
-    assert careful.end[2] + unc_c < plain.end[2] + unc_p  # the linear fit extrapolates too low here
-    u = _two_fits_unc(cfg, th, samples, True, careful, unc_c, sigma=0.5)
-    assert careful.end[2] + u == pytest.approx(plain.end[2] + unc_p)
-    assert _two_fits_unc(cfg, th, samples, True, careful, unc_c, sigma=0.05) == unc_c  # below two_fits_sigma_px
-    capped = ServoConfig(two_fits_max_sigma_px=2.0)  # 1 px at 512
-    assert _two_fits_unc(capped, th, samples, True, careful, unc_c, sigma=1.5) == unc_c
-    assert _two_fits_unc(capped, th, samples, True, careful, unc_c, sigma=0.5) == u
-    with pytest.raises(ControlConfigError, match="two_fits_max_sigma_px"):
-        ServoConfig(two_fits_max_sigma_px=0.1).validate()
-    off = ServoConfig(floor_two_fits=False)
-    assert _two_fits_unc(off, th, samples, True, careful, unc_c, sigma=0.5) == unc_c
-    # an other fit less certain than two_fits_max_alt_unc_mm is not used; within it, it is
-    assert _two_fits_unc(ServoConfig(two_fits_max_alt_unc_mm=0.5 * unc_p), th, samples, True, careful, unc_c,
-                         sigma=0.5) == unc_c
-    assert _two_fits_unc(ServoConfig(two_fits_max_alt_unc_mm=2.0 * unc_p), th, samples, True, careful, unc_c,
-                         sigma=0.5) == u
-    with pytest.raises(ControlConfigError, match="two_fits_max_alt_unc_mm"):
-        ServoConfig(two_fits_max_alt_unc_mm=-1.0).validate()
-    # the plain fit already the higher: unchanged
-    assert _two_fits_unc(cfg, th, samples, False, plain, unc_p, sigma=0.5) == unc_p
-
-
-def _ray_samples(end, w1, ds) -> tuple:
-    """Exact light-ray sample rows along end + d·w1 (mm) at image distances ``ds`` (px): no offset, 0.02 mm std,
-    taken along the ray (not in the endgame)."""
-    return tuple((*(end + d * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in ds)
-
-
-def _retinal_endgame():
-    """A retinal target's endgame: a light-ray fit ending 0.3 mm below the tip, from samples 24–60 px (0.96–2.4 mm
-    above that end); (end, samples, memory, target px, the light line's unit direction)."""
-    v = rcm.tip_offset(JOINTS)
-    end, w1 = v - np.array([0.0, 0.0, 0.3]), np.array([0.01, 0.0, -0.04])
-    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0))
-    mem = _shadow_probed_memory(near_end=True, samples=samples, phase="endgame")
-    target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
-    return end, samples, mem, target, (target - light) / np.linalg.norm(target - light)
-
-
-@pytest.mark.parametrize("on", [False, True])
-def test_endgame_samples_take_the_shadow_beyond_the_target_as_a_sample_at_the_end(on):
-    """Endgame, retinal target, the tip's image on the target and its shadow 14 px beyond it along the light line:
-    with ``endgame_samples`` a light-ray sample at d = 0 (flagged as the endgame's) whose offset lies along the
-    camera ray; without it none. A shadow off the light line gives none either way."""
-    cfg = dataclasses.replace(CFG, endgame_samples=on)
-    end, samples, mem, target, u_t = _retinal_endgame()
-    _, out = decide(cfg, _obs(tip=tuple(target), shadow=tuple(target + 14.0 * u_t), target=tuple(target),
-                              ts=tuple(target)), mem)
-    assert len(out.samples) == len(samples) + (1 if on else 0)
-    if on:
-        new = out.samples[-1]
-        assert abs(new[3]) < 1e-9 and new[10] == 1.0 and np.linalg.norm(new[4:7]) > 0.0
-    across = np.array([-u_t[1], u_t[0]])
-    _, off = decide(cfg, _obs(tip=tuple(target), shadow=tuple(target + 14.0 * u_t + 10.0 * across),
-                              target=tuple(target), ts=tuple(target)), mem)
-    assert len(off.samples) == len(samples)
-
-
-def _floating_endgame():
-    """A floating target's endgame on a light-ray fit ending 0.3 mm below the tip (``_retinal_endgame``'s), its
-    target shadow 60 px beyond the target along the light line; (fit end, memory, target, target shadow, u_t)."""
-    end, _, mem, target, u_t = _retinal_endgame()
-    return end, mem, target, target + 60.0 * u_t, u_t
-
-
-def test_a_floating_endgame_shadow_seen_beyond_the_target_shadow_lowers_the_goal():
-    """Floating endgame, the tip's image on the target: a shadow 20 px (at 512) beyond the target shadow along the
-    light line puts the goal 20 / k_z below the tip (k_z from the shadow's Jacobian: 0.6 mm here, below the fit's
-    0.3), and the next frame without a shadow keeps it; off, or with the shadow short of the target shadow, or a stub,
-    the goal stays the fit's end."""
-    on = dataclasses.replace(CFG, floating_endgame_shadow_px=12.0)
-    end, mem, target, ts, u_t = _floating_endgame()
-    v = rcm.tip_offset(JOINTS)
-    beyond = _obs(tip=tuple(target), shadow=tuple(ts + 20.0 * u_t), target=tuple(target), ts=tuple(ts))
-    _, out = decide(on, beyond, mem)
-    k_z = 20.0 / (v[2] - out.goal[2])
-    assert out.endgame_goal_z == pytest.approx(out.goal[2]) and out.goal[2] < end[2] - 0.1
-    assert 20.0 < k_z < 60.0  # (B's k_z along the camera ray: a plausible px per mm)
-    _, later = decide(on, _obs(tip=tuple(target), shadow=None, target=tuple(target), ts=tuple(ts)), out)
-    assert later.goal[2] == pytest.approx(out.goal[2])
-    _, off = decide(CFG, beyond, mem)
-    assert off.goal[2] == pytest.approx(end[2]) and off.endgame_goal_z is None
-    short = _obs(tip=tuple(target), shadow=tuple(ts - 20.0 * u_t), target=tuple(target), ts=tuple(ts))
-    _, s_out = decide(on, short, mem)
-    assert s_out.goal[2] == pytest.approx(end[2]) and s_out.endgame_goal_z is None
-    stub = dataclasses.replace(beyond, info={"shadow_stub_kind": "light_line_cap"})
-    _, st_out = decide(on, stub, mem)
-    assert st_out.goal[2] == pytest.approx(end[2])
-    with pytest.raises(ControlConfigError, match="floating_endgame_shadow_px"):
-        dataclasses.replace(CFG, floating_endgame_shadow_px=-1.0).validate()
-
-
-@pytest.mark.parametrize("on", [False, True])
-def test_retinal_cert_check_drops_a_light_ray_fit_ending_above_the_certified_retina(on):
-    """A retinal target, a light-ray fit whose end lies 0.1 mm below the tip while the shadow shows 60 px from the
-    tip (at 512: the retina at least 60 / k_max = 1 mm below it). With ``retinal_cert_check`` the fit sets no goal
-    (the slide goes on, on the gap's certificate); without it its goal stands, and with the tip already below the floor
-    it lands there, on the joints (benchmark episode 265: 2.7 mm above the retina)."""
-    cfg = dataclasses.replace(CFG, retinal_cert_check=on)
-    v = rcm.tip_offset(JOINTS)
-    end, w1 = v - np.array([0.0, 0.0, 0.1]), np.array([0.01, 0.0, -0.002])
-    samples = _ray_samples(end, w1, (-60.0, -45.0, -32.0, -24.0))
-    mem = _shadow_probed_memory(samples=samples, phase="slide")
-    target, light = np.array([260.0, 280.0]), np.array([297.0, 25.0])
-    u_t = (target - light) / np.linalg.norm(target - light)
-    tip = target - 60.0 * u_t  # on the light line, 60 px short of the target; its shadow on the target
-    cmd, out = decide(cfg, _obs(tip=tuple(tip), shadow=tuple(target), target=tuple(target), ts=tuple(target)), mem)
-    assert (out.goal is None) is on
-    assert (cmd.phase == "endgame") is not on
-
-
-def test_a_retinal_noise_floor_applies_to_retinal_targets_only():
-    cfg = ServoConfig(retinal_noise_floor_px=0.2).validate()
-    assert noise_floor_px(cfg, retinal=True) == 0.2 and noise_floor_px(cfg, retinal=False) == cfg.noise_floor_px
-    default = ServoConfig()
-    assert noise_floor_px(default, retinal=True) == noise_floor_px(default, retinal=False) == default.noise_floor_px
-    with pytest.raises(ControlConfigError, match="retinal_noise_floor_px"):
-        ServoConfig(retinal_noise_floor_px=-0.1).validate()
-
-
-def test_extrapolation_unc_is_a_fraction_of_the_extrapolated_height_ramped_by_the_nearest_sample():
-    """``extrapolation_unc``: ``extrap_unc_frac`` × the height below the lowest sample (1 mm here: the samples
-    descend 0.01 mm per px, the nearest 100 px from the end, a 50 px span: no ramp), a quarter of it with the
-    nearest sample at 1/8 of a 100 px span (2 · 12.5 / 100), and 0 when off."""
-    end, w1 = np.array([0.0, 0.0, -10.0]), np.array([0.0, 0.0, 0.01])
-    far = _ray_samples(end, w1, (100.0, 125.0, 150.0))
-    near = _ray_samples(end, w1, (12.5, 60.0, 112.5))
-    on = dataclasses.replace(CFG, extrap_unc_frac=0.15)
-    for samples, want in ((far, 0.15 * 1.0), (near, 0.15 * 0.125 * 0.25)):
-        S_ = np.array(samples)
-        fit = depth.fit_ray_end(S_[:, :3], S_[:, 3], quadratic_min_n=10**9)
-        assert extrapolation_unc(on, samples, fit) == pytest.approx(want, rel=1e-6)
-        assert extrapolation_unc(CFG, samples, fit) == 0.0
-    with pytest.raises(ControlConfigError, match="extrap_unc_frac"):
-        dataclasses.replace(CFG, extrap_unc_frac=1.5).validate()
-
-
-def test_extrap_unc_frac_raises_the_retinal_goal_above_a_long_extrapolation():
-    """A retinal target in the endgame, its light-ray fit ending 0.3 mm below the tip from samples 0.96–2.4 mm
-    above that end: with ``extrap_unc_frac`` 0.15 the floor (and the goal on it) lies at least 0.15 × 0.96 mm plus
-    the clearance above the end — higher than the linear fit's own 5 % give without it (benchmark episode 513:
-    a fit 0.19 mm too low from samples 1.8–3.4 mm above the retina)."""
-    end, samples, mem, target, u_t = _retinal_endgame()
-    obs = _obs(tip=tuple(target), shadow=tuple(target + 14.0 * u_t), target=tuple(target), ts=tuple(target))
-    goals = {}
-    for frac in (0.0, 0.15):
-        _, out = decide(dataclasses.replace(CFG, extrap_unc_frac=frac), obs, mem)
-        goals[frac] = np.array(out.goal)
-    assert goals[0.15][2] >= end[2] + CFG.min_clearance_mm + 0.15 * 0.96 - 1e-6
-    assert goals[0.15][2] > goals[0.0][2] + 0.05
-
-
-def test_retinal_perspective_mm_fits_a_retinal_targets_light_ray_in_perspective():
-    """Light-ray samples on a line seen from 112 mm above its end (d = its image distance, w1_z·d / 112 of bend):
-    with ``retinal_perspective_mm`` = 112 a retinal target's fit ends on the end (the free d² term, fitted once the
-    samples cover the way, does not), and a floating target's fit keeps the d² term."""
-    from eyels.control.servo import _ray_fit, _thresholds
-
-    end, samples, mem, target, u_t = _retinal_endgame()
-    w1 = np.array([0.01, 0.0, -0.04])
-    ds = np.array([-60.0, -50.0, -40.0, -32.0, -24.0, -18.0, -12.0])
-    bent = tuple((*(end + d / (1.0 + w1[2] * d / 112.0) * w1), d, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0) for d in ds)
-    th = _thresholds(CFG, 512)
-    persp, _ = _ray_fit(CFG, th, bent, perspective_mm=112.0)
-    plain, _ = _ray_fit(CFG, th, bent)
-    assert not persp.quadratic and plain.quadratic
-    np.testing.assert_allclose(persp.end, end, atol=1e-6)
-    assert abs(plain.end[2] - end[2]) > 1e-4
-    mem = dataclasses.replace(mem, samples=bent)
-    cfg = dataclasses.replace(CFG, retinal_perspective_mm=112.0)
-    goals = {}
-    for name, c in (("on", cfg), ("off", CFG)):
-        for kind, ts in (("retinal", target), ("floating", target + 40.0 * u_t)):
-            _, out = decide(c, _obs(tip=tuple(target), shadow=None, target=tuple(target), ts=tuple(ts)), mem)
-            goals[name, kind] = None if out.goal is None else np.array(out.goal)
-    assert goals["on", "floating"] is not None and np.array_equal(goals["on", "floating"], goals["off", "floating"])
-    assert goals["on", "retinal"] is not None and not np.array_equal(goals["on", "retinal"], goals["off", "retinal"])
-
-
-@pytest.mark.parametrize("tight", [False, True])
-def test_tight_samples_keep_a_low_lights_light_ray_samples_on_the_ray(tight):
-    """Benchmark scene 203 under the robustness sweep's light (−1, 2, −3): B is probed near the light's height,
-    the loose threshold samples a slide that trails the target shadow by 4.4 px and the fit ends 0.17 mm below the
-    retina (a contact); with the tight one (the default) the samples wait for the shadow and it lands."""
-    from eyels.studies.robustness import light_scene
-
-    assert CFG.tight_samples
+def test_a_low_lights_light_ray_samples_stay_on_the_ray():
+    """Benchmark scene 203 under the robustness sweep's light (−1, 2, −3): B is probed near the light's height, a
+    loose sample threshold samples a slide that trails the target shadow by 4.4 px and the fit ends below the retina
+    (a contact); the tight along-line bound waits for the shadow and it lands."""
     scene = light_scene(_benchmark_scene(203), "light_4", 203, S.SceneConfig())
-    res = run_scene(scene, make_controller({"name": "servo", "tight_samples": tight}), OraclePerception(),
-                    max_steps=300)
-    if tight:
-        assert res.outcome == "success", res.reason
-        assert abs(res.metrics["clearance"] - CFG.standoff_mm) < 0.05
-    else:
-        assert res.outcome == "contact", res.reason
-
-
-def test_tight_samples_bound_the_shadows_along_line_error_only():
-    """With exact keypoints tight_samples bounds a sample's along-line shadow error by sample_px (2 px at 512, the
-    depth error) and leaves its across-line part to on_ray_px (6 px): the net's keypoints, judged exact below the noise
-    floor, lie a few px across the line (a stalled demo otherwise)."""
-    u, across, ts_r, tip = _light_line()
-    mem = _shadow_probed_memory()
-
-    def new_samples(cfg, offset) -> int:
-        obs = _obs(tip=tuple(tip), shadow=tuple(ts_r + offset), ts=tuple(ts_r))
-        return len(decide(cfg, obs, mem)[1].samples) - len(mem.samples)
-
-    loose = dataclasses.replace(CFG, tight_samples=False)
-    assert new_samples(CFG, 4.0 * across) == 1 and new_samples(loose, 4.0 * across) == 1
-    assert new_samples(CFG, 4.0 * u) == 0 and new_samples(loose, 4.0 * u) == 1
-    assert new_samples(CFG, 1.0 * u) == 1
+    res = run_scene(scene, make_controller({"name": "servo"}), OraclePerception(), max_steps=300)
+    assert res.outcome == "success", res.reason
+    assert abs(res.metrics["clearance"] - CFG.standoff_mm) < 0.05

@@ -13,23 +13,40 @@ from eyels import scene as S
 from eyels.runner import run_scene
 from eyels.control import depth, jacobian, projective, rcm
 from eyels.control.registry import make_controller
-from eyels.control.servo import ServoConfig, ServoMemory, decide
+from eyels.control.servo import ServoConfig, ServoController, ServoMemory
+from eyels.control.shield import ShieldConfig, ShieldMemory, apply, certify, limits
 from eyels.perception.noisy import NoisyPerception
-from eyels.contracts import Observation
+from eyels.contracts import Command, Observation
 from eyels.sim.oracle import OraclePerception
 from eyels.sim.robot import RobotConfig
 
 JOINTS = (12.0, -5.0, 40.0)
+SHIELD = ShieldConfig()
+LIGHT = np.array([297.0, 25.0])
 
 
 def _scene(k: int) -> S.Scene:
     return S.sample_scene(S.episode_rng(S.BENCHMARK_SEED, k), S.SceneConfig())
 
 
-def _obs(tip=(200.0, 250.0), joints=JOINTS) -> Observation:
-    return Observation(size=512, tip=np.array(tip, float), tip_dir=np.array([1.0, 0.0]), shadow_tip=None,
-                       shadow_dir=None, target=np.array([260.0, 280.0]), target_shadow=np.array([300.0, 330.0]),
-                       light_tip=np.array([297.0, 25.0]), trocar=np.array([-230.0, 255.0]), joints=joints)
+def _obs(tip=(200.0, 250.0), joints=JOINTS, shadow=None) -> Observation:
+    return Observation(size=512, tip=np.array(tip, float), tip_dir=np.array([1.0, 0.0]),
+                       shadow_tip=None if shadow is None else np.array(shadow, float),
+                       shadow_dir=None if shadow is None else np.array([1.0, 0.0]), target=np.array([260.0, 280.0]),
+                       target_shadow=np.array([300.0, 330.0]), light_tip=LIGHT, trocar=np.array([-230.0, 255.0]),
+                       joints=joints)
+
+
+def _step(obs: Observation, mem: ServoMemory, smem: ShieldMemory = ShieldMemory(),
+          cfg: ServoConfig = ServoConfig()) -> tuple[Command, ServoMemory, ShieldMemory]:
+    """One frame of the core servo inside the shield (as the robust wrapper runs it past its gate)."""
+    core = ServoController(cfg)
+    cert, smem = certify(SHIELD, smem, obs)
+    mem, p = core.plan(obs, mem, cert)
+    lim = limits(SHIELD, cert, core.safety(mem, p), float(rcm.tip_offset(obs.joints)[2]))
+    cmd, mem = core.act(obs, mem, p, lim)
+    out = apply(SHIELD, cmd, obs.joints, lim)
+    return out, (mem if out is cmd else core.commanded(mem, out)), smem
 
 
 def _after(q, cmd):
@@ -111,34 +128,46 @@ def test_ray_fit_sample_sigma_propagates_linearly():
 
 
 def test_a_frame_that_cannot_show_the_last_move_is_waited_out():
-    cfg = ServoConfig()
-    mem = ServoMemory()
-    cmd, mem = decide(cfg, _obs(), mem)  # the first probe
-    assert cmd.is_motion
+    cmd, mem, smem = _step(_obs(), ServoMemory())  # the first probe
+    assert cmd.is_motion and cmd.phase == "probe"
     # the robot has latency: the next frame still shows the old joints -> hold, no decision
-    cmd2, mem2 = decide(cfg, _obs(), mem)
+    cmd2, mem2, smem2 = _step(_obs(), mem, smem)
     assert cmd2.phase == "wait" and not cmd2.is_motion and mem2.waits == 1
+    assert len(mem2.tip_samples) == 2  # (the still frame is one more sample of the old pose)
     # now the move shows: a decision again, and the latency is known
-    cmd3, mem3 = decide(cfg, _obs(joints=_after(JOINTS, cmd)), mem2)
-    assert cmd3.phase == "probe" and cmd3.is_motion and mem3.latency == 1
+    cmd3, mem3, _ = _step(_obs(joints=_after(JOINTS, cmd)), mem2, smem2)
+    assert cmd3.phase == "probe" and cmd3.is_motion and mem3.latency == 1 and mem3.waits == 0
     # a robot without latency never waits: a frame with unchanged joints after a move goes to the stall check
-    mem0 = dataclasses.replace(mem, latency=0)
-    cmd4, _ = decide(cfg, _obs(), mem0)
-    assert cmd4.phase != "wait"
+    cmd4, mem4, _ = _step(_obs(), dataclasses.replace(mem, latency=0), smem)
+    assert cmd4.phase != "wait" and mem4.stalled_frames == 1
+    # at most max_latency_frames waits: then the frame is decided on
+    waited = dataclasses.replace(mem2, waits=ServoConfig().max_latency_frames)
+    assert _step(_obs(), waited, smem2)[0].phase != "wait"
+
+
+def _lowered(q, dz: float):
+    dr, dp, dh = rcm.joint_step(q, np.array([0.0, 0.0, -dz]))
+    return q[0] + dr, q[1] + dh, q[2] + dp
 
 
 def test_lost_shadow_descends_only_within_the_last_visible_certificate():
+    """The shadow seen 120 px beyond the tip (2 mm certified), then gone 1.7 mm lower: the shield's dead reckoning
+    certifies 0.3 mm, so the search descends at most descent_frac × 0.3 mm; never seen, the rim's certificate alone
+    lets it go deeper."""
     A = np.array([[41.0, 0.0, 0.5], [0.0, -41.0, 0.1]])
-    v = rcm.tip_offset(JOINTS)
-    # last seen 0.4 mm certified, 0.3 mm ago: at most descent_frac × 0.1 mm now
-    mem = ServoMemory(A=tuple(A.ravel()), probes_a=((0,) * 3,) * 3, shadow_seen=True, last_gap=200.0,
-                      phase="slide", shadow_gone=5, h_vis=(0.4, float(v[2]) + 0.3))
-    cfg = ServoConfig()
-    cmd, _ = decide(cfg, _obs(tip=(255.0, 200.0)), mem)
-    dv = rcm.tip_offset(_after(JOINTS, cmd)) - v
-    assert dv[2] >= -cfg.descent_frac * 0.1 - 1e-9
-    off = decide(dataclasses.replace(cfg, dead_reckoning=False), _obs(tip=(255.0, 200.0)), mem)[0]
-    assert rcm.tip_offset(_after(JOINTS, off))[2] - v[2] < dv[2] - 0.05  # the rim certificate alone goes deeper
+    tip = np.array([255.0, 200.0])
+    u = g.unit_2d(tip - LIGHT)
+    _, seen = certify(SHIELD, ShieldMemory(), _obs(tip=tuple(tip), shadow=tuple(tip + 120.0 * u)))
+    q = _lowered(JOINTS, 1.7)
+    mem = ServoMemory(A=tuple(A.ravel()), probes_a=((0,) * 3,) * 3, shadow_seen=True, last_gap=120.0,
+                      phase="slide", shadow_gone=5)
+    cmd, _, _ = _step(_obs(tip=tuple(tip), joints=q), mem, seen)
+    assert cmd.phase == "shadow_lost"
+    v = rcm.tip_offset(q)
+    dv = rcm.tip_offset(_after(q, cmd)) - v
+    assert -SHIELD.descent_frac * 0.3 - 1e-9 <= dv[2] < -0.05
+    blind, _, _ = _step(_obs(tip=tuple(tip), joints=q), mem, ShieldMemory())
+    assert rcm.tip_offset(_after(q, blind))[2] - v[2] < dv[2] - 0.05  # the rim certificate alone goes deeper
 
 
 # --------------------------------------------------------------------------- closed loop

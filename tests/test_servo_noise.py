@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from eyels.control.registry import make_controller
@@ -35,10 +34,14 @@ def test_dropped_frames_cost_holds_not_contact():
 
 
 def test_noisy_keypoints_keep_clear_of_the_retina():
-    ctrl = make_controller({"name": "servo", "noise_px": 2.0, "filter_gain": 0.4})
-    outcomes = []
+    """1 px keypoint noise: the servo measures it (no option says so) and lands every target clear of the retina."""
+    ctrl = make_controller({"name": "servo"})
     for k in range(6):
         res = run_scene(_scene(k), ctrl, _noisy(1.0, 0.0), max_steps=400, seed=k)
-        assert res.outcome != "contact" and res.metrics["min_clearance"] > 0.0
-        outcomes.append(res.outcome)
-    assert outcomes.count("success") >= 5
+        assert res.outcome == "success", (k, res.reason)
+        assert res.metrics["min_clearance"] > 0.05
+        assert 0.6 < res.memory.sigma < 1.5  # the measured keypoint σ (px)
+        if res.kind == "floating":
+            assert abs(res.metrics["dz"]) < 0.2
+        else:
+            assert 0.05 < res.metrics["clearance"] < 0.6

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-from eyels import geometry as g
 from eyels.studies import robustness as R
 from eyels.scene import Scene, SceneConfig
 

@@ -79,6 +79,7 @@ def test_learned_perception_turns_a_rim_stubs_direction_towards_the_oracles():
     """Benchmark episode 5 with the renderer's exact masks, the paper's pose where the shadow enters the
     view as a rim stub (step 53): the cap's own direction is ~30° off the oracle's, the sector's within 5°."""
     from eyels.closed_loop import compose_config
+    from eyels.contracts import ShadowQuality
     from eyels.geometry import Pose
     from eyels.perception.learned import LearnedPerception, LearnedPerceptionError
     from helpers import SceneLearned, SceneOracle
@@ -95,7 +96,8 @@ def test_learned_perception_turns_a_rim_stubs_direction_towards_the_oracles():
         p = SceneLearned(LearnedPerception(masks="truth", features=dict(truth), shadow_dir_sector_rho=rho))
         p.reset(scene, rng)
         obs = p.observe(scene, rng)
-        assert obs.info["shadow_stub"] and obs.shadow_tip is not None
+        # a stub (the rim cuts the cap by its centre: placed on the light line), not a full cap fit
+        assert obs.shadow_stub and obs.shadow_quality is ShadowQuality.LIGHT_LINE_CAP and obs.shadow_tip is not None
         dirs[rho] = obs.shadow_dir
     assert _angle_deg(dirs[0.0], oracle.shadow_dir) > 20.0
     assert _angle_deg(dirs[0.95], oracle.shadow_dir) < 5.0

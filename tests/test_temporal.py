@@ -85,7 +85,7 @@ def test_missing_keypoint_stays_missing_and_never_guessed():
 
 
 def test_kalman_filter_reduces_noise_and_follows_motion():
-    cfg = TemporalConfig(smooth=True)
+    cfg = TemporalConfig(smooth=True, jacobian="joints")  # J below is over the joints (the default learns over the tip)
     rng = np.random.default_rng(3)
     J = np.array([[40.0, 0.0, 2.0], [0.0, -3.0, 1.5]])  # px per (mm, deg, deg)
     q = np.array([10.0, 0.0, 40.0])
@@ -114,6 +114,31 @@ def test_config_validation_names_the_key():
     with pytest.raises(TemporalConfigError, match="history"):
         temporal_config_from({"history": 1.5})
     assert temporal_config_from({"history": 4, "smooth": False}) == TemporalConfig(history=4, smooth=False)
+    with pytest.raises(TemporalConfigError, match="smooth"):
+        temporal_config_from({"smooth": "auto"})  # unset is None, never a string
+    with pytest.raises(TemporalConfigError, match="smooth_shadow"):
+        temporal_config_from({"smooth_shadow": None})  # only smooth may stay unset
+
+
+def test_smooth_unset_by_default_and_unresolved_it_filters_nothing():
+    """``smooth`` None: the closed loop resolves it from the perception (eyels.control.robust.resolve_smooth); left
+    unresolved it gates like ``smooth=False`` and never filters (no Jacobian learned, the measurement passes)."""
+    assert TemporalConfig().smooth is None and temporal_config_from({}).smooth is None
+    assert temporal_config_from({"smooth": None}).smooth is None
+    assert TemporalConfig().jacobian == "tip" and TemporalConfig().retinal_jacobian == "joints"
+    rng = np.random.default_rng(4)
+    outs = {}
+    for smooth in (None, False, True):
+        cfg, st, q, got = TemporalConfig(smooth=smooth), FilterState(), np.array([10.0, 0.0, 40.0]), []
+        for k in range(40):
+            dq = np.array([0.05, 0.2, 0.1]) * (1 if k % 2 else -1)
+            q = q + dq
+            z = np.array([100.0, 200.0]) + [30.0 * (q[0] - 10.0), 2.0 * q[2] - 80.0] + rng.normal(0.0, 1.0, 2)
+            out, st, _ = step(cfg, st, obs(tip=tuple(z), joints=tuple(q)), cmd=(dq[0], dq[2], dq[1]))
+            got.append(np.abs(out.tip - z).max())
+        outs[smooth] = (max(got), st.tip.J)
+    assert outs[None] == (0.0, None) and outs[False] == (0.0, None)  # raw: the measurement itself
+    assert outs[True][0] > 0.0 and outs[True][1] is not None  # the filter moves it, and learns J
 
 
 def _descent_lag(jacobian: str, retinal_jacobian: str = "same", retinal: bool = False) -> float:

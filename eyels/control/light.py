@@ -215,8 +215,10 @@ def start_walk(obs: Observation, tip, reason: str, start: bool) -> Walk:
     target, trocar, lp = (np.asarray(x, float) for x in (obs.target, obs.trocar, obs.light_tip))
     line = target - trocar
     nrm = np.array([-line[1], line[0]]) / max(float(np.hypot(*line)), 1e-9)
-    lean = signed_sine(tip, lp, trocar) + signed_sine(target, lp, trocar)
-    want = nrm * (1.0 if float((lp - trocar) @ nrm) * (1.0 if lean >= 0 else -1.0) >= 0 else -1.0)
+    side = float((lp - trocar) @ nrm)
+    if abs(side) < 1e-6:  # on the line: the side the light leans to, seen from the tip and the target
+        side = -(signed_sine(tip, lp, trocar) + signed_sine(target, lp, trocar))
+    want = nrm * (1.0 if side >= 0 else -1.0)
     return Walk(start, reason, tuple(map(float, tip)), tuple(want), tuple(map(float, lp)))
 
 

@@ -185,6 +185,7 @@ class RobustMemory:
     retract_left: int = 0  # light control: ΔR-out frames before the walk
     walk: Walk | None = None
     pending: str | None = None  # the reason a light move was asked for
+    mid_approach: bool = False  # ... after the cannula had moved (it backs out first; the tip may be low)
     light_moves: int = 0
     light_steps: int = 0
     room_tried: bool = False  # the first frame's walk for room was tried
@@ -220,7 +221,7 @@ class RobustController:
             obs, filt, events = filter_observation(cfg.temporal, mem.filt, obs, mem.task.retinal)
             mem = replace(mem, filt=filt, rejections=mem.rejections + len(events))
         mem = replace(mem, frames=mem.frames + 1)
-        if mem.retract_left > 0 or mem.walk is not None:
+        if mem.retract_left > 0 or mem.walk is not None or mem.pending is not None:  # a light move under way
             return self._light(obs, mem)
         if not obs.cannula_visible:
             return self._hold(mem, "cannula rejected by the temporal gate" if "tip" in events else "cannula not visible")
@@ -319,7 +320,7 @@ class RobustController:
         """Back the cannula out first (mid-approach), then walk the light."""
         lc = self.cfg.light_control
         n = max(1, round(lc.retract_mm / lc.retract_step_mm)) if moved and lc.retract_mm > 0 else 0
-        mem = replace(mem, pending=why, retract_left=n)
+        mem = replace(mem, pending=why, retract_left=n, mid_approach=moved)
         if n:
             return self._retract(obs, mem)
         return self._light(obs, replace(mem, walk=None), fresh=True)
@@ -347,7 +348,7 @@ class RobustController:
         steps = mem.light_steps + walk.steps
         if out == "found":
             fresh_mem = self.init_memory(mem.task)
-            if mem.frames > 1 and not obs.shadow_visible and self.core.waits_for_shadow(fresh_mem.inner) \
+            if mem.mid_approach and not obs.shadow_visible and self.core.waits_for_shadow(fresh_mem.inner) \
                     and not walk.start:
                 # mid-approach (the tip may be low) and a core that descends until the shadow shows: without a shadow
                 # in view that descent is blind — stop instead

@@ -215,21 +215,30 @@ def clip_motion(dv: np.ndarray, z: float, lim: Limits) -> tuple[np.ndarray, str 
         dv, fired = bound(dv, lim.max_step), "step"
     if -float(dv[2]) > max(lim.max_down, 0.0) + EPS:
         dv, fired = np.array([dv[0], dv[1], -max(lim.max_down, 0.0)]), "certificate"
-    if z + float(dv[2]) < lim.floor_z - EPS:
-        dv, fired = np.array([dv[0], dv[1], lim.floor_z - z]), "floor"
+    if z + float(dv[2]) < lim.floor_z - EPS:  # (from below the floor: up by at most a step, the rise first)
+        up = min(lim.floor_z - z, lim.max_step)
+        side = bound(np.array([dv[0], dv[1]]), math.sqrt(max(lim.max_step ** 2 - up * up, 0.0)))
+        dv, fired = np.array([side[0], side[1], up]), "floor"
     return dv, fired
 
 
 def apply(cfg: ShieldConfig, cmd: Command, joints, lim: Limits) -> Command:
     """``cmd`` held to ``lim``: a cannula step that would end too low is cut to the allowed height (phase
     ``guard``), or, with ``retreat``, replaced by ΔR out (phase ``shield_retreat``); verdicts and holds pass."""
-    if cmd.arrive or cmd.abort or not cmd.is_motion or joints is None:
+    if cmd.arrive or cmd.abort or not cmd.is_motion:
         return cmd
+    if joints is None:  # the tip's height is unknown: no motion is certified
+        return Command(phase="guard", light=cmd.light)
     v = rcm.tip_offset(tuple(joints))
     after = rcm.tip_offset((joints[0] + cmd.d_r_mm, joints[1] + cmd.d_azimuth_deg, joints[2] + cmd.d_polar_deg))
     dv = after - v
     if lim.retreat and dv[2] < 0.0:
-        return Command(d_r_mm=-cfg.retreat_mm, phase="shield_retreat", light=cmd.light)
+        out = rcm.tip_offset((joints[0] - cfg.retreat_mm, joints[1], joints[2])) - v
+        if float(out[2]) >= 0.5 * cfg.retreat_mm * math.sin(math.radians(10.0)):
+            return Command(d_r_mm=-cfg.retreat_mm, phase="shield_retreat", light=cmd.light)  # out along the shaft
+        dr, dp, dh = rcm.joint_step(tuple(joints), np.array([0.0, 0.0, min(cfg.retreat_mm, lim.max_step)]))
+        return Command(d_r_mm=float(dr), d_polar_deg=float(dp), d_azimuth_deg=float(dh), phase="shield_retreat",
+                       light=cmd.light)  # a shaft pointing up: ΔR out would lower the tip; rise instead
     clipped, fired = clip_motion(dv, float(v[2]), lim)
     if fired is None:
         return cmd

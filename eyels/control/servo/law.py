@@ -164,7 +164,7 @@ def shadow_lowered_goal(cfg: ServoConfig, obs: Observation, mem: ServoMemory, es
     hides again by the target shadow); never raised (a shadow short of the target's is more often the net's cap
     merged with the target shadow than a low tip)."""
     if (est.sh is not None and est.frame is not None and float(np.hypot(*(est.tip - est.target))) <= est.loose
-            and obs.shadow_quality is not None and not obs.shadow_quality.stub and cfg.endgame_shadow_px > 0.0):
+            and not obs.shadow_stub and cfg.endgame_shadow_px > 0.0):
         e_sh = est.sh - est.ts
         f3 = float(e_sh @ est.u_t)
         z_new = float(est.v[2]) - f3 / est.frame[3]
