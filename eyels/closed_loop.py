@@ -11,6 +11,7 @@ episode alone, ``eval.scenes_file=<episodes.jsonl>`` reruns from the recorded sc
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import hydra
@@ -19,10 +20,24 @@ from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 
 from eyels import configs, plots, report  # noqa: F401  (configs: the structured defaults, registered on import)
-from eyels.runner import rerun_episode, run_config
-from eyels.scene import BENCHMARK_SIZE
+from eyels.control.base import ControlConfigError
+from eyels.control.light import LightControlConfigError
+from eyels.perception.checkpoint import SegmenterError
+from eyels.perception.learned import LearnedPerceptionError
+from eyels.perception.noisy import NoisyPerceptionError
+from eyels.perception.temporal import TemporalConfigError
+from eyels.render import RenderError
+from eyels.runner import ClosedLoopConfigError, rerun_episode, run_config
+from eyels.scene import BENCHMARK_SIZE, SceneError
+from eyels.sim.env import EnvConfigError
+from eyels.sim.oracle import OraclePerceptionError
+from eyels.sim.robot import RobotConfigError
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+#: the errors of a bad setting (each names its key and the allowed values): reported in one line
+CONFIG_ERRORS = (ClosedLoopConfigError, ControlConfigError, SceneError, RenderError, EnvConfigError, RobotConfigError,
+                 OraclePerceptionError, LearnedPerceptionError, NoisyPerceptionError, TemporalConfigError,
+                 SegmenterError, LightControlConfigError)
 
 
 def run(cfg, out_dir: str | Path | None = None) -> dict:
@@ -72,7 +87,11 @@ def compose_config(overrides: list[str] | tuple[str, ...] = ()):
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="closed_loop")
 def main(cfg) -> float | None:
     out_dir = cfg.get("out_dir") or HydraConfig.get().runtime.output_dir
-    s = run(cfg, out_dir)
+    try:
+        s = run(cfg, out_dir)
+    except CONFIG_ERRORS as e:  # a bad setting: its name and the fix, not a traceback
+        print(f"[closed_loop] error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     a = s["all"]
     print(f"[closed_loop] {a['n']} episodes: success {a['success']}, stuck {a['stuck']}, "
           f"contact {a['contact']}, lost {a['lost']}; wall {s['wall_s']:.1f} s; outputs in {out_dir}")

@@ -27,7 +27,8 @@ def check_ranges(cfg, prefix: str, error: type[Exception]) -> None:
         v = getattr(cfg, f.name)
         lo, hi = meta
         unit = f.metadata.get("unit", "")
-        what = f"an integer in [{lo:g}, {hi:g}]" if f.metadata.get("integer") else f"a number in [{lo:g}, {hi:g}]"
+        what = (f"an integer in [{int(lo)}, {int(hi)}]" if f.metadata.get("integer")
+                else f"a number in [{lo:g}, {hi:g}]")
         what += f" {unit}" if unit else ""
         ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and lo <= v <= hi
         if ok and f.metadata.get("integer"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -42,8 +43,25 @@ def write_text(path: str | os.PathLike, text: str) -> None:
     write_bytes(path, text.encode("utf-8"))
 
 
+def strict_json(obj):
+    """``obj`` with every NaN or ±inf float replaced by None (strict JSON has no NaN); numpy scalars as Python's."""
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
+        try:
+            obj = obj.item()
+        except (TypeError, ValueError):
+            return obj
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 def write_json(path: str | os.PathLike, obj, indent: int | None = 2) -> None:
-    write_text(path, json.dumps(obj, indent=indent) + "\n")
+    """``obj`` as strict JSON (NaN and ±inf written as null)."""
+    write_text(path, json.dumps(strict_json(obj), indent=indent, allow_nan=False) + "\n")
 
 
 def write_with(path: str | os.PathLike, writer: Callable[[Path], object]) -> None:

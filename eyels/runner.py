@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from eyels import geometry as g
-from eyels.config_keys import known_fields, num
+from eyels.config_keys import check_ranges, known_fields, num
 from eyels.contracts import Command, HandMarks, Observation
 from eyels.control.registry import make_controller
 from eyels.control.robust import resolve_smooth
@@ -77,20 +77,20 @@ class ClosedLoopConfigError(ValueError):
 class EvalConfig:
     """The ``eval`` group: which episodes, how long, how parallel, which outputs."""
 
-    num_targets: int = 50
-    seed: int = 0
-    max_steps: int = 1500
-    n_jobs: int = 1
+    num_targets: int = num(50, 1, 1_000_000, integer=True)
+    seed: int = num(0, 0, 2**32 - 1, integer=True)
+    max_steps: int = num(1500, 1, 1_000_000, integer=True)
+    n_jobs: int = num(1, 1, 64, integer=True)
     benchmark: bool = False
     episode: int | None = None
     scenes_file: str | None = None
-    chunk_size: int = 16
+    chunk_size: int = num(16, 1, 10_000, integer=True)
     plots: bool = True
     gif: bool = True
     gif_episode: int | None = None
-    gif_max_frames: int = 60
-    gif_fps: float = 8.0
-    gif_size: int = 320
+    gif_max_frames: int = num(60, 1, 2000, integer=True)
+    gif_fps: float = num(8.0, 0.5, 60.0)
+    gif_size: int = num(320, 64, 2048, "px", integer=True)
     progress: bool = True
     resume: bool = True
 
@@ -99,13 +99,7 @@ class EvalConfig:
             if not cond:
                 raise ClosedLoopConfigError(f"eval.{name} = {value!r} is out of range: {allowed}")
 
-        chk(1 <= self.num_targets <= 1_000_000, "num_targets", self.num_targets, "[1, 1e6]")
-        chk(1 <= self.max_steps <= 1_000_000, "max_steps", self.max_steps, "[1, 1e6]")
-        chk(1 <= self.n_jobs <= 64, "n_jobs", self.n_jobs, "[1, 64]")
-        chk(1 <= self.chunk_size <= 10_000, "chunk_size", self.chunk_size, "[1, 10000]")
-        chk(1 <= self.gif_max_frames <= 2000, "gif_max_frames", self.gif_max_frames, "[1, 2000]")
-        chk(0.5 <= self.gif_fps <= 60, "gif_fps", self.gif_fps, "[0.5, 60]")
-        chk(64 <= self.gif_size <= 2048, "gif_size", self.gif_size, "[64, 2048] px")
+        check_ranges(self, "eval", ClosedLoopConfigError)
         if self.benchmark:
             chk(self.seed == BENCHMARK_SEED, "seed", self.seed,
                 f"{BENCHMARK_SEED} with eval.benchmark=true (the fixed benchmark set)")
@@ -113,6 +107,10 @@ class EvalConfig:
                 f"≤ {BENCHMARK_SIZE} with eval.benchmark=true")
         if self.episode is not None and self.scenes_file is None:
             chk(0 <= self.episode < self.num_targets, "episode", self.episode, f"[0, num_targets={self.num_targets})")
+        if self.gif_episode is not None:
+            last = self.num_targets if self.episode is None else self.episode + 1
+            chk(isinstance(self.gif_episode, int) and (self.episode or 0) <= self.gif_episode < last, "gif_episode",
+                self.gif_episode, f"an episode of this run: [{self.episode or 0}, {last})")
         if self.scenes_file is not None:
             chk(Path(self.scenes_file).is_file(), "scenes_file", self.scenes_file, "an existing episodes.jsonl")
         return self

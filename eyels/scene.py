@@ -14,6 +14,7 @@ from typing import Literal
 import numpy as np
 
 from eyels import geometry as g
+from eyels.config_keys import check_ranges, num
 
 TargetKind = Literal["floating", "retinal"]
 
@@ -162,31 +163,32 @@ def sphere_point(azimuth_deg: float, elevation_deg: float, radius: float = g.EYE
 class SceneConfig:
     """Defaults and jitter for scenes (structured config group ``scene``). mm and degrees."""
 
-    image_size: int = 512
-    camera_z_mm: float = 100.0
-    fov_fill: float = 0.95
+    image_size: int = num(512, 64, 4096, "px", integer=True)
+    camera_z_mm: float = num(100.0, 12.5, 10_000.0, "mm")
+    fov_fill: float = num(0.95, 0.1, 1.5)
     # cannula trocar on the sphere
-    trocar_azimuth_deg: float = 180.0
-    trocar_elevation_deg: float = 30.0
-    trocar_azimuth_jitter_deg: float = 0.0
+    trocar_azimuth_deg: float = num(180.0, -360.0, 360.0, "deg")
+    trocar_elevation_deg: float = num(30.0, -89.9, 89.9, "deg")
+    trocar_azimuth_jitter_deg: float = num(0.0, 0.0, 180.0, "deg")
     # light probe: its tip, its trocar and cone
     light_xyz: tuple[float, float, float] = (1.0, 5.5, -1.0)
-    light_jitter_mm: float = 0.0
-    light_trocar_azimuth_deg: float = 90.0
-    light_trocar_elevation_deg: float = 30.0
+    light_jitter_mm: float = num(0.0, 0.0, 5.0, "mm")
+    light_trocar_azimuth_deg: float = num(90.0, -360.0, 360.0, "deg")
+    light_trocar_elevation_deg: float = num(30.0, -89.9, 89.9, "deg")
     light_aim: tuple[float, float, float] = (0.0, -1.0, -12.0)
-    light_half_angle_deg: float = 55.0
+    light_half_angle_deg: float = num(55.0, 1.0, 180.0, "deg")
     # initial cannula pose, given by where its tip starts
     start_tip_xyz: tuple[float, float, float] = (-3.5, 0.0, -3.0)
-    start_tip_jitter_mm: float = 0.5
-    start_azimuth_jitter_deg: float = 8.0
+    start_tip_jitter_mm: float = num(0.5, 0.0, 5.0, "mm")
+    start_azimuth_jitter_deg: float = num(8.0, 0.0, 90.0, "deg")
     # targets
-    floating_fraction: float = TABLE_II["floating"]["percent"] / 100.0
-    min_floating_clearance_mm: float = 0.5
+    floating_fraction: float = num(TABLE_II["floating"]["percent"] / 100.0, 0.0, 1.0)
+    min_floating_clearance_mm: float = num(0.5, 0.0, 10.0, "mm")
     require_target_shadow_visible: bool = True
-    target_margin_mm: float = 0.3  # targets and their shadows stay this far inside the visible rim
+    target_margin_mm: float = num(0.3, 0.0, 3.0, "mm")  # targets and their shadows stay this far inside the visible rim
 
     def validate(self) -> "SceneConfig":
+        check_ranges(self, "scene", SceneError)
         _check(isinstance(self.image_size, int) and not isinstance(self.image_size, bool) and self.image_size >= 64,
                "scene.image_size", self.image_size, "an integer ≥ 64")
         _check(self.camera_z_mm > g.EYE_RADIUS_MM, "scene.camera_z_mm", self.camera_z_mm, "> 12 mm")

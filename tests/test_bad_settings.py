@@ -1,0 +1,62 @@
+"""A bad setting fails before any work, naming the key and the allowed values (one line, exit code 2 on the CLI)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from eyels.closed_loop import CONFIG_ERRORS, compose_config
+from eyels.runner import make_payload
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("override, key", [
+    ("controller.unc_sigmas=nan", "controller.unc_sigmas"),
+    ("controller.linear_unc_frac=-1", "controller.linear_unc_frac"),
+    ("controller.max_retreats=-1", "controller.max_retreats"),
+    ("controller.widen_ratio=nan", "controller.widen_ratio"),
+    ("controller.max_widen=-2", "controller.max_widen"),
+    ("scene.target_margin_mm=nan", "scene.target_margin_mm"),
+    ("scene.target_margin_mm=-0.5", "scene.target_margin_mm"),
+    ("scene.start_tip_jitter_mm=-1", "scene.start_tip_jitter_mm"),
+    ("scene.image_size=100000", "scene.image_size"),
+    ("eval.seed=-3", "eval.seed"),
+    ("eval.gif_episode=99", "eval.gif_episode"),
+    ("eval.gif_episode=-1", "eval.gif_episode"),
+    ("controller.shield.max_step_mm=0", "controller.shield.max_step_mm"),
+])
+def test_a_bad_number_fails_by_name_before_any_episode(override, key):
+    cfg = compose_config(["controller=servo", "perception=oracle", "eval.num_targets=2", override])
+    with pytest.raises(CONFIG_ERRORS, match=key.replace(".", r"\.")):
+        make_payload(cfg)
+
+
+def test_the_defaults_pass_the_same_checks():
+    make_payload(compose_config(["controller=servo", "perception=oracle", "eval.num_targets=2"]))
+
+
+def test_the_cli_prints_one_line_and_exits_2(tmp_path):
+    env = {**os.environ, "NO_ALBUMENTATIONS_UPDATE": "1", "MPLBACKEND": "Agg"}
+    r = subprocess.run([sys.executable, "-m", "eyels.closed_loop", "perception=oracle", "eval.num_targets=2",
+                        "scene.target_margin_mm=nan", f"out_dir={tmp_path / 'o'}", f"hydra.run.dir={tmp_path / 'h'}"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert "scene.target_margin_mm = nan is out of range" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "o" / "results.csv").exists()
+
+
+def test_summary_json_is_strict_json(tmp_path):
+    import json
+    import math
+
+    from eyels.io import write_json
+
+    write_json(tmp_path / "s.json", {"a": math.nan, "b": [1.0, math.inf], "c": {"d": -math.inf, "e": 2}})
+    text = (tmp_path / "s.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"a": None, "b": [1.0, None], "c": {"d": None, "e": 2}}
