@@ -1057,3 +1057,18 @@ def test_a_low_lights_light_ray_samples_stay_on_the_ray():
     res = run_scene(scene, make_controller({"name": "servo"}), OraclePerception(), max_steps=300)
     assert res.outcome == "success", res.reason
     assert abs(res.metrics["clearance"] - CFG.standoff_mm) < 0.05
+
+
+@pytest.mark.parametrize("k", [0, 8, 15])
+def test_floating_targets_land_with_hand_marks_4px_off(k):
+    """Marks clicked 4 px off (512 px frame) put the target shadow's mark off the light line through the target's:
+    the servo reads that inconsistency off the marks and widens its across-line bound by it (these episodes were
+    lost for want of a light-ray sample before), and never touches the retina."""
+    from eyels.closed_loop import compose_config
+    from eyels.runner import make_payload, rerun_episode
+
+    payload, _ = make_payload(compose_config(["eval=benchmark", "perception=oracle", "controller=servo",
+                                              "perception.mark_error_px=4"]))
+    r = rerun_episode(payload, k, record=False)
+    assert r.kind == "floating" and r.outcome == "success", r.reason
+    assert r.metrics["min_clearance"] > 0.0

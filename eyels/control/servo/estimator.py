@@ -260,6 +260,8 @@ def _features(cfg, obs, mem, joints, v, tip_raw, sh_raw, tip, sh, A, B, fit_tip,
     across = scale_px(cfg.retinal_across_px if mem.retinal else cfg.floating_across_px, size)
     u = unit_2d(tip - light) if A is not None else None
     u_t = unit_2d(target - light)
+    if u_t is not None:  # the marks' own inconsistency: the target shadow's image lies on the light line when exact
+        across += 1.5 * abs(float((ts - light) @ perp(u_t)))
     gap = None if sh is None or u is None else float((sh - tip) @ u)
     if sh is not None and u is not None:
         mem = replace(mem, shadow_seen=True, shadow_lost_frames=0)
