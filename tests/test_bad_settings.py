@@ -60,3 +60,47 @@ def test_summary_json_is_strict_json(tmp_path):
     text = (tmp_path / "s.json").read_text()
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text) == {"a": None, "b": [1.0, None], "c": {"d": None, "e": 2}}
+
+
+def test_written_files_get_the_umask_mode_not_0600(tmp_path):
+    import os
+
+    from eyels.io import write_text
+
+    write_text(tmp_path / "a.txt", "x")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_a_checkpoint_with_nan_weights_or_a_bad_input_size_is_refused(tmp_path):
+    import torch
+
+    from eyels.perception.checkpoint import SegmenterError, load_checkpoint
+
+    blob = torch.load(ROOT / "checkpoints/segmenter.pt", map_location="cpu", weights_only=False)
+    k = next(k for k, v in blob["state_dict"].items() if v.is_floating_point())
+    bad = {**blob, "state_dict": {**blob["state_dict"], k: blob["state_dict"][k] * float("nan")}}
+    torch.save(bad, tmp_path / "nan.pt")
+    with pytest.raises(SegmenterError, match="non-finite weights"):
+        load_checkpoint(tmp_path / "nan.pt")
+    torch.save({**blob, "input_size": 7}, tmp_path / "size.pt")
+    with pytest.raises(SegmenterError, match="input_size 7"):
+        load_checkpoint(tmp_path / "size.pt")
+    load_checkpoint(ROOT / "checkpoints/segmenter.pt")  # the shipped one passes
+
+
+@pytest.mark.parametrize("over, key", [("val_fraction=0", "val_fraction"), ("num_textures=abc", "num_textures"),
+                                       ("image_size=100000", "image_size")])
+def test_generate_refuses_a_bad_setting_before_writing(over, key, tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    import eyels.configs  # noqa: F401  (the scene/ and render/ defaults generate.yaml names)
+    from eyels.scene import SceneError
+    from eyels.train.dataset import spec_from
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="generate", overrides=[over, f"out_dir={tmp_path / 'd'}"])
+    with pytest.raises(SceneError, match=key):
+        spec_from(cfg)
+    assert not (tmp_path / "d").exists()

@@ -59,6 +59,15 @@ def load_checkpoint(path: str | Path) -> dict:
     for key in ("model_cfg", "input_size", "class_names", "state_dict"):
         if key not in blob:
             raise SegmenterError(f"segmenter checkpoint {str(p)!r} lacks the field {key!r}")
+    size = blob["input_size"]
+    if not isinstance(size, int) or isinstance(size, bool) or not 32 <= size <= 4096:
+        raise SegmenterError(f"segmenter checkpoint {str(p)!r} has input_size {size!r}; expected an integer in "
+                             "[32, 4096] px")
+    bad = [k for k, v in blob["state_dict"].items() if torch.is_tensor(v) and v.is_floating_point()
+           and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise SegmenterError(f"segmenter checkpoint {str(p)!r} has non-finite weights in {bad[:3]}"
+                             f"{' …' if len(bad) > 3 else ''}: retrain it (`python train/seg.py`)")
     if tuple(blob["class_names"]) != CLASS_NAMES:
         raise SegmenterError(f"segmenter checkpoint {str(p)!r} has classes {blob['class_names']}; "
                              f"this code expects {list(CLASS_NAMES)}")

@@ -167,15 +167,19 @@ def spec_from(cfg) -> GenerateSpec:
 
     num_frames = _int("num_frames", 0)
     size = _int("image_size", 64)
+    if size > 4096:
+        raise SceneError(f"image_size = {size} is out of range: an integer in [64, 4096]")
     seed = _int("seed", 0)
-    num_textures = int(d.get("num_textures", 0) or 0)
+    num_textures = d.get("num_textures", 0) or 0
+    if not isinstance(num_textures, int) or isinstance(num_textures, bool):
+        raise SceneError(f"num_textures = {num_textures!r} is out of range: an integer ≥ 0")
     if num_textures < 0:
         raise SceneError(f"num_textures = {num_textures!r} is out of range: an integer ≥ 0 (0 = one eye per frame)")
     if d.get("out_dir") in (None, ""):
         raise SceneError("out_dir = None is out of range: a folder path")
     vf = float(d.get("val_fraction", 0.1))
-    if not 0.0 <= vf < 1.0:
-        raise SceneError(f"val_fraction = {vf!r} is out of range: [0, 1)")
+    if not 0.0 < vf < 1.0:  # (NaN fails too)
+        raise SceneError(f"val_fraction = {vf!r} is out of range: (0, 1) — a dataset needs frames to validate on")
     sc = dict(d.get("scene") or {})
     if sc.get("image_size", size) != size:
         raise SceneError(f"scene.image_size = {sc['image_size']!r} differs from image_size = {size}: set only image_size")
@@ -372,7 +376,7 @@ def export(out: Path, num_frames: int, val_fraction: float = 0.1, seed: int = 0)
     if num_frames > 1 and val_fraction > 0 and not is_val.any():
         is_val[-1] = True
     train = [f"./{r['image']}" for r, v in zip(recs, is_val) if not v]
-    val = [f"./{r['image']}" for r, v in zip(recs, is_val) if v] or train
+    val = [f"./{r['image']}" for r, v in zip(recs, is_val) if v]
     write_text(out / "train.txt", "".join(p + "\n" for p in train))
     write_text(out / "val.txt", "".join(p + "\n" for p in val))
     names = "".join(f"  {i}: {n}\n" for i, n in enumerate(YOLO_NAMES))

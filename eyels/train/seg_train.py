@@ -44,8 +44,8 @@ TIP, SHADOW_TIP, TROCAR = KEYPOINT_ORDER.index("cannula_tip"), KEYPOINT_ORDER.in
 def _model_cfg(cfg: DictConfig) -> tuple[dict, int]:
     m = OmegaConf.to_container(cfg.model, resolve=True)
     size = int(m.pop("input_size"))
-    if size < 32:
-        raise ValueError(f"model.input_size = {size}; allowed: an integer ≥ 32")
+    if not 32 <= size <= 4096:
+        raise ValueError(f"model.input_size = {size}; allowed: an integer in [32, 4096]")
     return m, size
 
 
