@@ -18,6 +18,7 @@ import hydra
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 
 from eyels import configs, plots, report  # noqa: F401  (configs: the structured defaults, registered on import)
 from eyels.control.base import ControlConfigError
@@ -27,7 +28,8 @@ from eyels.perception.learned import LearnedPerceptionError
 from eyels.perception.noisy import NoisyPerceptionError
 from eyels.perception.temporal import TemporalConfigError
 from eyels.render import RenderError
-from eyels.runner import ClosedLoopConfigError, rerun_episode, run_config
+from eyels.outdir import OutputFolderError, claim
+from eyels.runner import ClosedLoopConfigError, make_payload, rerun_episode, run_config
 from eyels.scene import BENCHMARK_SIZE, SceneError
 from eyels.sim.env import EnvConfigError
 from eyels.sim.oracle import OraclePerceptionError
@@ -43,12 +45,16 @@ CONFIG_ERRORS = (ClosedLoopConfigError, ControlConfigError, SceneError, RenderEr
 def run(cfg, out_dir: str | Path | None = None) -> dict:
     """Run the closed-loop evaluation described by ``cfg`` and write its outputs to ``out_dir``.
 
-    Returns the summary (what ``summary.json`` holds). ``out_dir=None`` writes nothing.
+    Returns the summary (what ``summary.json`` holds). ``out_dir=None`` writes nothing. The run owns ``out_dir``
+    (:func:`eyels.outdir.claim`): checked before any work, locked against a second writer, and its files listed.
     """
-    res = run_config(cfg, out_dir)
-    if out_dir is not None:
-        out = Path(out_dir)
-        report.write_outputs(out, res.rows, res.scenes, res.summary)
+    if out_dir is None:
+        return run_config(cfg, None).summary
+    make_payload(cfg)  # a bad setting fails before the folder is touched
+    out = Path(out_dir)
+    with claim(out) as written:
+        res = run_config(cfg, out)
+        written += report.write_outputs(out, res.rows, res.scenes, res.summary)
         ev = res.eval
         if ev.plots or ev.gif:
             examples, gif_k = plots.plot_episodes(res.rows, ev)
@@ -57,7 +63,7 @@ def run(cfg, out_dir: str | Path | None = None) -> dict:
                 print(f"[closed_loop] plots: rerunning episode(s) {', '.join(map(str, again))} with their frames "
                       "recorded")
             recorded = {k: rerun_episode(res.payload, k, record=True) for k in again}
-            plots.write_plots(out, res.rows, recorded, ev, res.payload.get("render"), res.payload["seed"])
+            written += plots.write_plots(out, res.rows, recorded, ev, res.payload.get("render"), res.payload["seed"])
     return res.summary
 
 
@@ -86,10 +92,13 @@ def compose_config(overrides: list[str] | tuple[str, ...] = ()):
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="closed_loop")
 def main(cfg) -> float | None:
-    out_dir = cfg.get("out_dir") or HydraConfig.get().runtime.output_dir
+    hc = HydraConfig.get()
+    out_dir = cfg.get("out_dir") or hc.runtime.output_dir
+    if cfg.get("out_dir") and hc.mode == RunMode.MULTIRUN:
+        out_dir = str(Path(out_dir) / str(hc.job.num))  # each job of a sweep its own folder
     try:
         s = run(cfg, out_dir)
-    except CONFIG_ERRORS as e:  # a bad setting: its name and the fix, not a traceback
+    except (*CONFIG_ERRORS, OutputFolderError) as e:  # a bad setting: its name and the fix, not a traceback
         print(f"[closed_loop] error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     a = s["all"]

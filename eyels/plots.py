@@ -163,17 +163,21 @@ def pick_examples(rows: list[dict]) -> list[int]:
     return out
 
 
-def write_plots(out: Path, rows: list[dict], recorded: dict, ev, render_cfg: dict | None, seed: int) -> None:
+def write_plots(out: Path, rows: list[dict], recorded: dict, ev, render_cfg: dict | None, seed: int) -> list[str]:
     """Fig. 7, Fig. 8 and the GIF into ``out`` as the eval config ``ev`` asks; ``recorded``: episode → its recorded
-    rerun (:func:`plot_episodes` says which)."""
+    rerun (:func:`plot_episodes` says which). Returns the names of the files written."""
     out = Path(out)
     examples, gif_k = plot_episodes(rows, ev)
+    names = []
     if ev.plots:
         fig7_altitude(rows, out / "fig7_altitude.png")
         fig8_depth([recorded[k] for k in examples], out / "fig8_depth.png")
+        names += ["fig7_altitude.png", "fig8_depth.png"]
     if gif_k is not None:
         episode_gif(recorded[gif_k], out / "episode.gif", render_cfg, ev.gif_max_frames, ev.gif_fps,
                     seed=int(seed) * 100_003 + gif_k, size=ev.gif_size)
+        names.append("episode.gif")
+    return names
 
 
 def plot_episodes(rows: list[dict], ev) -> tuple[list[int], int | None]:

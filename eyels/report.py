@@ -118,14 +118,15 @@ def table_md(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(out_dir: Path, rows: list[dict], scenes: list[dict], summary: dict) -> None:
-    """results.csv, summary.json, episodes.jsonl and table.md in ``out_dir``."""
+def write_outputs(out_dir: Path, rows: list[dict], scenes: list[dict], summary: dict) -> list[str]:
+    """results.csv, summary.json, episodes.jsonl and table.md in ``out_dir`` (their names returned)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_text(out_dir / "results.csv", results_csv(rows))
     write_json(out_dir / "summary.json", summary)
     write_text(out_dir / "episodes.jsonl", "".join(json.dumps(s) + "\n" for s in scenes))
     write_text(out_dir / "table.md", table_md(summary))
+    return ["results.csv", "summary.json", "episodes.jsonl", "table.md"]
 
 
 def read_run(run_dir: str | Path) -> tuple[list[dict], list[dict]]:
