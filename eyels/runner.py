@@ -35,7 +35,7 @@ from eyels.control.registry import make_controller
 from eyels.control.robust import resolve_smooth
 from eyels.control.trocar import TrocarEstimateError, fit_trocar, probe_offsets, unique_lines
 from eyels.metrics import by_rim_distance, summarize
-from eyels.perception.noisy import NOISE_KEYS, split_noise, wrap_from_config
+from eyels.perception.noisy import noise_on, split_noise, wrap_from_config
 from eyels.resume import EpisodeStore
 from eyels.scene import BENCHMARK_SEED, BENCHMARK_SIZE, Scene, episode_rng, run_rng, sample_scene, scene_config_from
 from eyels.sim.env import EyeEnv, env_config_from
@@ -233,6 +233,14 @@ class _Eyes:
         return replace(obs, light_joints=tuple(float(q) for q in obs_env["light_joints"]))
 
 
+def _seen(eyes: _Eyes, obs_env: dict) -> tuple[Observation | None, str | None]:
+    """(the Observation, None), or (None, why) when the perception raised on this frame."""
+    try:
+        return eyes(obs_env), None
+    except Exception as e:  # any failure of a perception (a real one may raise anything): the episode is lost
+        return None, f"perception failed: {type(e).__name__}: {e}"
+
+
 def _probe_trocar(env: EyeEnv, eyes: _Eyes, obs_env: dict, span_deg: float):
     """Turn the cannula ±``span_deg`` in azimuth (ΔH = 0.5° steps), collect its image lines and fit the trocar.
 
@@ -293,7 +301,10 @@ def run_episode(env: EyeEnv, controller, perception, options: EpisodeOptions | N
             extra["trocar_err_px"] = float(math.hypot(est[0] - true[0], est[1] - true[1]))
     mem = cmd = obs = None
     if not outcome:
-        obs = eyes(obs_env)
+        obs, why = _seen(eyes, obs_env)
+        if why:
+            outcome, reason = "lost", why
+    if not outcome:
         mem = controller.init_memory(task)
         counts = dict.fromkeys(_PHASE_COLUMNS, 0)
         k = light_frames = 0
@@ -331,7 +342,10 @@ def run_episode(env: EyeEnv, controller, perception, options: EpisodeOptions | N
                 k += 1
             if not np.array_equal(marks_before, obs_env["marks"]["light_tip"]):
                 perception.reset(task, env.marks, perc_rng)  # the light moved: the marks were taken again
-            obs = eyes(obs_env)
+            obs, why = _seen(eyes, obs_env)
+            if why:  # a perception that fails ends the episode where it is: no motion on a frame not seen
+                outcome, reason, steps = "lost", why, k
+                break
         for ph, col in _PHASE_COLUMNS.items():
             extra[col] = counts[ph]
         extra["final_phase"] = cmd.phase
@@ -481,8 +495,7 @@ def make_payload(cfg) -> tuple[dict, EvalConfig]:
     }
     # controller.robust.temporal.smooth: auto → the keypoint filter unless the perception's keypoints are exact
     p = payload["perception"]
-    exact = str(p.get("_target_", "")).endswith("OraclePerception") and not any(float(p.get(k) or 0.0)
-                                                                                for k in NOISE_KEYS)
+    exact = str(p.get("_target_", "")).endswith("OraclePerception") and not noise_on(p)
     payload["controller"] = resolve_smooth(payload["controller"], exact)
     # fail early, in this process, on a bad component config
     scene_config_from(payload["scene"])

@@ -39,6 +39,9 @@ class NoiseConfig:
     drop_prob: float = num(0.0, 0.0, 1.0)  # probability a frame is dropped (cannula and shadow both missing)
     shadow_drop_prob: float = num(0.0, 0.0, 1.0)  # probability the cannula shadow alone is missing
     dir_noise_deg: float = num(0.0, 0.0, 45.0, "deg")  # Gaussian std of the tip / shadow direction
+    outlier_prob: float = num(0.0, 0.0, 1.0)  # probability a keypoint (tip or shadow tip) jumps for one frame ...
+    outlier_px: float = num(80.0, 20.0, 1000.0, "px")  # ... by 20 px to this much, in a random direction
+    fail_prob: float = num(0.0, 0.0, 1.0)  # probability the perception raises on a frame (PerceptionFault)
 
 
 NOISE_KEYS = tuple(f.name for f in fields(NoiseConfig))
@@ -46,6 +49,10 @@ NOISE_KEYS = tuple(f.name for f in fields(NoiseConfig))
 
 class NoisyPerceptionError(ValueError):
     """A noise option out of range."""
+
+
+class PerceptionFault(RuntimeError):
+    """An injected perception failure (``fail_prob``): the closed loop must end the episode lost, not move blind."""
 
 
 def _check(cond: bool, name: str, value, allowed: str) -> None:
@@ -58,9 +65,11 @@ class NoisyPerception:
     loop reads from a perception (``trocar``, ``probe_span_deg``, ``set_trocar``, ...) pass through."""
 
     def __init__(self, inner, noise_px: float = 0.0, drop_prob: float = 0.0, shadow_drop_prob: float = 0.0,
-                 dir_noise_deg: float = 0.0):
-        check_ranges(NoiseConfig(noise_px, drop_prob, shadow_drop_prob, dir_noise_deg), "perception",
-                     NoisyPerceptionError)
+                 dir_noise_deg: float = 0.0, outlier_prob: float = 0.0, outlier_px: float = 80.0,
+                 fail_prob: float = 0.0):
+        check_ranges(NoiseConfig(noise_px, drop_prob, shadow_drop_prob, dir_noise_deg, outlier_prob, outlier_px,
+                                 fail_prob), "perception", NoisyPerceptionError)
+        self.outlier_prob, self.outlier_px, self.fail_prob = float(outlier_prob), float(outlier_px), float(fail_prob)
         self.inner = inner
         self.noise_px = float(noise_px)
         self.drop_prob = float(drop_prob)
@@ -103,6 +112,15 @@ class NoisyPerception:
         if sh is not None:
             sh = np.asarray(sh, float) + self.noise_px * e[2:4]
             sh_dir = _rotate(sh_dir, self.dir_noise_deg * e[5])
+        if self.outlier_prob > 0.0 and rng.random() < self.outlier_prob:  # (drawn only when on: streams unchanged)
+            which, mag, ang = int(rng.integers(2)), rng.uniform(20.0, self.outlier_px), rng.uniform(0.0, 2 * math.pi)
+            jump = mag * np.array([math.cos(ang), math.sin(ang)])
+            if which == 0 and tip is not None:
+                tip = np.asarray(tip, float) + jump
+            elif which == 1 and sh is not None:
+                sh = np.asarray(sh, float) + jump
+        if self.fail_prob > 0.0 and rng.random() < self.fail_prob:
+            raise PerceptionFault("the perception failed on this frame (an injected fault)")
         return replace(obs, tip=tip, tip_dir=tip_dir, shadow_tip=sh, shadow_dir=sh_dir, info=info)
 
 
@@ -121,11 +139,21 @@ def split_noise(perception_cfg: dict) -> tuple[dict, dict]:
     return d, noise
 
 
+#: the options that switch the wrapper on (the others only shape what they switch on)
+ACTIVE_KEYS = ("noise_px", "drop_prob", "shadow_drop_prob", "dir_noise_deg", "outlier_prob", "fail_prob")
+
+
+def noise_on(noise: dict) -> bool:
+    """Does this perception config (or its noise options) ask for any corruption?"""
+    return any(float(noise.get(k) or 0.0) for k in ACTIVE_KEYS)
+
+
 def wrap_from_config(perception, noise: dict):
     """``perception`` wrapped in :class:`NoisyPerception` when any noise option is non-zero, else as is."""
     noisy = NoisyPerception(perception, **{k: v for k, v in (noise or {}).items() if v is not None})  # validates
-    if noisy.noise_px or noisy.drop_prob or noisy.shadow_drop_prob or noisy.dir_noise_deg:
+    if noise_on(noise or {}):
         return noisy
     return perception
 
-__all__ = ["NOISE_KEYS", "NoisyPerception", "NoisyPerceptionError", "split_noise", "wrap_from_config"]
+__all__ = ["NOISE_KEYS", "NoisyPerception", "NoisyPerceptionError", "PerceptionFault", "split_noise",
+           "wrap_from_config"]

@@ -63,6 +63,8 @@ class RobotConfig:
     backlash_r_mm: float = 0.0
     backlash_deg: float = 0.0
     latency_frames: int = 0
+    stall_prob: float = 0.0  # per step, the chance that one joint (drawn at random) stalls ...
+    stall_frames: int = 0  # ... for this many steps (its commands ignored)
 
     @property
     def limits(self) -> JointLimits:
@@ -75,6 +77,9 @@ class RobotConfig:
         if not (0.0 <= self.backlash_r_mm <= 1.0 and 0.0 <= self.backlash_deg <= 5.0):
             raise RobotConfigError(f"robot.backlash_r_mm/backlash_deg = {self.backlash_r_mm}/{self.backlash_deg}: "
                                    "allowed [0, 1] mm / [0, 5] deg")
+        if not (0.0 <= self.stall_prob <= 1.0 and isinstance(self.stall_frames, int) and 0 <= self.stall_frames <= 100):
+            raise RobotConfigError(f"robot.stall_prob/stall_frames = {self.stall_prob}/{self.stall_frames!r}: "
+                                   "allowed [0, 1] / integer [0, 100]")
         if not (isinstance(self.latency_frames, int) and 0 <= self.latency_frames <= 100):
             raise RobotConfigError(f"robot.latency_frames = {self.latency_frames!r}: allowed integer [0, 100]")
         return self
@@ -85,9 +90,9 @@ def robot_config_from(mapping: Mapping | None) -> RobotConfig:
     d, known = known_fields(RobotConfig, mapping, "robot", RobotConfigError)
     out = {}
     for k, v in d.items():
-        if k == "latency_frames":
+        if k in ("latency_frames", "stall_frames"):
             if isinstance(v, bool) or int(v) != v:
-                raise RobotConfigError(f"robot.latency_frames = {v!r}: allowed integer [0, 100]")
+                raise RobotConfigError(f"robot.{k} = {v!r}: allowed integer [0, 100]")
             out[k] = int(v)
         else:
             out[k] = float(v)
@@ -136,11 +141,13 @@ class SimRobot:
 
     def __init__(self, rcm, pose: g.Pose, limits: JointLimits | None = None, noise_frac: float = 0.0,
                  backlash_r_mm: float = 0.0, backlash_deg: float = 0.0, latency_frames: int = 0,
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, stall_prob: float = 0.0, stall_frames: int = 0):
         self.rcm = tuple(float(v) for v in rcm)
         self._limits = (limits or JointLimits()).validate()
-        if noise_frac > 0 and rng is None:
-            raise RobotConfigError("SimRobot: noise_frac > 0 needs an rng")
+        if (noise_frac > 0 or stall_prob > 0) and rng is None:
+            raise RobotConfigError("SimRobot: noise_frac or stall_prob > 0 needs an rng")
+        self.stall_prob, self.stall_frames = float(stall_prob), int(stall_frames)
+        self._stall = [0, 0, 0]  # steps each joint (r, polar, azimuth) stays stalled
         self.noise_frac = float(noise_frac)
         self.rng = rng
         lim = self._limits
@@ -157,7 +164,7 @@ class SimRobot:
     @classmethod
     def from_config(cls, cfg: RobotConfig, rcm, pose: g.Pose, rng: np.random.Generator | None = None) -> "SimRobot":
         return cls(rcm, pose, cfg.limits, cfg.noise_frac, cfg.backlash_r_mm, cfg.backlash_deg, cfg.latency_frames,
-                   rng)
+                   rng, cfg.stall_prob, cfg.stall_frames)
 
     @property
     def limits(self) -> JointLimits:
@@ -189,6 +196,14 @@ class SimRobot:
             if step is None:
                 return
             dr, dp, dh = step
+        if self.stall_prob > 0.0:
+            if self.rng.random() < self.stall_prob:
+                self._stall[int(self.rng.integers(3))] = self.stall_frames
+            steps = [dr, dp, dh]
+            for i in range(3):
+                if self._stall[i] > 0:
+                    steps[i], self._stall[i] = 0.0, self._stall[i] - 1
+            dr, dp, dh = steps
         if dr == 0.0 and dp == 0.0 and dh == 0.0:
             return
         if self.noise_frac > 0.0:

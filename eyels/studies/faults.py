@@ -10,7 +10,9 @@ closed loop's config plus that fault's overrides. Every other ``key=value`` is a
 ``faults.md``; finished blocks are kept in ``out_dir/blocks/`` so a killed campaign resumes.
 
 The catalogue (:data:`CATALOGUE`) holds the faults the simulator and the perception wrappers model today: hand-mark
-error, keypoint noise, dropouts, direction noise, robot latency, actuation noise, backlash, and all of them at once.
+error, keypoint noise, dropouts, direction noise, keypoint outliers (a keypoint jumping 20–80 px for a frame), the
+perception raising mid-episode, robot latency, actuation noise, backlash, a joint stalling for k steps, and several at
+once. Not modelled yet: frame corruption, eye motion, light-probe drift, appearance shift.
 """
 
 from __future__ import annotations
@@ -44,6 +46,9 @@ CATALOGUE: dict[str, Callable[[np.random.Generator], dict]] = {
     "latency": lambda r: {"robot.latency_frames": int(r.integers(1, 3))},
     "actuation_noise": lambda r: {"robot.noise_frac": _u(r, 0.0, 0.2)},
     "backlash": lambda r: {"robot.backlash_r_mm": _u(r, 0.0, 0.05), "robot.backlash_deg": _u(r, 0.0, 0.5)},
+    "outliers": lambda r: {"perception.outlier_prob": _u(r, 0.0, 0.1)},
+    "perception_failure": lambda r: {"perception.fail_prob": _u(r, 0.0, 0.02)},
+    "joint_stall": lambda r: {"robot.stall_prob": _u(r, 0.0, 0.05), "robot.stall_frames": int(r.integers(1, 11))},
     "combined": lambda r: {"perception.mark_error_px": _u(r, 0.0, 2.0), "perception.noise_px": _u(r, 0.0, 1.5),
                            "perception.drop_prob": _u(r, 0.0, 0.1), "robot.latency_frames": int(r.integers(0, 2)),
                            "robot.noise_frac": _u(r, 0.0, 0.1)},
