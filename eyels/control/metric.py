@@ -38,6 +38,7 @@ Retinal goals sit ``standoff_mm`` above the target along +z. The retina guard us
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field, replace
 
@@ -127,6 +128,27 @@ class MetricConfig:
         return np.asarray(self.light_xyz, dtype=float) + self.light_error_mm * d / np.linalg.norm(d)
 
 
+class MetricPhase(str, enum.Enum):
+    """The metric controller's phases: a step from a fresh triangulation (or the joints), one dead-reckoned from the
+    last offset, one the sphere's guard cut; then a verdict."""
+
+    START = "start"
+    SERVO = "servo"
+    DEAD_RECKON = "dead_reckon"
+    GUARD = "guard"
+    ARRIVE = "arrive"
+    LOST = "lost"
+
+
+_MOVING = frozenset({MetricPhase.SERVO, MetricPhase.DEAD_RECKON, MetricPhase.GUARD})
+#: phase → the phases the next frame may be in (a verdict is final)
+TRANSITIONS: dict[MetricPhase, frozenset[MetricPhase]] = {
+    **{p: _MOVING | {MetricPhase.ARRIVE, MetricPhase.LOST} for p in (MetricPhase.START, *_MOVING)},
+    MetricPhase.ARRIVE: frozenset({MetricPhase.ARRIVE}),
+    MetricPhase.LOST: frozenset({MetricPhase.LOST}),
+}
+
+
 @dataclass(frozen=True)
 class MetricMemory:
     """Per-episode constants (trocar, target, goal in mm, world frame) and the tip-offset estimate."""
@@ -140,7 +162,7 @@ class MetricMemory:
     rejected: tuple = ()  # the offsets (mm) of the triangulations rejected by the gate since the last accepted one
     accepted: tuple = ()  # the offsets (mm) of the last ``offset_window`` accepted triangulations
     lost_frames: int = 0
-    phase: str = "start"
+    phase: MetricPhase = MetricPhase.START
     last_tip: tuple | None = field(default=None, compare=False)  # the tip estimate (mm) for overlays/tests
 
 
@@ -268,20 +290,21 @@ def decide(cfg: MetricConfig, obs: Observation, mem: MetricMemory, p=None) -> tu
             off = arrival_image_error_px(obs, mem.camera, goal)
             if off > scale_px(cfg.arrive_check_px, obs.size):
                 return Command(abort=f"arrival refused: the tip's image is {off:.1f} px from the goal's (the tip "
-                                     "estimate disagrees with the camera)", phase="lost"), replace(mem, phase="lost")
-        return Command(arrive=True, phase="arrive"), replace(mem, phase="arrive")
+                                     "estimate disagrees with the camera)", phase="lost"), \
+                    replace(mem, phase=MetricPhase.LOST)
+        return Command(arrive=True, phase="arrive"), replace(mem, phase=MetricPhase.ARRIVE)
     if n > cfg.max_step_mm:
         dv = dv * (cfg.max_step_mm / n)
     # retina guard on the known sphere: never descend more than a fraction of the estimated margin
     clear = float(P[2] - g.retina_z(P[0], P[1], cfg.eye_radius_mm))
     margin = clear - cfg.min_clearance_mm
-    phase = "servo" if fresh or uses_kinematics(cfg, mem.retinal) else "dead_reckon"
+    phase = MetricPhase.SERVO if fresh or uses_kinematics(cfg, mem.retinal) else MetricPhase.DEAD_RECKON
     if dv[2] < -cfg.descent_frac * max(margin, 0.0):
         dv = dv * (cfg.descent_frac * max(margin, 0.0) / -dv[2])
-        phase = "guard"
+        phase = MetricPhase.GUARD
     J = rcm.rcm_jacobian(tuple(obs.joints))
     dr, daz, dpol = np.linalg.solve(J, dv)
-    return Command(d_r_mm=float(dr), d_polar_deg=float(dpol), d_azimuth_deg=float(daz), phase=phase), \
+    return Command(d_r_mm=float(dr), d_polar_deg=float(dpol), d_azimuth_deg=float(daz), phase=phase.value), \
         replace(mem, phase=phase)
 
 

@@ -34,6 +34,7 @@ size by :func:`eyels.control.base.scale_px`.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -91,6 +92,22 @@ class PaperConfig:
         return self
 
 
+class PaperPhase(str, enum.Enum):
+    """Algorithm 1's phases (the memory's; each command's ``phase`` names its branch: also ``safety``, ``insert``)."""
+
+    ALIGN_H = "align_h"
+    ENABLE_SHADOW = "enable_shadow"
+    SHADOW_ALIGN = "shadow_align"
+
+
+#: phase → the phases the next frame may be in: Algorithm 1 goes one way (align_h skips enabling a shadow in view)
+TRANSITIONS: dict[PaperPhase, frozenset[PaperPhase]] = {
+    PaperPhase.ALIGN_H: frozenset(PaperPhase),
+    PaperPhase.ENABLE_SHADOW: frozenset({PaperPhase.ENABLE_SHADOW, PaperPhase.SHADOW_ALIGN}),
+    PaperPhase.SHADOW_ALIGN: frozenset({PaperPhase.SHADOW_ALIGN}),
+}
+
+
 @dataclass(frozen=True)
 class PaperMemory:
     """The controller's state between frames.
@@ -100,7 +117,7 @@ class PaperMemory:
     ``safety_steps`` how many frames the safety branch fired.
     """
 
-    phase: str = "align_h"
+    phase: PaperPhase = PaperPhase.ALIGN_H
     shadow_seen: bool = False
     enable_ref_px: float | None = None  # d(trocar→tip) when enabling shadow began
     last_shadow_gap_px: float | None = None  # shadow tip to the cannula's image segment, when last seen
@@ -181,10 +198,11 @@ def decide(cfg: PaperConfig, obs: Observation, mem: PaperMemory) -> tuple[Comman
     h = horizontal_correction(tip, tip_dir, t, trocar, th)
 
     # 1. first horizontal alignment: ΔH only, until aligned once
-    if mem.phase == "align_h":
+    if mem.phase == PaperPhase.ALIGN_H:
         if h != 0:
             return Command(d_azimuth_deg=h * cfg.delta_h_deg, phase="align_h"), _track_h(mem, h, 0)
-        mem = replace(mem, phase="shadow_align" if mem.shadow_seen or obs.shadow_visible else "enable_shadow")
+        mem = replace(mem, phase=PaperPhase.SHADOW_ALIGN if mem.shadow_seen or obs.shadow_visible
+                      else PaperPhase.ENABLE_SHADOW)
     if not cfg.maintain_h:
         h = 0
     dh = h * cfg.delta_h_deg
@@ -209,18 +227,18 @@ def decide(cfg: PaperConfig, obs: Observation, mem: PaperMemory) -> tuple[Comman
         if cfg.enable_compensation == "hold_view" and dr > 0.0 and d_rcm_tip < ref:
             dv = 0.0  # the tip's image fell back: let the insertion catch up first
         return (Command(d_r_mm=dr, d_polar_deg=dv, d_azimuth_deg=dh, phase="enable_shadow"),
-                _track_h(replace(mem, phase="enable_shadow", lost_frames=0, enable_ref_px=ref), h, 0))
+                _track_h(replace(mem, phase=PaperPhase.ENABLE_SHADOW, lost_frames=0, enable_ref_px=ref), h, 0))
 
     # 3. Algorithm 1
     cs, cs_dir = _xy(obs.shadow_tip), _xy(obs.shadow_dir)
     ts, lp = _xy(obs.target_shadow), _xy(obs.light_tip)
     esp = intersect(cs, cs_dir, lp, (t[0] - lp[0], t[1] - lp[1]))
     if esp is None:
-        return _hold(cfg, replace(mem, phase="shadow_align", shadow_seen=True, esp=None),
+        return _hold(cfg, replace(mem, phase=PaperPhase.SHADOW_ALIGN, shadow_seen=True, esp=None),
                      "p_esp undefined (shadow line parallel to l_lp->t)")
     d_c_cs = _dist(tip, cs)
     gap = float(segment_points_distance(trocar, tip, cs))  # px
-    mem = replace(mem, phase="shadow_align", shadow_seen=True, esp=esp, lost_frames=0, last_shadow_gap_px=gap,
+    mem = replace(mem, phase=PaperPhase.SHADOW_ALIGN, shadow_seen=True, esp=esp, lost_frames=0, last_shadow_gap_px=gap,
                   enable_ref_px=None)
     d_ts_esp = _dist(ts, esp)
     if d_ts_esp <= th.app and _dist(tip, t) <= th.app and _dist(cs, ts) <= th.app:
