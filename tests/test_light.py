@@ -368,6 +368,9 @@ class _Core:
     def waits_for_shadow(self, mem):
         return self.waits and mem.calls == 0
 
+    def never_needs_shadow(self, task):
+        return False
+
     def commanded(self, mem, cmd):
         return mem
 

@@ -87,6 +87,9 @@ class Stub:
     def waits_for_shadow(self, m):
         return self.waits
 
+    def never_needs_shadow(self, task):
+        return False
+
     def commanded(self, m, cmd):
         return replace(m, commanded=cmd)
 

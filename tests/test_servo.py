@@ -566,11 +566,16 @@ def test_floating_arrival_ignores_a_shadow_bias_across_the_light_line_only():
     mem = _shadow_probed_memory()
     u = np.array([260.0 - 297.0, 280.0 - 25.0])
     u /= np.linalg.norm(u)
-    across, ts = np.array([-u[1], u[0]]), np.array([300.0, 330.0])
-    assert _step(_obs(tip=(260.0, 280.0), shadow=tuple(ts + 1.5 * across)), mem).cmd.arrive
-    assert not _step(_obs(tip=(260.0, 280.0), shadow=tuple(ts + 1.5 * u)), mem).cmd.arrive  # along: a depth error
+    across = np.array([-u[1], u[0]])
+    ts = np.array([260.0, 280.0]) + 50.0 * u  # the target shadow's mark on the light line (exact marks)
+    o = {"tip": (260.0, 280.0), "ts": tuple(ts)}
+    assert _step(_obs(shadow=tuple(ts + 1.5 * across), **o), mem).cmd.arrive
+    assert not _step(_obs(shadow=tuple(ts + 1.5 * u), **o), mem).cmd.arrive  # along: a depth error
     # beyond floating_across_px (16 px at 1024: 8 at 512)
-    assert not _step(_obs(tip=(260.0, 280.0), shadow=tuple(ts + 10.0 * across)), mem).cmd.arrive
+    assert not _step(_obs(shadow=tuple(ts + 10.0 * across), **o), mem).cmd.arrive
+    # marks 6 px inconsistent (the target shadow's mark off the light line): the bound widens by 1.5 × that
+    off = {"tip": (260.0, 280.0), "ts": tuple(ts + 6.0 * across)}
+    assert _step(_obs(shadow=tuple(ts + 16.0 * across), **off), mem).cmd.arrive
 
 
 @pytest.mark.parametrize("retinal", [False, True])
@@ -660,8 +665,9 @@ def test_samples_bound_the_shadows_along_line_error_tightly_and_its_across_line_
 def _across_line_frames() -> tuple[Observation, Observation]:
     """A segmenter's keypoints with the shadow on the light line's depth but 7 px (at 512) across it: (a floating
     target's frame with the tip on the target, a retinal target's frame with the tip on the light line short of it)."""
-    _, across, ts_r, tip = _light_line()
-    floating = _obs(tip=(260.0, 280.0), shadow=tuple(np.array([300.0, 330.0]) + 7.0 * across))
+    u, across, ts_r, tip = _light_line()
+    ts_f = np.array([260.0, 280.0]) + 50.0 * u  # the floating target's shadow mark on the light line (exact marks)
+    floating = _obs(tip=(260.0, 280.0), shadow=tuple(ts_f + 7.0 * across), ts=tuple(ts_f))
     retinal = _obs(tip=tuple(tip), shadow=tuple(ts_r + 7.0 * across), ts=tuple(ts_r))
     return floating, retinal
 

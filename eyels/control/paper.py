@@ -309,3 +309,6 @@ class PaperController:
     def waits_for_shadow(self, memory: PaperMemory) -> bool:
         """Before its first shadow it descends blindly until one shows (the enabling shadow)."""
         return not memory.shadow_seen
+
+    def never_needs_shadow(self, task: TaskSpec) -> bool:
+        return False

@@ -16,7 +16,7 @@
    the shield's limits; the **shield** (:mod:`eyels.control.shield`) then holds the motion to them.
 
 A core offers ``init_memory(task)``, ``plan(obs, mem, cert)``, ``safety(mem, plan)``, ``act(obs, mem, plan, limits)``,
-``needs_shadow(mem, obs)``, ``waits_for_shadow(mem)``, ``commanded(mem, command)`` (the command the shield let
+``needs_shadow(mem, obs)``, ``waits_for_shadow(mem)``, ``never_needs_shadow(task)``, ``commanded(mem, command)`` (the command the shield let
 through, when it changed the core's) and the attributes ``uses_esp`` (it steers by p_esp) and
 ``moves_light`` (its light may be moved: not a calibrated one). The memory forwards unknown attributes to the core's.
 """
@@ -233,7 +233,7 @@ class RobustController:
                 return self._begin_light(obs, replace(mem, room_tried=True), why, moved=False)
         need = core.needs_shadow(mem.inner, obs) and not obs.shadow_visible and not self._may_have_left(obs, mem)
         dcfg = cfg.degenerate
-        if mem.frames == 1 and dcfg.at_target and not getattr(core, "never_needs_shadow", lambda t: False)(mem.task):
+        if mem.frames == 1 and dcfg.at_target and not core.never_needs_shadow(mem.task):
             why = target_degenerate(obs, dcfg, core.uses_esp)
             if why:
                 return self._degenerate(obs, mem, why, moved=False)

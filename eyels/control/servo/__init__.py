@@ -134,6 +134,9 @@ class ServoController:
     def waits_for_shadow(self, mem: ServoMemory) -> bool:
         return False
 
+    def never_needs_shadow(self, task: TaskSpec) -> bool:
+        return False
+
 
 __all__ = ["LAWS", "Phase", "Plan", "ServoConfig", "ServoController", "ServoMemory", "TRANSITIONS", "act", "decide",
            "plan", "safety"]
