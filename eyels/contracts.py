@@ -94,8 +94,8 @@ class Observation:
 
     ``tip_dir`` / ``shadow_dir`` are unit image vectors pointing along the cannula (resp. its shadow) towards
     its tip. A ``None`` means "not visible in this frame", never a guess. ``joints`` are the cannula robot's own
-    readings (r mm, azimuth deg, polar deg), ``light_joints`` the light probe's; never 3-D scene truth. ``shadow_quality``: how the shadow tip was placed
-    (None: not said, a full fit when there is a tip); ``shadow_gap_px``: with the tip seen but no shadow tip, the
+    readings (r mm, azimuth deg, polar deg), ``light_joints`` the light probe's; never 3-D scene truth.
+    ``shadow_quality``: how the shadow tip was placed (None: not said, a full fit when there is a tip); ``shadow_gap_px``: with the tip seen but no shadow tip, the
     distance from the tip to the nearest shadow pixels (the masks' share of a shadow merged with the cannula).
     """
 

@@ -16,8 +16,8 @@
    the shield's limits; the **shield** (:mod:`eyels.control.shield`) then holds the motion to them.
 
 A core offers ``init_memory(task)``, ``plan(obs, mem, cert)``, ``safety(mem, plan)``, ``act(obs, mem, plan, limits)``,
-``needs_shadow(mem, obs)``, ``waits_for_shadow(mem)``, ``never_needs_shadow(task)``, ``commanded(mem, command)`` (the command the shield let
-through, when it changed the core's) and the attributes ``uses_esp`` (it steers by p_esp) and
+``needs_shadow(mem, obs)``, ``waits_for_shadow(mem)``, ``never_needs_shadow(task)``, ``commanded(mem, command)`` (the
+command the shield let through, when it changed the core's) and the attributes ``uses_esp`` (it steers by p_esp) and
 ``moves_light`` (its light may be moved: not a calibrated one). The memory forwards unknown attributes to the core's.
 """
 
