@@ -1078,3 +1078,13 @@ def test_floating_targets_land_with_hand_marks_4px_off(k):
     r = rerun_episode(payload, k, record=False)
     assert r.kind == "floating" and r.outcome == "success", r.reason
     assert r.metrics["min_clearance"] > 0.0
+
+
+def test_a_stub_quality_left_on_a_frame_whose_shadow_tip_was_taken_away_is_no_stub():
+    """A gate that drops the shadow tip may leave its quality: the servo reads a frame without a shadow tip, no
+    crash (the shipped learned loop met this on a benchmark episode)."""
+    from eyels.contracts import ShadowQuality
+    from eyels.control.servo import keeps_stub
+
+    o = dataclasses.replace(_obs(shadow=None), shadow_quality=ShadowQuality.RIM)
+    assert keeps_stub(CFG, o, True) and keeps_stub(CFG, o, False)

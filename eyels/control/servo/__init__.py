@@ -42,11 +42,9 @@ def keeps_stub(cfg: ServoConfig, obs: Observation, retinal: bool) -> bool:
     """Is a stub shadow tip a measurement here? A floating target's rim stub is (the slide must hold the shadow at
     the view's rim, and only a stub shows there); a retinal target's only a rim stub within ``retinal_stub_px`` of
     the target shadow and that far from the cannula tip (nearer, the cannula covers part of its cap)."""
+    if not obs.shadow_stub or not retinal:  # (no shadow tip at all: nothing to drop)
+        return True
     q = obs.shadow_quality
-    if q is None or not q.stub:
-        return True
-    if not retinal:
-        return True
     if cfg.retinal_stub_px <= 0.0 or obs.tip is None or q.value != "rim":
         return False
     r = scale_px(cfg.retinal_stub_px, obs.size)
