@@ -45,10 +45,9 @@ def test_target_below_the_retina(scene):
 
 
 def test_image_size_checks(scene):
-    with pytest.raises(SceneError, match=r"scene\.image_size.*integer ≥ 64"):
-        SceneConfig(image_size=32).validate()
-    with pytest.raises(SceneError, match=r"scene\.image_size.*integer ≥ 64"):
-        SceneConfig(image_size=100.5).validate()
+    for bad in (32, 100.5, 100_000):
+        with pytest.raises(SceneError, match=r"scene\.image_size.*an integer in \[64, 4096\]"):
+            SceneConfig(image_size=bad).validate()
     with pytest.raises(SceneError, match=r"camera\.size.*≥ 64"):
         replace(scene, camera=g.Camera(100.0, 500.0, 48)).validated()
 
