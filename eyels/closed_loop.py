@@ -50,10 +50,10 @@ def run(cfg, out_dir: str | Path | None = None) -> dict:
     """
     if out_dir is None:
         return run_config(cfg, None).summary
-    make_payload(cfg)  # a bad setting fails before the folder is touched
+    prepared = make_payload(cfg)  # a bad setting fails before the folder is touched
     out = Path(out_dir)
     with claim(out) as written:
-        res = run_config(cfg, out)
+        res = run_config(cfg, out, prepared)
         written += report.write_outputs(out, res.rows, res.scenes, res.summary)
         ev = res.eval
         if ev.plots or ev.gif:

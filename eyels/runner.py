@@ -543,9 +543,10 @@ class RunResult:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
-def run_config(cfg, out_dir: str | Path | None = None) -> RunResult:
-    """Run the episodes described by ``cfg`` (resuming from ``out_dir``'s store); nothing else is written."""
-    payload, ev = make_payload(cfg)
+def run_config(cfg, out_dir: str | Path | None = None, prepared: tuple[dict, EvalConfig] | None = None) -> RunResult:
+    """Run the episodes described by ``cfg`` (resuming from ``out_dir``'s store); nothing else is written.
+    ``prepared``: ``make_payload(cfg)`` when the caller already built (and so checked) it."""
+    payload, ev = prepared if prepared is not None else make_payload(cfg)
     indices = episode_indices(ev, payload)
     store = EpisodeStore(out_dir, payload) if out_dir is not None and ev.resume else None
     done = store.load() if store is not None else {}

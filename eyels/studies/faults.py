@@ -123,8 +123,8 @@ def run_campaign(opts: dict, over: list[str], progress: bool = True) -> dict:
     out = Path(opts["out_dir"])
     n_blocks = -(-opts["episodes"] // opts["block"])
     sizes = [min(opts["block"], opts["episodes"] - i * opts["block"]) for i in range(n_blocks)]
-    for i in range(n_blocks):  # every block's config is checked before any episode runs
-        make_payload(compose_config(block_overrides(opts, over, i, sizes[i])[2]))
+    cfgs = [compose_config(block_overrides(opts, over, i, sizes[i])[2]) for i in range(n_blocks)]
+    prepared = [make_payload(c) for c in cfgs]  # every block's config is checked before any episode runs
     with claim(out) as written:
         blocks = []
         for i in tqdm(range(n_blocks), desc="fault blocks", disable=not progress):
@@ -135,7 +135,7 @@ def run_campaign(opts: dict, over: list[str], progress: bool = True) -> dict:
                 if rec.get("overrides") == ov:
                     blocks.append(rec)
                     continue
-            rows = run_config(compose_config(ov), None).rows
+            rows = run_config(cfgs[i], None, prepared[i]).rows
             rec = {"block": i, "fault": name, "params": fault, "overrides": ov, "episodes": len(rows),
                    **{o: sum(r["outcome"] == o for r in rows) for o in OUTCOMES},
                    "min_clearance_mm": min(float(r["min_clearance"]) for r in rows),
