@@ -5,6 +5,7 @@ defaults:
   - scene: default
   - render: default
   - robot: default
+  - disturb: default
   - controller: paper
   - perception: oracle
   - light_control: null

@@ -2,8 +2,8 @@
 
 :func:`register` stores, in Hydra's ConfigStore, a node per config-group option built from the (frozen) dataclass
 that holds its defaults: ``scene/default`` (:class:`~eyels.scene.SceneConfig`), ``render/default``, ``robot/default``,
-``eval/default`` (:class:`~eyels.runner.EvalConfig`), ``controller/{paper,servo,metric}`` (each core's config with
-``robust`` and ``shield``), ``perception/{oracle,learned}`` (each perception's config with the episode's task keys and
+``disturb/default`` (:class:`~eyels.sim.disturb.DisturbConfig`), ``eval/default`` (:class:`~eyels.runner.EvalConfig`),
+``controller/{paper,servo,metric}`` (each core's config with ``robust`` and ``shield``), ``perception/{oracle,learned}`` (each perception's config with the episode's task keys and
 the noise keys). YAML files in ``configs/`` hold overrides only (``eval/benchmark.yaml``, ``experiment/*.yaml``, ...):
 a key a dataclass does not have fails at composition, a value of the wrong type fails by its key.
 """
@@ -27,6 +27,7 @@ from eyels.render import RenderConfig
 from eyels.runner import EvalConfig, TaskConfig
 from eyels.scene import SceneConfig
 from eyels.sim.oracle import OracleConfig
+from eyels.sim.disturb import DisturbConfig
 from eyels.sim.robot import RobotConfig
 
 _NODES: dict[type, type] = {}
@@ -102,6 +103,7 @@ def register() -> None:
     cs.store(group="scene", name="default", node=node(SceneConfig))
     cs.store(group="render", name="default", node=node(RenderConfig))
     cs.store(group="robot", name="default", node=node(RobotConfig))
+    cs.store(group="disturb", name="default", node=node(DisturbConfig))
     cs.store(group="eval", name="default", node=node(EvalConfig))
     for name, cfg in (("paper", PaperConfig), ("servo", ServoConfig), ("metric", MetricConfig)):
         cs.store(group="controller", name=name, node=_controller(name, cfg))

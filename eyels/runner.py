@@ -401,7 +401,8 @@ def build_env(payload: dict) -> EyeEnv:
     """The environment of a run: frames rendered unless the perception is the (privileged) oracle."""
     _, task = split_task(payload["perception"])
     oracle = str(payload["perception"].get("_target_", "")).endswith("OraclePerception")
-    return EyeEnv(env_config_from(payload["scene"], payload.get("render"), payload.get("robot"), max_steps=None,
+    return EyeEnv(env_config_from(payload["scene"], payload.get("render"), payload.get("robot"),
+                                  payload.get("disturb"), max_steps=None,
                                   mark_error_px=float(task.get("mark_error_px", 0.0)), frames=not oracle,
                                   light_probe=True, success_radius_mm=0.0))
 
@@ -492,6 +493,7 @@ def make_payload(cfg) -> tuple[dict, EvalConfig]:
         "seed": ev.seed, "max_steps": ev.max_steps,
         "scene": _plain(cfg["scene"]), "controller": _plain(cfg["controller"]),
         "perception": _plain(cfg["perception"]), "render": render, "robot": _plain(cfg.get("robot")),
+        "disturb": _plain(cfg.get("disturb")) if cfg.get("disturb") is not None else {},
     }
     # controller.robust.temporal.smooth: auto → the keypoint filter unless the perception's keypoints are exact
     p = payload["perception"]

@@ -183,8 +183,9 @@ def test_closed_loop_yaml_holds_the_defaults_list_and_the_run_folder_only():
     d = _yaml(CONFIG_DIR / "closed_loop.yaml")
     assert set(d) == {"defaults", "out_dir", "hydra"}
     groups = {next(iter(e)) for e in d["defaults"] if isinstance(e, dict)}
-    assert groups == {"scene", "render", "robot", "controller", "perception", "light_control", "eval", "experiment"}
-    for group in ("scene", "render", "robot", "controller", "perception", "robust", "noise"):  # the dataclasses'
+    assert groups == {"scene", "render", "robot", "disturb", "controller", "perception", "light_control", "eval",
+                      "experiment"}
+    for group in ("scene", "render", "robot", "disturb", "controller", "perception", "robust", "noise"):  # dataclasses'
         assert not (CONFIG_DIR / group).exists(), group
 
 

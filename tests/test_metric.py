@@ -46,7 +46,7 @@ def _pose_above_target(scene: S.Scene, h: float) -> g.Pose:
 
 #: each refinement off (the metric controller as first published), so a test turns on the one it is about
 BARE = MetricConfig(tip_source="triangulate", offset_window=1, offset_arm=1, offset_rim_px=0.0, offset_freeze_px=0.0,
-                    max_ray_gap_mm=0.0, arrive_check_px=0.0)
+                    max_ray_gap_mm=0.0, arrive_check_px=0.0, trocar_source="mark")
 
 
 def _task(scene: S.Scene) -> TaskSpec:
@@ -348,7 +348,9 @@ def test_arrive_check_refuses_an_arrival_the_tips_image_contradicts():
     shift = 30.0 * obs.size / 512.0  # 60 px at 1024: the estimate says "arrived", the camera sees the tip elsewhere
     off = dataclasses.replace(obs, tip=(obs.tip[0] + shift, obs.tip[1]))
     assert decide(base, off, MetricMemory())[0].arrive  # off: the estimate alone decides
-    assert decide(dataclasses.replace(MetricConfig(), tip_source="kinematics"), off, MetricMemory())[0].abort  # default
+    # default (with the trocar from its mark: refitted from the tip's image, the estimate follows the image instead)
+    assert decide(dataclasses.replace(MetricConfig(), tip_source="kinematics", trocar_source="mark"), off,
+                  MetricMemory())[0].abort
     cmd, mem = decide(chk, off, MetricMemory())
     assert not cmd.arrive and "arrival refused" in cmd.abort and mem.phase == "lost"
     with pytest.raises(ControlConfigError, match="arrive_check_px"):
@@ -398,3 +400,38 @@ def test_the_shield_holds_metric_to_its_floor():
     cmd, m = shared.decide(obs, shared.init_memory(task))
     assert cmd.phase == "guard"
     assert after(cmd) == pytest.approx(0.3 - 0.5 * (0.3 - 0.05), abs=1e-3)
+
+
+def test_the_trocar_is_refitted_from_the_tips_image_and_the_joints():
+    """The trocar that puts the forward-kinematics tip on the camera ray through the tip's pixel is the true one; a
+    trocar mark 4 px off (512 px frame) misplaces the mark-derived trocar by mm in depth where the sphere is steep,
+    and one frame of the tip's image corrects it (``trocar_source: tip``)."""
+    from eyels.control.metric import trocar_from_tip
+
+    for k in _kind("retinal", 3):
+        scene = _scene(k)
+        obs = _obs_at(scene, scene.pose)
+        cfg = MetricConfig()
+        cam = g.Camera.fitting(int(obs.size), cfg.camera_z_mm, cfg.fov_fill, radius=cfg.eye_radius_mm)
+        np.testing.assert_allclose(trocar_from_tip(cam, obs.tip, obs.joints, cfg.eye_radius_mm), scene.rcm, atol=1e-6)
+        off = dataclasses.replace(obs, trocar=tuple(np.asarray(obs.trocar) + [4.0, -3.0]))
+        mark, _ = plan(MetricConfig(trocar_source="mark"), off, MetricMemory(retinal=True))
+        assert float(np.linalg.norm(np.asarray(mark.trocar) - scene.rcm)) > 0.05
+        tip, _ = plan(cfg, off, MetricMemory(retinal=True))
+        np.testing.assert_allclose(tip.trocar, scene.rcm, atol=1e-6)
+
+
+@pytest.mark.parametrize("k", [6, 23])
+def test_retinal_targets_with_hand_marks_2px_off_land_without_contact(k):
+    """Benchmark retinal episodes that touched the retina with the trocar taken from its mark 2 px off (the floor is
+    the sphere in the trocar's frame); the trocar refitted from the tip's image lands them at the standoff."""
+    from eyels.closed_loop import compose_config
+    from eyels.runner import make_payload, rerun_episode
+
+    base = ["eval=benchmark", "perception=oracle", "controller=metric", "perception.mark_error_px=2"]
+    payload, _ = make_payload(compose_config(base))
+    r = rerun_episode(payload, k, record=False)
+    assert r.kind == "retinal" and r.outcome == "success", r.reason
+    assert r.metrics["clearance"] == pytest.approx(0.10, abs=0.01)
+    payload, _ = make_payload(compose_config([*base, "controller.trocar_source=mark"]))
+    assert rerun_episode(payload, k, record=False).outcome == "contact"

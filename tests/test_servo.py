@@ -1088,3 +1088,44 @@ def test_a_stub_quality_left_on_a_frame_whose_shadow_tip_was_taken_away_is_no_st
 
     o = dataclasses.replace(_obs(shadow=None), shadow_quality=ShadowQuality.RIM)
     assert keeps_stub(CFG, o, True) and keeps_stub(CFG, o, False)
+
+
+def test_the_innovation_gate_holds_a_jump_its_jacobian_cannot_explain_and_follows_a_persistent_one():
+    """A keypoint is checked against its Jacobian's prediction from its last accepted frame: a move the Jacobian
+    explains passes, a one-frame 60 px jump does not, and ``innovation_frames`` jumps in a row start a new track."""
+    from eyels.control.servo.estimator import ServoMemory, _innovation_gate
+
+    B = np.array([[200.0, 0.0, 50.0], [0.0, 200.0, 30.0]])
+    v0, v1 = np.zeros(3), np.array([0.3, 0.0, -0.2])
+    sh0 = np.array([300.0, 300.0])
+    mem = ServoMemory(sh_ref=(tuple(sh0), tuple(v0)))
+    follows = sh0 + B @ v1 + 2.0
+    mem1, _, ok = _innovation_gate(CFG, mem, v1, np.zeros(2), follows, None, B, 0.0, 1024)
+    assert ok and mem1.sh_rej == 0 and mem1.sh_ref[0] == tuple(follows)
+    jumped = follows + np.array([60.0, 0.0])
+    m = mem
+    for i in range(CFG.innovation_frames):
+        m, tip_ok, ok = _innovation_gate(CFG, m, v1, np.zeros(2), jumped, None, B, 0.0, 1024)
+        assert tip_ok  # (no tip Jacobian yet: accepted)
+        assert ok == (i == CFG.innovation_frames - 1), i
+    assert m.sh_rej == 0 and m.sh_ref[0] == tuple(jumped)
+    # measured noise widens the gate: the same jump passes at σ = 20 px
+    _, _, ok = _innovation_gate(CFG, mem, v1, np.zeros(2), jumped, None, B, 20.0, 1024)
+    assert ok
+
+
+def test_an_outlier_shadow_tip_is_held_not_taken_as_a_light_ray_sample():
+    """A fault-campaign episode (oracle keypoints, each jumping 20–80 px for a frame with probability 0.059): with the
+    innovation gate off an outlier became a light-ray sample and the endgame descended onto the retina; the gate holds
+    it and the episode lands."""
+    from eyels.closed_loop import compose_config
+    from eyels.runner import make_payload, rerun_episode
+
+    base = ["perception=oracle", "controller=servo", "perception.outlier_prob=0.059", "eval.num_targets=50",
+            "eval.seed=191", "eval.benchmark=false"]
+    payload, _ = make_payload(compose_config(base))
+    r = rerun_episode(payload, 25, record=False)
+    assert r.outcome == "success", r.reason
+    assert r.metrics["min_clearance"] > 0.03
+    payload, _ = make_payload(compose_config([*base, "controller.innovation_px=1000", "controller.innovation_frac=10"]))
+    assert rerun_episode(payload, 25, record=False).outcome == "contact"

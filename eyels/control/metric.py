@@ -52,6 +52,7 @@ from eyels.control.shield import Safety
 from eyels.perception.observation import without_stub_shadow
 
 TIP_SOURCES = ("triangulate", "kinematics", "auto")
+TROCAR_SOURCES = ("mark", "tip")
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,9 @@ class MetricConfig:
     fov_fill: float = 0.95
     eye_radius_mm: float = g.EYE_RADIUS_MM
     tip_source: str = "auto"  # triangulate | kinematics | auto (retinal: kinematics, floating: triangulate)
+    trocar_source: str = "tip"  # mark: the trocar's hand mark | tip: refitted each frame from the tip image and joints
+    trocar_window: int = 15  # tip: the trocar is the median of the last this many frames' fits
+    trocar_gate_px: float = 64.0  # tip: a fit whose image lies farther than this from the mark: not taken (px at 1024)
     standoff_mm: float = 0.10
     max_step_mm: float = 0.5
     descent_frac: float = 0.5  # descend at most this fraction of the estimated clearance margin per frame
@@ -96,6 +100,12 @@ class MetricConfig:
         check(0.1 <= self.fov_fill <= 1.5, "controller.fov_fill", self.fov_fill, "[0.1, 1.5]")
         check(1.0 <= self.eye_radius_mm <= 30.0, "controller.eye_radius_mm", self.eye_radius_mm, "[1, 30] mm")
         check(self.tip_source in TIP_SOURCES, "controller.tip_source", self.tip_source, f"one of {TIP_SOURCES}")
+        check(self.trocar_source in TROCAR_SOURCES, "controller.trocar_source", self.trocar_source,
+              f"one of {TROCAR_SOURCES}")
+        check(isinstance(self.trocar_window, int) and 1 <= self.trocar_window <= 1000, "controller.trocar_window",
+              self.trocar_window, "an integer in [1, 1000] frames")
+        check(0.0 < self.trocar_gate_px <= 1024.0, "controller.trocar_gate_px", self.trocar_gate_px,
+              "(0, 1024] px at 1024")
         check(0.0 <= self.standoff_mm <= 2.0, "controller.standoff_mm", self.standoff_mm, "[0, 2] mm")
         check(0.01 <= self.max_step_mm <= 2.0, "controller.max_step_mm", self.max_step_mm, "[0.01, 2] mm")
         check(0.05 <= self.descent_frac <= 0.95, "controller.descent_frac", self.descent_frac, "[0.05, 0.95]")
@@ -155,6 +165,8 @@ class MetricMemory:
 
     camera: g.Camera | None = None
     trocar: tuple | None = None
+    trocar_mark: tuple | None = None  # the trocar's hand mark (px), the gate of the tip-image fits
+    trocar_fits: tuple = ()  # the last ``trocar_window`` trocar fits (mm) from the tip's image and the joints
     target: tuple | None = None
     retinal: bool = False
     offset: tuple = (0.0, 0.0, 0.0)  # triangulated tip − forward kinematics (mm)
@@ -184,7 +196,34 @@ def episode_constants(cfg: MetricConfig, obs: Observation, retinal: bool) -> Met
     if not (np.all(np.isfinite(trocar)) and np.all(np.isfinite(target))):
         raise ControlConfigError("metric: the trocar or target pixel does not back-project into the eye "
                                  f"(trocar {trocar}, target {target}); check the camera config")
-    return MetricMemory(camera=cam, trocar=tuple(trocar), target=tuple(target), retinal=retinal)
+    return MetricMemory(camera=cam, trocar=tuple(trocar), trocar_mark=tuple(float(x) for x in obs.trocar),
+                        target=tuple(target), retinal=retinal)
+
+
+def trocar_from_tip(camera: g.Camera, tip_px, joints, radius: float) -> np.ndarray:
+    """The trocar (mm) that puts the forward-kinematics tip on the camera ray through ``tip_px``: the near-side point
+    of the sphere on that ray shifted back by the tip's offset from the trocar. NaN if the ray misses."""
+    o, d = g.back_project(camera, np.asarray(tip_px, dtype=float))
+    o = o - rcm.tip_offset(tuple(joints))
+    t, _ = g.ray_sphere(o, d, radius)
+    return o + float(t) * d
+
+
+def refine_trocar(cfg: MetricConfig, obs: Observation, mem: MetricMemory) -> MetricMemory:
+    """The trocar refitted from this frame's tip image (``trocar_source: tip``): a hand mark a pixel off moves the
+    trocar's depth by mm where the sphere is steep (near the view's rim), and the retinal floor with it; the measured
+    tip pixel and the joints locate it on the sphere each frame. A fit whose image strays more than
+    ``trocar_gate_px`` from the mark (a misplaced tip) is not taken; the trocar is the median of the last fits."""
+    if cfg.trocar_source != "tip" or not obs.cannula_visible or obs.tip is None:
+        return mem
+    T = trocar_from_tip(mem.camera, obs.tip, obs.joints, cfg.eye_radius_mm)
+    if not np.all(np.isfinite(T)):
+        return mem
+    if float(np.linalg.norm(g.project(mem.camera, T) - np.asarray(mem.trocar_mark))) > \
+            scale_px(cfg.trocar_gate_px, obs.size):
+        return mem
+    fits = (mem.trocar_fits + (tuple(T),))[-cfg.trocar_window:]
+    return replace(mem, trocar_fits=fits, trocar=tuple(np.median(np.asarray(fits), axis=0)))
 
 
 def uses_kinematics(cfg: MetricConfig, retinal: bool) -> bool:
@@ -260,7 +299,7 @@ def plan(cfg: MetricConfig, obs: Observation, mem: MetricMemory):
         if n >= cfg.lost_patience:
             return mem, Command(abort=f"cannula not visible for {n} frames", phase="lost")
         return mem, Command(phase="hold")
-    mem = replace(mem, lost_frames=0)
+    mem = refine_trocar(cfg, obs, replace(mem, lost_frames=0))
     P, mem, fresh = tip_estimate(cfg, obs, mem)
     return replace(mem, last_tip=tuple(P)), (P, fresh)
 

@@ -189,6 +189,7 @@ class RobustMemory:
     light_moves: int = 0
     light_steps: int = 0
     room_tried: bool = False  # the first frame's walk for room was tried
+    marks: tuple | None = None  # the light tip's and target shadow's marks the core started from (px)
 
     def __getattr__(self, name):
         # the closed loop reads esp, h_flips, safety_steps, ... from the memory: the core's
@@ -223,8 +224,18 @@ class RobustController:
         mem = replace(mem, frames=mem.frames + 1)
         if mem.retract_left > 0 or mem.walk is not None or mem.pending is not None:  # a light move under way
             return self._light(obs, mem)
+        marks = (*map(float, obs.light_tip), *map(float, obs.target_shadow))
+        if mem.marks is not None and marks != mem.marks:
+            # the marks were taken again, not after a move of ours (the light probe moved): what the core learned
+            # of the light's geometry is void — it starts afresh
+            fresh = self.init_memory(mem.task)
+            return self._emit(replace(fresh, light_moves=mem.light_moves, light_steps=mem.light_steps,
+                                      rejections=mem.rejections, room_tried=True, marks=marks, frames=mem.frames,
+                                      shield=replace(mem.shield, k_local=None)), HOLD)
+        mem = replace(mem, marks=marks)
         if not obs.cannula_visible:
-            return self._hold(mem, "cannula rejected by the temporal gate" if "tip" in events else "cannula not visible")
+            return self._hold(mem, "cannula rejected by the temporal gate" if "tip" in events
+                              else "cannula not visible")
         mem = self._track(obs, mem)
         if mem.frames == 1 and cfg.light_control.mode == "auto" and core.moves_light and not mem.room_tried \
                 and not mem.light_moves:

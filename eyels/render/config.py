@@ -45,6 +45,7 @@ class RenderConfig:
     noise_sigma: float = 2.5  #: sensor noise std, grey levels (0..255)
     color_jitter: float = 0.04  #: per-channel gain std
     brightness_jitter: float = 0.06  #: overall gain std
+    gamma: float = 1.0  #: the sensor's response: output ∝ input^(1/gamma)
     # --- objects
     render_light_probe: bool = True
     glow_px: float = 18.0  #: radius of the light-probe tip's glow at 1024 px
@@ -78,6 +79,7 @@ class RenderConfig:
         _check(0.0 <= self.noise_sigma <= 50.0, "noise_sigma", self.noise_sigma, "[0, 50] grey levels")
         _check(0.0 <= self.color_jitter <= 0.5, "color_jitter", self.color_jitter, "[0, 0.5]")
         _check(0.0 <= self.brightness_jitter <= 0.5, "brightness_jitter", self.brightness_jitter, "[0, 0.5]")
+        _check(0.3 <= self.gamma <= 3.0, "gamma", self.gamma, "[0.3, 3]")
         _check(0.0 <= self.glow_px <= 200.0, "glow_px", self.glow_px, "[0, 200] px")
         _check(len(self.cannula_albedo) == 3 and all(0 <= c <= 1 for c in self.cannula_albedo), "cannula_albedo",
                list(self.cannula_albedo), "three values in [0, 1]")

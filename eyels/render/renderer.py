@@ -518,6 +518,8 @@ class Renderer:
         gain = float(1.0 + cfg.brightness_jitter * rng.standard_normal())
         cg = gain * (1.0 + cfg.color_jitter * rng.standard_normal(3))
         lut = np.clip(np.arange(256, dtype=np.float32)[:, None] * cg[None, :].astype(np.float32) + 0.5, 0, 255)
+        if cfg.gamma != 1.0:  # a camera's other response curve (appearance shift)
+            lut = np.clip(255.0 * (lut / 255.0) ** (1.0 / cfg.gamma) + 0.5, 0, 255)
         img = cv2.LUT(img, lut.astype(np.uint8).reshape(1, 256, 3))
         pos, neg, pad = self._noise_tiles(n)
         oy, ox = (int(v) for v in rng.integers(0, pad, 2))

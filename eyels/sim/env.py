@@ -40,6 +40,8 @@ from eyels.contracts import HandMarks, TargetKind, TaskSpec, View
 from eyels.render import Renderer, RenderConfig, render_config_from
 from eyels.scene import (BENCHMARK_SEED, LightProbe, Scene, SceneConfig, episode_rng, run_rng, sample_scene,
                          scene_config_from)
+from eyels.sim.disturb import (FRAME_FAULTS, DisturbConfig, EpisodeDisturbance, corrupt, disturb_config_from, draw,
+                               eye_shift_mm, shift_image)
 from eyels.sim.light_probe import aim_point, light_joints, moved_light
 from eyels.sim.marks import hand_marks
 from eyels.sim.robot import RobotConfig, SimRobot, robot_config_from
@@ -63,6 +65,7 @@ class EnvConfig:
     scene: SceneConfig = field(default_factory=SceneConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
+    disturb: DisturbConfig = field(default_factory=DisturbConfig)  # eye motion, light drift, corrupted frames
     max_steps: int | None = 1500  # truncation after this many steps (None: never; the closed loop keeps its own)
     mark_error_px: float = 0.0  # Gaussian error of every hand mark (px of the frame; a retinal target is one mark)
     light_margin_mm: float = 1.0  # the light probe's tip stays this far inside the eye (a step beyond is refused)
@@ -92,11 +95,12 @@ class EnvConfig:
         return self
 
 
-def env_config_from(scene=None, render=None, robot=None, **kw) -> EnvConfig:
-    """:class:`EnvConfig` from mappings (e.g. Hydra's ``cfg.scene``, ``cfg.render``, ``cfg.robot``) and settings."""
+def env_config_from(scene=None, render=None, robot=None, disturb=None, **kw) -> EnvConfig:
+    """:class:`EnvConfig` from mappings (e.g. Hydra's ``cfg.scene``, ``cfg.render``, ``cfg.robot``, ``cfg.disturb``)
+    and settings."""
     return EnvConfig(scene=scene if isinstance(scene, SceneConfig) else scene_config_from(scene or {}),
                      render=render_config_from(render), robot=robot if isinstance(robot, RobotConfig)
-                     else robot_config_from(robot), **kw).validate()
+                     else robot_config_from(robot), disturb=disturb_config_from(disturb), **kw).validate()
 
 
 def _pose_tuple(p: g.Pose) -> tuple[float, float, float]:
@@ -121,10 +125,11 @@ class EyeEnv(gym.Env):
     def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None, **settings):
         cfg = config if config is not None else EnvConfig()
         if settings:  # gymnasium.make("EyeLS/Landing-v0", light_probe=True, scene={"image_size": 256}, ...)
-            sub = {k: settings.pop(k) for k in ("scene", "render", "robot") if k in settings}
+            sub = {k: settings.pop(k) for k in ("scene", "render", "robot", "disturb") if k in settings}
             parts = env_config_from(sub.get("scene", cfg.scene), sub.get("render", cfg.render),
-                                    sub.get("robot", cfg.robot))
-            cfg = replace(cfg, scene=parts.scene, render=parts.render, robot=parts.robot, **settings)
+                                    sub.get("robot", cfg.robot), sub.get("disturb", cfg.disturb))
+            cfg = replace(cfg, scene=parts.scene, render=parts.render, robot=parts.robot, disturb=parts.disturb,
+                          **settings)
         self.cfg = cfg.validate()
         if render_mode not in (None, "rgb_array"):
             raise EnvConfigError(f"render_mode = {render_mode!r}: allowed None or 'rgb_array'")
@@ -144,6 +149,9 @@ class EyeEnv(gym.Env):
         self._episode = -1
         self._scene: Scene | None = None
         self._frame = None
+        self._last_image = None
+        self._dist = EpisodeDisturbance()
+        self._drng = None
         self._done = True
 
     # ------------------------------------------------------------------ episode
@@ -181,7 +189,12 @@ class EyeEnv(gym.Env):
                                  f"is {self.cfg.scene.image_size} px (scene.image_size)")
         self._rng = run_rng(base, k)
         self._scene = scene
+        if self.cfg.disturb.active:  # (its own stream: the run's noise is the same with it on or off)
+            self._drng = np.random.default_rng([int(base), int(k), 0xD157])
+            self._dist = draw(self.cfg.disturb, self._drng)
+        self._last_image = None
         self._robot = SimRobot.from_config(self.cfg.robot, scene.rcm, scene.pose, self._rng)
+        self._steps = 0
         self._set_marks()
         t = scene.target.xyz
         self._goal = (t[0], t[1], t[2] + (self.cfg.standoff_mm if scene.target.kind == "retinal" else 0.0))
@@ -221,6 +234,8 @@ class EyeEnv(gym.Env):
         if self.cfg.light_probe and any(v != 0.0 for v in clipped[3:]):
             info["light_refused"] = not self.move_light(*clipped[3:])
         self._steps += 1
+        if self.cfg.disturb.active:
+            self._disturb_light()
         d_goal = self._goal_distance()
         reward = self._d_goal - d_goal
         self._d_goal = d_goal
@@ -287,6 +302,32 @@ class EyeEnv(gym.Env):
         self.set_light(new)
         return True
 
+    def _disturb_light(self) -> None:
+        """The light probe's unseen drift this step, and its one move by an assistant (readings and marks follow)."""
+        d, ep, sc = self.cfg.disturb, self._dist, self._scene
+        if d.light_drift_deg > 0.0:
+            pose = g.step_pose(light_joints(sc.light), 0.0, d.light_drift_deg * ep.light_dir[1],
+                               d.light_drift_deg * ep.light_dir[0])
+            new = moved_light(sc.light, pose, aim_point(sc.light, sc.eye_radius))
+            if float(np.linalg.norm(new.position)) <= sc.eye_radius - self.cfg.light_margin_mm:
+                self._scene = replace(sc, light=new).validated()  # (marks and readings stale: unseen)
+        if d.light_jump_deg > 0.0 and self._steps == ep.jump_step:
+            a, p = d.light_jump_deg * ep.light_dir[0], d.light_jump_deg * ep.light_dir[1]
+            if not self.move_light(0.0, a, p):
+                self.move_light(0.0, -a, -p)
+            self._light_steps -= 1  # (not the controller's move)
+
+    @property
+    def eye_shift_px(self) -> tuple[float, float]:
+        """The image shift (px, col and row) of the eye's motion now; (0, 0) without eye motion."""
+        d = self.cfg.disturb
+        if self._scene is None or (d.eye_amp_mm <= 0.0 and d.eye_jump_mm <= 0.0):
+            return (0.0, 0.0)
+        x, y = eye_shift_mm(d, self._dist, self._steps)
+        cam = self._scene.camera
+        k = float(cam.focal_px) / float(cam.z_mm)
+        return (k * x, -k * y)
+
     def set_light(self, light: LightProbe) -> None:
         """Place the light probe (privileged: the light-placement oracle) and take the marks again."""
         self._scene = replace(self._scene, light=light).validated()
@@ -318,7 +359,11 @@ class EyeEnv(gym.Env):
     def _render_frame(self):
         if self._renderer is None:
             self._renderer = Renderer(self.cfg.render)
-        return self._renderer.render(self.truth(), self._rng)
+        frame = self._renderer.render(self.truth(), self._rng)
+        dx, dy = self.eye_shift_px
+        if dx or dy:
+            frame = replace(frame, image=shift_image(frame.image, dx, dy), mask=shift_image(frame.mask, dx, dy, True))
+        return frame
 
     def _observe(self) -> dict:
         self._frame = None
@@ -328,12 +373,21 @@ class EyeEnv(gym.Env):
                "marks": {k: getattr(m, k).copy() for k in MARKS}}
         if self.cfg.frames:
             self._frame = self._render_frame()
-            obs["frame"] = self._frame.image.copy()
+            img = self._frame.image.copy()
+            if self.cfg.disturb.frame_fault_prob > 0.0 and self._drng.random() < self.cfg.disturb.frame_fault_prob:
+                img = corrupt(img, FRAME_FAULTS[int(self._drng.integers(len(FRAME_FAULTS)))], self._last_image)
+            self._last_image = self._frame.image
+            obs["frame"] = img
         return obs
 
     def _set_marks(self) -> None:
         self._marks = hand_marks(self._scene, self._rng if self.cfg.mark_error_px > 0 else None,
                                  self.cfg.mark_error_px)
+        dx, dy = self.eye_shift_px
+        if dx or dy:  # marked on the frame as it is now: where the eye's motion has put the points
+            m = self._marks
+            self._marks = HandMarks(*(None if getattr(m, k) is None else getattr(m, k) + np.array([dx, dy])
+                                      for k in MARKS))
         self._light_joints = np.array(_pose_tuple(light_joints(self._scene.light)), dtype=np.float64)
 
     def _goal_distance(self) -> float:

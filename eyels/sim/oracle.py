@@ -99,6 +99,7 @@ class OraclePerception:
         self.cannula_radius_mm = float(cfg.cannula_radius_mm)
         self._env = None
         self._scene_key = None
+        self._shift = (0.0, 0.0)  # the eye's image motion (px; the env's eye_shift_px)
 
     def bind(self, env) -> None:
         """Read the truth of ``env`` (an :class:`~eyels.sim.env.EyeEnv`) from now on."""
@@ -129,11 +130,12 @@ class OraclePerception:
     def _project(self, p) -> tuple[float, float]:
         zc, f, c, _ = self._cam
         depth = zc - p[2]
-        return c + f * p[0] / depth, c - f * p[1] / depth
+        return c + f * p[0] / depth + self._shift[0], c - f * p[1] / depth + self._shift[1]
 
     def observe(self, frame, joints, marks: HandMarks) -> Observation:
         """The Observation at the environment's current cannula pose (``frame`` is not read)."""
         scene = self._env.truth()
+        self._shift = getattr(self._env, "eye_shift_px", (0.0, 0.0))
         k = self._scene_key
         if k is None or not (scene.camera is k[0] and scene.light is k[1] and scene.rcm is k[2]
                              and scene.target is k[3]):

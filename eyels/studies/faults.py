@@ -9,10 +9,12 @@ closed loop's config plus that fault's overrides. Every other ``key=value`` is a
 ``contact``, ``lost`` and ``min_clearance_mm`` (the smallest tip clearance at any step of any episode) — and
 ``faults.md``; finished blocks are kept in ``out_dir/blocks/`` so a killed campaign resumes.
 
-The catalogue (:data:`CATALOGUE`) holds the faults the simulator and the perception wrappers model today: hand-mark
-error, keypoint noise, dropouts, direction noise, keypoint outliers (a keypoint jumping 20–80 px for a frame), the
-perception raising mid-episode, robot latency, actuation noise, backlash, a joint stalling for k steps, and several at
-once. Not modelled yet: frame corruption, eye motion, light-probe drift, appearance shift.
+The catalogue (:data:`CATALOGUE`): hand-mark error, keypoint noise, dropouts, direction noise, keypoint outliers (a
+keypoint jumping 20–80 px for a frame), the perception raising mid-episode, robot latency, actuation noise, backlash, a
+joint stalling for k steps, eye motion (a 0.05 mm sway at 0.2–0.3 Hz; a 0.3 mm jump), the light probe drifting unseen
+or moved once (:mod:`eyels.sim.disturb`), corrupted frames and an appearance shift (gamma, colour, exposure), and
+several at once. The last two act on frames: with the oracle perception (which reads none) they change nothing, so an
+oracle campaign leaves them out (``faults=``).
 """
 
 from __future__ import annotations
@@ -49,6 +51,13 @@ CATALOGUE: dict[str, Callable[[np.random.Generator], dict]] = {
     "outliers": lambda r: {"perception.outlier_prob": _u(r, 0.0, 0.1)},
     "perception_failure": lambda r: {"perception.fail_prob": _u(r, 0.0, 0.02)},
     "joint_stall": lambda r: {"robot.stall_prob": _u(r, 0.0, 0.05), "robot.stall_frames": int(r.integers(1, 11))},
+    "eye_motion": lambda r: {"disturb.eye_amp_mm": 0.05, "disturb.eye_freq_hz": _u(r, 0.2, 0.3)},
+    "eye_jump": lambda r: {"disturb.eye_jump_mm": 0.3},
+    "light_drift": lambda r: {"disturb.light_drift_deg": _u(r, 0.0, 0.05)},
+    "light_moved": lambda r: {"disturb.light_jump_deg": _u(r, 2.0, 15.0)},
+    "frame_corruption": lambda r: {"disturb.frame_fault_prob": _u(r, 0.0, 0.1)},
+    "appearance_shift": lambda r: {"render.gamma": _u(r, 0.7, 1.4), "render.color_jitter": _u(r, 0.04, 0.15),
+                                   "render.brightness_jitter": _u(r, 0.06, 0.2), "render.light_gain": _u(r, 1.0, 1.6)},
     "combined": lambda r: {"perception.mark_error_px": _u(r, 0.0, 2.0), "perception.noise_px": _u(r, 0.0, 1.5),
                            "perception.drop_prob": _u(r, 0.0, 0.1), "robot.latency_frames": int(r.integers(0, 2)),
                            "robot.noise_frac": _u(r, 0.0, 0.1)},

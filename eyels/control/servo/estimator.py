@@ -38,6 +38,11 @@ class ServoMemory:
     probes_b_issued: int = 0
     prev: tuple | None = None  # the last frame's (tip px, shadow px or None, v mm, joints)
     prev_dv: tuple | None = None  # the joint steps (Δr, Δpolar, Δazimuth) commanded then
+    tip_ref: tuple | None = None  # the last accepted (tip px, v mm): the innovation gate's reference ...
+    sh_ref: tuple | None = None  # ... and the shadow tip's
+    tip_rej: int = 0  # frames in a row the gate rejected the tip ...
+    sh_rej: int = 0  # ... and the shadow tip
+    eye: tuple = (0.0, 0.0)  # the eye's measured image motion since the marks were taken (px): added to the marks
     samples: tuple = ()
     shadow_seen: bool = False
     near_end: bool = False  # the last visible frame was on the light ray close to the target
@@ -181,8 +186,16 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
             return replace(mem, waits=mem.waits + 1, lost_frames=0, wait_ref=joints), Command(phase="wait")
     if moved and mem.latency is None:
         mem = replace(mem, latency=mem.waits)
-    mem = replace(mem, waits=0, wait_ref=None, lost_frames=0,
-                  shadow_gone=0 if sh_raw is not None else mem.shadow_gone + 1)
+    mem = replace(mem, waits=0, wait_ref=None, lost_frames=0)
+    mem, tip_ok, sh_ok = _innovation_gate(cfg, mem, v, tip_raw, sh_raw, mat(mem.A), mat(mem.B), mem.sigma, obs.size)
+    if not tip_ok:  # a tip that jumped off its track: no measurement this frame, no motion
+        return mem, Command(phase="wait")
+    if not sh_ok:
+        sh_raw = None  # a shadow tip off its track: a dropout this frame
+    eye = np.asarray(mem.eye, dtype=float)
+    tip_raw = tip_raw - eye
+    sh_raw = None if sh_raw is None else sh_raw - eye
+    mem = replace(mem, shadow_gone=0 if sh_raw is not None else mem.shadow_gone + 1)
     # keypoint noise: the tip's projective model gives σ (0 for exact keypoints), a denoised tip and A
     mem = replace(mem, tip_samples=_appended(mem.tip_samples, v, tip_raw, cfg.max_tip_samples))
     S = np.array(mem.tip_samples)
@@ -227,6 +240,39 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
     A, B, mem = _probed(mem, A, B)
     return _features(cfg, obs, mem, joints, v, tip_raw, sh_raw, tip, sh, A, B, fit_tip if model_ok else None,
                      sigma, se_tip, se_sh, act, noisy, careful)
+
+
+def _innovation_gate(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw, A, B, sigma: float, size: int):
+    """(memory, tip accepted, shadow accepted): each keypoint against its Jacobian's prediction from its last accepted
+    frame, within ``innovation_px`` + ``innovation_frac`` × the predicted motion + ``noise_sigmas``·√2·σ (px). A
+    one-frame jump (a segmenter's blob, a glint) must not become a light-ray sample; ``innovation_frames`` rejections
+    in a row start a new track. The tip is rigid on measured joints: a jump of the tip that its shadow shares, or that
+    persists, is the eye moving under the microscope — added to ``mem.eye``, which every keypoint is then taken back by
+    (keypoints in the frame of the marks, which the eye's motion left behind). No Jacobian yet: accepted. The
+    references are in that frame."""
+    def residual(z, J, ref):
+        if z is None or J is None or ref is None:
+            return None, 0.0
+        dz = J @ (v - np.asarray(ref[1]))
+        return z - np.asarray(ref[0]) - dz, scale_px(cfg.innovation_px, size) + cfg.innovation_frac * float(
+            np.linalg.norm(dz)) + cfg.noise_sigmas * math.sqrt(2.0) * sigma
+
+    eye = np.asarray(mem.eye, dtype=float)
+    r_t, g_t = residual(tip_raw - eye, A, mem.tip_ref)
+    r_s, g_s = residual(None if sh_raw is None else sh_raw - eye, B, mem.sh_ref)
+    tip_ok = r_t is None or float(np.linalg.norm(r_t)) <= g_t
+    sh_ok = r_s is None or float(np.linalg.norm(r_s - (0.0 if tip_ok else r_t))) <= g_s
+    if not tip_ok and (r_s is not None and sh_ok or mem.tip_rej + 1 >= cfg.innovation_frames):
+        eye, tip_ok = eye + r_t, True  # the shadow moved with it, or it persists: the eye moved
+    elif not sh_ok and mem.sh_rej + 1 >= cfg.innovation_frames:
+        sh_ok = True  # a new track of the shadow
+    if not tip_ok:
+        sh_ok = False  # (no frame without its tip)
+    ref = lambda z, ok, old: old if z is None or not ok else (tuple(map(float, z - eye)), tuple(map(float, v)))
+    mem = replace(mem, tip_ref=ref(tip_raw, tip_ok, mem.tip_ref), tip_rej=0 if tip_ok else mem.tip_rej + 1,
+                  sh_ref=ref(sh_raw, sh_ok, mem.sh_ref),
+                  sh_rej=0 if sh_ok or sh_raw is None else mem.sh_rej + 1, eye=tuple(map(float, eye)))
+    return mem, tip_ok, sh_ok
 
 
 def _probed(mem: ServoMemory, A, B):
