@@ -18,12 +18,17 @@ from omegaconf import DictConfig
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 import eyels.configs  # noqa: E402,F401  (registers the scene/ and render/ defaults)
+from eyels.outdir import OutputFolderError  # noqa: E402
 from eyels.train.dataset import generate  # noqa: E402
 
 
 @hydra.main(config_path="../configs", config_name="generate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    out = generate(cfg)
+    try:
+        out = generate(cfg)
+    except (ValueError, OutputFolderError) as e:  # a bad setting or folder: named, not a traceback
+        print(f"[generate] error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     print(f"dataset: {out}")
 
 

@@ -11,6 +11,7 @@ episode alone, ``eval.scenes_file=<episodes.jsonl>`` reruns from the recorded sc
 
 from __future__ import annotations
 
+import shutil
 import sys
 from pathlib import Path
 
@@ -31,6 +32,7 @@ from eyels.render import RenderError
 from eyels.outdir import OutputFolderError, claim
 from eyels.runner import ClosedLoopConfigError, make_payload, rerun_episode, run_config
 from eyels.scene import BENCHMARK_SIZE, SceneError
+from eyels.sim.disturb import DisturbConfigError
 from eyels.sim.env import EnvConfigError
 from eyels.sim.oracle import OraclePerceptionError
 from eyels.sim.robot import RobotConfigError
@@ -39,7 +41,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 #: the errors of a bad setting (each names its key and the allowed values): reported in one line
 CONFIG_ERRORS = (ClosedLoopConfigError, ControlConfigError, SceneError, RenderError, EnvConfigError, RobotConfigError,
                  OraclePerceptionError, LearnedPerceptionError, NoisyPerceptionError, TemporalConfigError,
-                 SegmenterError, LightControlConfigError)
+                 SegmenterError, LightControlConfigError, DisturbConfigError)
 
 
 def run(cfg, out_dir: str | Path | None = None) -> dict:
@@ -90,6 +92,18 @@ def compose_config(overrides: list[str] | tuple[str, ...] = ()):
         return compose(config_name="closed_loop", overrides=list(overrides))
 
 
+def drop_hydra_folder(folder: Path) -> bool:
+    """Remove Hydra's run folder when ``out_dir`` took the outputs: it then holds nothing but Hydra's own ``.hydra/``
+    (the config, also in ``summary.json``) and an empty log. Anything else in it stays. True if removed."""
+    if not folder.is_dir():
+        return False
+    for p in folder.iterdir():
+        if not (p.name == ".hydra" and p.is_dir() or p.suffix == ".log" and p.is_file() and p.stat().st_size == 0):
+            return False
+    shutil.rmtree(folder, ignore_errors=True)
+    return True
+
+
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="closed_loop")
 def main(cfg) -> float | None:
     hc = HydraConfig.get()
@@ -101,6 +115,8 @@ def main(cfg) -> float | None:
     except (*CONFIG_ERRORS, OutputFolderError) as e:  # a bad setting: its name and the fix, not a traceback
         print(f"[closed_loop] error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+    if cfg.get("out_dir"):
+        drop_hydra_folder(Path(hc.runtime.output_dir))
     a = s["all"]
     print(f"[closed_loop] {a['n']} episodes: success {a['success']}, stuck {a['stuck']}, "
           f"contact {a['contact']}, lost {a['lost']}; wall {s['wall_s']:.1f} s; outputs in {out_dir}")

@@ -3,8 +3,8 @@
 A run writes each chunk's (results row, scene record) pairs as soon as the chunk finishes, atomically.
 Run again with the same ``out_dir`` — after a kill, or with a larger ``eval.num_targets`` — and only the
 episodes not on disk are run. The run key covers everything an episode's result depends on: the
-payload (seed, step budget, scene, controller, perception, render, robot and recorded scenes), the
-bytes of the ``eyels`` source files and of any perception checkpoint. A change to any of them is
+payload (seed, step budget, scene, controller, perception, render, robot, disturbances and recorded scenes), the
+bytes of the ``eyels`` source files, of any perception checkpoint and of a fundus photograph (``render.texture_path``). A change to any of them is
 another key, so stale episodes are never reused; they stay in their own folder until deleted.
 """
 
@@ -41,12 +41,21 @@ def _file_digest(perception: dict, ckpt) -> str | None:
     return hashlib.sha1(path.read_bytes()).hexdigest() if path.is_file() else None
 
 
+def content_digest(path) -> str | None:
+    """sha1 (hex) of a file's bytes; None if it is missing."""
+    p = Path(str(path)).expanduser()
+    return hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else None
+
+
 def run_key(payload: dict) -> str:
     """16 hex digits naming what determines every episode's result (payload, code, checkpoint)."""
     perception = dict(payload.get("perception") or {})
     spec = {"payload": payload, "code": _code_digest(), "checkpoint": checkpoint_digest(perception)}
     if perception.get("zoom") and perception.get("zoom_checkpoint"):
         spec["zoom_checkpoint"] = _file_digest(perception, perception["zoom_checkpoint"])
+    tex = (payload.get("render") or {}).get("texture_path")
+    if tex:  # a photograph replaced under the same name is another fundus
+        spec["texture"] = content_digest(tex)
     return hashlib.sha1(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

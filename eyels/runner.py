@@ -41,6 +41,7 @@ from eyels.scene import BENCHMARK_SEED, BENCHMARK_SIZE, Scene, episode_rng, run_
 from eyels.sim.env import EyeEnv, env_config_from
 from eyels.sim.robot import robot_config_from
 from eyels.sim.scoring import tip_clearance_f
+from eyels.workers import exit_with_parent
 
 #: results.csv columns, in order (the metrics of docs/ARCHITECTURE.md first, then diagnostics)
 RESULT_COLUMNS = (
@@ -445,6 +446,11 @@ def _run_chunk(payload: dict, indices: list[int]) -> list[tuple[dict, dict]]:
     return out
 
 
+def _run_chunk_in_worker(payload: dict, indices: list[int]) -> list[tuple[dict, dict]]:
+    exit_with_parent()
+    return _run_chunk(payload, indices)
+
+
 def rerun_episode(payload: dict, k: int, record: bool = True) -> EpisodeResult:
     """Rerun episode ``k`` of a run (same scene, same noise) in this process, optionally recorded."""
     return _Worker(payload).run(k, record)
@@ -478,22 +484,27 @@ def run_episodes(payload: dict, indices: list[int], n_jobs: int = 1, chunk_size:
             finished(_run_chunk(payload, c))
     elif chunks:
         par = Parallel(n_jobs=n_jobs, backend="loky", return_as="generator_unordered")
-        for res in par(delayed(_run_chunk)(payload, c) for c in chunks):
+        for res in par(delayed(_run_chunk_in_worker)(payload, c) for c in chunks):
             finished(res)
     bar.close()
     pairs.sort(key=lambda p: p[0]["episode"])
     return [p[0] for p in pairs], [p[1] for p in pairs]
 
 
+#: the closed loop's config groups and settings at the top level (``hydra`` is Hydra's own)
+ROOT_KEYS = frozenset({"out_dir", "scene", "render", "robot", "disturb", "controller", "perception", "eval", "hydra"})
+
+
 def make_payload(cfg) -> tuple[dict, EvalConfig]:
     """The picklable description of a run that every worker rebuilds its components from."""
+    if set(cfg) - ROOT_KEYS:
+        raise ClosedLoopConfigError(f"unknown top-level config key(s) {sorted(set(cfg) - ROOT_KEYS)}; allowed: "
+                                    f"{sorted(ROOT_KEYS)} (a setting belongs to its group, e.g. eval.seed=3)")
     ev = eval_config_from(_plain(cfg["eval"]))
-    render = _plain(cfg.get("render")) if cfg.get("render") is not None else {}
     payload = {
-        "seed": ev.seed, "max_steps": ev.max_steps,
-        "scene": _plain(cfg["scene"]), "controller": _plain(cfg["controller"]),
-        "perception": _plain(cfg["perception"]), "render": render, "robot": _plain(cfg.get("robot")),
-        "disturb": _plain(cfg.get("disturb")) if cfg.get("disturb") is not None else {},
+        "seed": ev.seed, "max_steps": ev.max_steps, "scene": _plain(cfg["scene"]),
+        "controller": _plain(cfg["controller"]), "perception": _plain(cfg["perception"]),
+        "render": _plain(cfg.get("render")), "robot": _plain(cfg.get("robot")), "disturb": _plain(cfg.get("disturb")),
     }
     # controller.robust.temporal.smooth: auto → the keypoint filter unless the perception's keypoints are exact
     p = payload["perception"]
@@ -566,7 +577,7 @@ def run_config(cfg, out_dir: str | Path | None = None, prepared: tuple[dict, Eva
         "total_steps": total_steps, "resumed_episodes": len(resumed),
         "n_jobs": ev.n_jobs, "seed": ev.seed, "benchmark": ev.benchmark, "max_steps": ev.max_steps,
         "controller": payload["controller"], "perception": payload["perception"], "robot": payload["robot"],
-        "scene": payload["scene"],
+        "scene": payload["scene"], "render": payload.get("render"), "disturb": payload.get("disturb"),
     })
     return RunResult(summary, rows, scenes, payload, ev)
 

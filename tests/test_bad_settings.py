@@ -29,6 +29,11 @@ ROOT = Path(__file__).resolve().parents[1]
     ("eval.gif_episode=99", "eval.gif_episode"),
     ("eval.gif_episode=-1", "eval.gif_episode"),
     ("controller.shield.max_step_mm=0", "controller.shield.max_step_mm"),
+    ("+made_up=1", "made_up"),
+    ("controller.innovation_px=nan", "controller.innovation_px"),
+    ("disturb.eye_amp_mm=-1", "disturb.eye_amp_mm"),
+    ("disturb.frame_fault_prob=nan", "disturb.frame_fault_prob"),
+    ("render.gamma=0", "render.gamma"),
 ])
 def test_a_bad_number_fails_by_name_before_any_episode(override, key):
     cfg = compose_config(["controller=servo", "perception=oracle", "eval.num_targets=2", override])

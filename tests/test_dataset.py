@@ -168,6 +168,9 @@ def test_cli_entry_point(tmp_path):
                        timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert len(ds.load_meta(out)) == 3 and (out / "coco.json").is_file()
+    bad = subprocess.run([sys.executable, str(ROOT / "data_gen" / "generate.py"), "num_frames=abc",
+                          f"out_dir={tmp_path / 'bad'}"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "num_frames" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_texture_pool(tmp_path):
@@ -175,3 +178,34 @@ def test_texture_pool(tmp_path):
     ds.generate(_cfg(out, n=4, seed=1, extra=("num_textures=2",)))
     seeds = [r["texture_seed"] for r in ds.load_meta(out)]
     assert seeds[0] == seeds[2] and seeds[1] == seeds[3] and seeds[0] != seeds[1]
+
+
+def test_a_folder_that_is_not_a_dataset_is_refused_and_a_users_files_survive(tmp_path):
+    """generate writes into an empty folder or one of its own datasets: a folder with other files is refused before
+    anything is touched; in its own dataset, ``overwrite=true`` deletes frames only and the start-up clean-up only
+    its own temporaries (a ``.gitkeep`` stays)."""
+    foreign = tmp_path / "mine"
+    (foreign / "images").mkdir(parents=True)
+    (foreign / "images" / ".gitkeep").write_text("")
+    (foreign / "notes.md").write_text("my notes")
+    with pytest.raises(SceneError, match="holds no EyeLS dataset"):
+        ds.generate(_cfg(foreign, n=2))
+    assert (foreign / "images" / ".gitkeep").exists() and not (foreign / "manifest.json").exists()
+    out = tmp_path / "d"
+    ds.generate(_cfg(out, n=2, seed=1))
+    (out / "images" / ".gitkeep").write_text("")
+    (out / "masks" / "my_mask_notes.txt").write_text("mine")
+    ds.generate(_cfg(out, n=2, seed=2, extra=["overwrite=true"]))
+    assert (out / "images" / ".gitkeep").exists() and (out / "masks" / "my_mask_notes.txt").exists()
+    assert len(ds.load_meta(out)) == 2
+
+
+def test_a_second_generator_on_the_same_folder_is_refused(tmp_path):
+    from eyels.outdir import OutputFolderError, folder_lock
+
+    out = tmp_path / "d"
+    out.mkdir()
+    with folder_lock(out):
+        (out / ".lock").write_text("1")  # pid 1: a live process holds it
+        with pytest.raises(OutputFolderError, match="in use"):
+            ds.generate(_cfg(out, n=2))

@@ -65,3 +65,24 @@ def test_parity_shipped_checkpoint():
     buf = io.BytesIO()
     export_onnx(m, int(blob["input_size"]), buf)
     assert max_logit_diff(m, buf.getvalue(), int(blob["input_size"]), n=1) <= 1e-4
+
+
+def test_a_cached_onnx_file_is_reused_only_for_the_same_checkpoint_content(tmp_path):
+    """Another checkpoint saved to the same path (an mtime older than the cache's, as after a copy that keeps times)
+    is another net: its ONNX is exported again, never the old one run under the new name."""
+    import os
+
+    _ckpt(tmp_path / "s.pt")
+    img = (np.random.default_rng(3).random((64, 64, 3)) * 255).astype(np.uint8)
+    a = Segmenter(tmp_path / "s.pt", backend="onnx", threads=1, onnx_path=tmp_path / "s.onnx", frame_size=64)
+    first = (tmp_path / "s.onnx").read_bytes()
+    torch.manual_seed(7)
+    cfg = {"name": "unet", "channels": [8, 16, 24], "unshuffle": 4, "enc_convs": 1, "dec_convs": 1, "head": "shuffle"}
+    save_checkpoint(tmp_path / "s.pt", build_model(**cfg), cfg, 64)
+    t = (tmp_path / "s.onnx").stat().st_mtime
+    os.utime(tmp_path / "s.pt", (t - 100, t - 100))  # the old rule (cache newer than the checkpoint) reused it
+    b = Segmenter(tmp_path / "s.pt", backend="onnx", threads=1, onnx_path=tmp_path / "s.onnx", frame_size=64)
+    assert (tmp_path / "s.onnx").read_bytes() != first
+    bt = Segmenter(tmp_path / "s.pt", backend="torch", threads=1)
+    assert np.max(np.abs(b.logits(img) - bt.logits(img))) <= 1e-4
+    assert np.max(np.abs(b.logits(img) - a.logits(img))) > 1e-3

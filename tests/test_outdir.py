@@ -62,3 +62,81 @@ def test_each_job_of_a_sweep_writes_its_own_folder(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert (tmp_path / "sweep" / "0" / "results.csv").is_file() and (tmp_path / "sweep" / "1" / "results.csv").is_file()
     assert not (tmp_path / "sweep" / "results.csv").exists()
+
+
+def test_a_killed_runs_half_written_temporaries_are_removed_and_nothing_else(tmp_path):
+    """A run killed while writing (a GIF, a chunk of the resume store) leaves atomic_path's temporary beside the
+    file; the next run that owns the folder deletes it, and keeps a user's own dotfiles."""
+    out = tmp_path / "o"
+    (out / "resume" / "k").mkdir(parents=True)
+    stale = [out / ".episode_0.gif.ab12cd_9.gif", out / "resume" / "k" / ".chunk-0-7-8.json.zz99yy00.json"]
+    for p in stale:
+        p.write_bytes(b"half")
+    keep = [out / ".gitkeep", out / ".notes.txt"]
+    for p in keep:
+        p.write_text("mine")
+    with claim(out) as written:
+        written.append("x.txt")
+        (out / "x.txt").write_text("1")
+    assert not any(p.exists() for p in stale)
+    assert all(p.exists() for p in keep)
+
+
+def test_a_run_with_out_dir_leaves_no_empty_hydra_folder(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "eyels.closed_loop", "perception=oracle", "eval.num_targets=1",
+                        "eval.plots=false", "eval.gif=false", "eval.progress=false", f"out_dir={tmp_path / 'o'}",
+                        f"hydra.run.dir={tmp_path / 'h'}"], cwd=ROOT, env=ENV, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "o" / "results.csv").is_file()
+    assert not (tmp_path / "h").exists()
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d.name))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
+def test_a_killed_runs_workers_do_not_outlive_it(tmp_path):
+    """kill -9 of a parallel run: its worker processes exit (they watch their parent) instead of running on."""
+    import signal
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "eyels.closed_loop", "perception=oracle", "controller=servo",
+                          "eval.num_targets=400", "eval.n_jobs=2", "eval.chunk_size=4", "eval.plots=false",
+                          "eval.gif=false", "eval.progress=false", f"out_dir={tmp_path / 'o'}",
+                          f"hydra.run.dir={tmp_path / 'h'}"], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    try:
+        workers = []
+        for _ in range(600):  # until the workers have taken a chunk (a store chunk is on disk)
+            workers = [c for c in _children(p.pid) if _alive(c)]
+            if len(workers) >= 2 and list((tmp_path / "o").glob("resume/*/chunk-*.json")):
+                break
+            time.sleep(0.2)
+        assert len(workers) >= 2, "the run did not start its workers"
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        for _ in range(300):
+            if not any(_alive(w) for w in workers):
+                break
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers)
+    finally:
+        if p.poll() is None:
+            p.kill()

@@ -242,3 +242,20 @@ def test_init_starts_from_a_checkpoints_weights_and_refuses_another_model(tmp_pa
     assert not torch.allclose(w0[conv], load_checkpoint(tmp_path / "fresh.pt")["state_dict"][conv], atol=1e-6)
     with pytest.raises(ValueError, match=r"train.init = .* holds model .* but the config asks for"):
         train_segmenter(_cfg(tmp_path, "model=unet", f"train.init={first / 'seg.pt'}"), tmp_path / "r")
+
+
+def test_resume_drops_log_rows_past_the_saved_state_and_refuses_a_damaged_one(tmp_path):
+    """A run killed after logging past its last save would log those steps again on resume: the rows after the saved
+    step are dropped first. A truncated ``last.pt`` is an error naming it and the fix, not a traceback."""
+    from eyels.train.seg_train import TrainResumeError
+
+    out = tmp_path / "run"
+    train_segmenter(_cfg(tmp_path, "train.steps=6", "train.max_minutes=0", "train.log_every=1"), out)
+    with open(out / "log.csv", "a") as f:  # logged after the save, then killed
+        f.write("2,0.1,0.001,1.0,1.0,0.5" + "," * 8 + "\n")
+    train_segmenter(_cfg(tmp_path, "train.steps=6", "train.log_every=1"), out)
+    steps = [int(r["step"]) for r in csv.DictReader(open(out / "log.csv"))]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    (out / "last.pt").write_bytes((out / "last.pt").read_bytes()[:100])
+    with pytest.raises(TrainResumeError, match="last.pt.*train.resume=false"):
+        train_segmenter(_cfg(tmp_path, "train.steps=6", "train.log_every=1"), out)

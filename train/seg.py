@@ -19,13 +19,19 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
 import eyels.configs  # noqa: E402,F401  (registers the scene/ and render/ defaults)
+from eyels.outdir import OutputFolderError  # noqa: E402
+from eyels.perception.checkpoint import SegmenterError  # noqa: E402
 from eyels.train.seg_train import run  # noqa: E402
 
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="seg")
 def main(cfg: DictConfig) -> None:
     out_dir = cfg.out_dir if cfg.get("out_dir") else HydraConfig.get().runtime.output_dir
-    run(cfg, out_dir)
+    try:
+        run(cfg, out_dir)
+    except (ValueError, OutputFolderError, SegmenterError) as e:  # a bad setting or file: named, not a traceback
+        print(f"[seg] error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

@@ -225,7 +225,7 @@ class RobustController:
         if mem.retract_left > 0 or mem.walk is not None or mem.pending is not None:  # a light move under way
             return self._light(obs, mem)
         marks = (*map(float, obs.light_tip), *map(float, obs.target_shadow))
-        if mem.marks is not None and marks != mem.marks:
+        if mem.marks is not None and max(abs(a - b) for a, b in zip(marks, mem.marks)) > 0.01:
             # the marks were taken again, not after a move of ours (the light probe moved): what the core learned
             # of the light's geometry is void — it starts afresh
             fresh = self.init_memory(mem.task)
@@ -367,7 +367,7 @@ class RobustController:
             return self._emit(replace(fresh_mem, light_moves=mem.light_moves + 1, light_steps=steps,
                                       rejections=mem.rejections, room_tried=True), HOLD)
         if walk.start:  # no walk makes room: the light is back where it was and the episode goes on
-            return self._emit(replace(mem, walk=None, pending=None, light_steps=steps), HOLD)
+            return self._emit(replace(mem, walk=None, pending=None, light_steps=steps, marks=None), HOLD)
         return self._emit(replace(mem, walk=None, light_steps=steps), Command(abort=mem.pending, phase="lost"))
 
 

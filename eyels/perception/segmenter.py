@@ -7,7 +7,9 @@ frame, so masks and features live in full-frame pixel coordinates (col, row).
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -66,11 +68,19 @@ def labels_from_logits(logits: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return labels
 
 
+def onnx_cache_key(checkpoint: Path, input_size: int, frame_size: int | None) -> str:
+    """What a cached ONNX export must match to be reused (kept beside it as ``<onnx_path>.key``): the checkpoint's
+    bytes (sha1), not its path or time — another checkpoint saved to the same path is another net."""
+    sha = hashlib.sha1(Path(checkpoint).read_bytes()).hexdigest()
+    return json.dumps({"checkpoint_sha1": sha, "input_size": int(input_size), "frame_size": frame_size},
+                      sort_keys=True)
+
+
 class Segmenter:
     """Runs a checkpoint with ``backend`` 'torch' or 'onnx' (ONNX Runtime) on ``threads`` CPU threads.
 
     The ONNX model is exported from the checkpoint on first use (or read from ``onnx_path`` if it
-    exists and is newer than the checkpoint). ``refine`` (:class:`RefineConfig` or its fields as a dict)
+    exists and its ``.key`` names this checkpoint's content, :func:`onnx_cache_key`). ``refine`` (:class:`RefineConfig` or its fields as a dict)
     refines the upsampled class probabilities against the frame's edges (``eyels.perception.refine``);
     by default it is off. ``fast`` (default): torch runs the net with its BatchNorms folded into the convs
     (:func:`~eyels.perception.model.fuse_conv_bn`) and the labels come from :func:`labels_from_logits`; both
@@ -105,16 +115,17 @@ class Segmenter:
 
 
             data = None
-            if onnx_path is not None and Path(onnx_path).is_file() and \
-                    Path(onnx_path).stat().st_mtime >= self.checkpoint.stat().st_mtime:
+            key = onnx_cache_key(self.checkpoint, self.input_size, frame_size)
+            side = Path(f"{onnx_path}.key") if onnx_path is not None else None
+            if side is not None and Path(onnx_path).is_file() and side.is_file() and side.read_text() == key:
                 data = Path(onnx_path).read_bytes()
             if data is None:
                 buf = io.BytesIO()
                 export_onnx(self.model, self.input_size, buf, frame_size=frame_size)
                 data = buf.getvalue()
                 if onnx_path is not None:
-
                     write_bytes(onnx_path, data)
+                    write_bytes(side, key.encode())
             so = ort.SessionOptions()
             so.intra_op_num_threads = threads
             so.inter_op_num_threads = 1

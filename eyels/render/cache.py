@@ -78,12 +78,39 @@ class LRU(OrderedDict):
         return v
 
 
+#: a fundus photograph is read at most this large (px, its longer side): a 16 000² one would cost 6.8 GB as float32
+MAX_PHOTO_PX = 4096
+_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def _photo_size(p: Path) -> tuple[int, int] | None:
+    """(width, height) from the file's header, without decoding it (None: unknown)."""
+    try:
+        from PIL import Image  # (Pillow comes with torchvision)
+
+        with Image.open(p) as im:
+            return im.size
+    except Exception:
+        return None
+
+
 def load_photo(path: str) -> np.ndarray:
-    """An RGB photograph as float32 in [0, 1] (``render.texture_path``)."""
+    """An RGB photograph as float32 in [0, 1] (``render.texture_path``), its longer side at most
+    :data:`MAX_PHOTO_PX` (a larger one is decoded reduced and downscaled: the visible disk is drawn at the frame's
+    size, a few hundred to a few thousand px)."""
     p = Path(str(path)).expanduser()
     if not p.is_file():
         raise RenderError(f"render.texture_path = {str(path)!r} is out of range: an existing image file")
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    size = _photo_size(p)
+    f = 1
+    while size is not None and f < 8 and max(size) / f > MAX_PHOTO_PX:
+        f *= 2
+    img = cv2.imread(str(p), _REDUCED[f])
+    if img is not None and max(img.shape[:2]) > MAX_PHOTO_PX:
+        k = MAX_PHOTO_PX / max(img.shape[:2])
+        img = cv2.resize(img, (max(1, round(img.shape[1] * k)), max(1, round(img.shape[0] * k))),
+                         interpolation=cv2.INTER_AREA)
     if img is None or img.size == 0 or min(img.shape[:2]) < 16:
         raise RenderError(f"render.texture_path = {str(path)!r} is out of range: a readable image file "
                           "(PNG/JPEG/TIFF/BMP, at least 16×16 px)")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from eyels.scene import episode_rng
 from eyels.io import write_with
 import eyels
 from eyels.io import write_json, write_text
+from eyels.outdir import LOCK, drop_stale_temporaries, folder_lock
 from eyels.render import CLASS_NAMES, KEYPOINT_NAMES, Renderer, frame_meta
 from eyels.render import CLASS_NAMES
 from eyels.geometry import Camera, project, shadow_point, tip_position, Pose
@@ -282,18 +284,32 @@ def _fingerprint(d: dict) -> str:
 
 
 def generate(cfg) -> Path:
-    """Write (or complete) a labeled dataset; returns its folder. See the module docstring."""
+    """Write (or complete) a labeled dataset; returns its folder (held locked: one writer). See the module
+    docstring."""
+    spec = spec_from(cfg)
+    out = spec.out_dir
+    if out.exists() and not out.is_dir():
+        raise SceneError(f"out_dir = {str(out)!r} is a file, not a folder: choose another out_dir")
+    man_path = out / "manifest.json"
+    if out.is_dir() and not man_path.is_file() and any(p.name != LOCK for p in out.iterdir()):
+        raise SceneError(f"out_dir = {str(out)!r} is not empty and holds no EyeLS dataset (no manifest.json): "
+                         "generate writes into an empty folder or one of its own datasets; choose another out_dir")
+    out.mkdir(parents=True, exist_ok=True)
+    with folder_lock(out):
+        return _generate(spec, out, man_path)
+
+
+#: the files a dataset holds in images/, masks/, labels/ and meta/ (frame k's): only these are ever deleted
+_FRAME_FILE = re.compile(r"^\d{6}\.(png|txt|json)$")
+
+
+def _generate(spec: GenerateSpec, out: Path, man_path: Path) -> Path:
     import cv2
     from tqdm import tqdm
 
-
-    spec = spec_from(cfg)
-    out = spec.out_dir
-    out.mkdir(parents=True, exist_ok=True)
     for sub in ("images", "masks", "labels", "meta"):
         (out / sub).mkdir(exist_ok=True)
     fp = _fingerprint(spec.raw)
-    man_path = out / "manifest.json"
     if man_path.is_file() and not spec.overwrite:
         old = json.loads(man_path.read_text())
         if old.get("fingerprint") != fp:
@@ -301,12 +317,10 @@ def generate(cfg) -> Path:
                              f"(see {man_path}); use another out_dir or overwrite=true")
     if spec.overwrite:
         for sub in ("images", "masks", "labels", "meta"):
-            for p in (out / sub).glob("*"):
-                p.unlink()
-    # leftovers of a killed run (atomic writes leave only hidden temporaries)
-    for sub in ("images", "masks", "labels", "meta"):
-        for p in (out / sub).glob(".*"):
-            p.unlink(missing_ok=True)
+            for p in (out / sub).iterdir():
+                if p.is_file() and _FRAME_FILE.match(p.name):
+                    p.unlink()
+    drop_stale_temporaries(out)  # leftovers of a killed run (atomic writes leave only these temporaries)
     manifest = {
         "format": FORMAT_VERSION,
         "eyels_version": eyels.__version__,

@@ -21,6 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from eyels.io import write_with
+from eyels.resume import content_digest
 from eyels.train.loop_frames import runs_key
 from eyels import geometry as g
 from eyels.render import Renderer, render_config_from
@@ -81,6 +82,9 @@ def frame_set(source: str, seed: int, num_frames: int, scene_cfg: dict | None = 
             spec["loop_runs"] = runs_key(loop_runs)
     if rim_fraction > 0.0:  # (0: the key of the frame sets made before this option)
         spec["rim"] = float(rim_fraction)
+    tex = (render_cfg or {}).get("texture_path")
+    if tex:  # the photograph's bytes, not its name
+        spec["texture"] = content_digest(tex)
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"{source}-s{seed}-n{num_frames}-{_key(spec)}.npz"

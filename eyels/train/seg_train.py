@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import os
 import time
@@ -39,6 +40,10 @@ from eyels.resume import checkpoint_digest
 
 TIP, SHADOW_TIP, TROCAR = KEYPOINT_ORDER.index("cannula_tip"), KEYPOINT_ORDER.index("cannula_shadow_tip"), \
     KEYPOINT_ORDER.index("trocar")
+
+
+class TrainResumeError(ValueError):
+    """A training state to resume from that cannot be used."""
 
 
 def _model_cfg(cfg: DictConfig) -> tuple[dict, int]:
@@ -287,7 +292,14 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     last = out_dir / "last.pt"
     step, elapsed, best = 0, 0.0, None
     if bool(tc.resume) and last.is_file():
-        st = torch.load(last, map_location="cpu", weights_only=False)
+        try:
+            st = torch.load(last, map_location="cpu", weights_only=False)
+        except Exception as e:  # (a torn write from before atomic saves, a disk error): name it, do not guess
+            raise TrainResumeError(f"train.resume = true but {str(last)!r} cannot be read ({type(e).__name__}: "
+                                   f"{e}); delete it to start afresh, or set train.resume=false") from None
+        if not isinstance(st, dict) or not {"model", "opt", "sched", "step", "elapsed"} <= set(st):
+            raise TrainResumeError(f"train.resume = true but {str(last)!r} is not a training state of this "
+                                   "program; delete it to start afresh, or set train.resume=false")
         if st.get("resume_key") == resume_key:
             model.load_state_dict(st["model"])
             opt.load_state_dict(st["opt"])
@@ -302,6 +314,12 @@ def train_segmenter(cfg: DictConfig, out_dir: str | Path) -> dict:
     if step == 0 or not log_path.is_file():
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(fields)
+    else:  # rows logged after the state was saved are logged again from it: drop them
+        kept = [r for r in csv.reader(log_path.read_text().splitlines()) if r and (r[0] == "step" or
+                                                                                 int(r[0]) <= step)]
+        buf = io.StringIO()
+        csv.writer(buf).writerows(kept)
+        write_text(log_path, buf.getvalue())
 
     def log(row: dict) -> None:
         with open(log_path, "a", newline="") as f:

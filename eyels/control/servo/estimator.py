@@ -190,8 +190,6 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
     mem, tip_ok, sh_ok = _innovation_gate(cfg, mem, v, tip_raw, sh_raw, mat(mem.A), mat(mem.B), mem.sigma, obs.size)
     if not tip_ok:  # a tip that jumped off its track: no measurement this frame, no motion
         return mem, Command(phase="wait")
-    if not sh_ok:
-        sh_raw = None  # a shadow tip off its track: a dropout this frame
     eye = np.asarray(mem.eye, dtype=float)
     tip_raw = tip_raw - eye
     sh_raw = None if sh_raw is None else sh_raw - eye
@@ -218,7 +216,7 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
         else:
             if not (noisy and model_ok):
                 A = _broyden(A, dv_done, dpx, cfg.broyden_min_step_mm, sigma if noisy else 0.0, cfg.broyden_noise_k)
-            if sh_raw is not None and mem.prev[1] is not None:
+            if sh_raw is not None and sh_ok and mem.prev[1] is not None:
                 dsh = sh_raw - np.asarray(mem.prev[1])
                 if B is None:
                     mem = replace(mem, probes_b=mem.probes_b + ((tuple(dv_done), tuple(dsh)),))
@@ -230,7 +228,8 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
     if noisy:
         tip, se_tip = (fit_tip.predict(v), min(fit_tip.se(v), sigma)) if model_ok else (tip_raw, sigma)
         if sh_raw is not None:
-            mem = replace(mem, sh_samples=_appended(mem.sh_samples, v, sh_raw, cfg.max_shadow_samples))
+            if sh_ok:
+                mem = replace(mem, sh_samples=_appended(mem.sh_samples, v, sh_raw, cfg.max_shadow_samples))
             est = _shadow_fit(cfg, mem, v, B, sigma, obs.size)
             if est is not None:
                 sh, B_loc, se_sh = est
@@ -238,8 +237,9 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
             else:
                 se_sh = sigma
     A, B, mem = _probed(mem, A, B)
-    return _features(cfg, obs, mem, joints, v, tip_raw, sh_raw, tip, sh, A, B, fit_tip if model_ok else None,
-                     sigma, se_tip, se_sh, act, noisy, careful)
+    # a shadow tip off its track steers this frame but is no light-ray sample and teaches no Jacobian
+    return _features(cfg, obs, mem, joints, v, tip_raw, sh_raw if sh_ok else None, tip, sh, A, B,
+                     fit_tip if model_ok else None, sigma, se_tip, se_sh, act, noisy, careful)
 
 
 def _innovation_gate(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw, A, B, sigma: float, size: int):
@@ -317,7 +317,7 @@ def _features(cfg, obs, mem, joints, v, tip_raw, sh_raw, tip, sh, A, B, fit_tip,
         if frame is None:  # the shadow's height sensitivity has the wrong sign: probe the shadow again
             B = None
             mem = replace(mem, B=None, probes_b=(), probes_b_issued=0)
-    if sh is not None and frame is not None and u is not None and mem.phase != "endgame":
+    if sh is not None and sh_raw is not None and frame is not None and u is not None and mem.phase != "endgame":
         if (noisy and on_ray(sh - ts, u_t, settle_px, across) and se_sh > cfg.settle_mm * frame[3]
                 and mem.settle < cfg.settle_max_frames):
             # a light-ray sample is only as good as its shadow: hold still and average a few frames first
