@@ -18,9 +18,9 @@ hydra:
   job:
     chdir: false
   run:
-    dir: outputs/closed_loop/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/closed_loop/${now:%Y-%m-%d_%H-%M-%S_%f}  # (µs: two runs started in one second get two folders)
   sweep:
-    dir: multirun/closed_loop/${now:%Y-%m-%d_%H-%M-%S}
+    dir: multirun/closed_loop/${now:%Y-%m-%d_%H-%M-%S_%f}
     subdir: ${hydra.job.num}
   callbacks:
     sweep_summary:

@@ -287,3 +287,14 @@ def test_the_dataset_and_segmenter_files_keys_exist_in_their_dataclasses():
             cfg = compose(config_name=name, overrides=over)
         assert set(cfg.scene) == {f.name for f in fields(SceneConfig)}, name
     assert cfg.scene.image_size == SceneConfig().image_size
+
+
+def test_two_runs_started_in_one_second_get_two_hydra_folders():
+    def run_dir() -> str:
+        GlobalHydra.instance().clear()
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            cfg = compose("closed_loop", return_hydra_config=True)
+        return OmegaConf.to_container(cfg.hydra.run, resolve=True)["dir"]
+
+    a, b = run_dir(), run_dir()  # (both within one second)
+    assert a != b and a.startswith("outputs/closed_loop/")

@@ -1129,3 +1129,22 @@ def test_an_outlier_shadow_tip_is_held_not_taken_as_a_light_ray_sample():
     assert r.metrics["min_clearance"] > 0.03
     payload, _ = make_payload(compose_config([*base, "controller.innovation_px=1000", "controller.innovation_frac=10"]))
     assert rerun_episode(payload, 25, record=False).outcome == "contact"
+
+
+@pytest.mark.parametrize("overrides, k", [
+    # 2 px keypoint noise and a frame of latency: a gate armed before the tip's model measured the noise took noise
+    # for the eye's motion (a 0.5 mm offset) and the endgame touched
+    (["experiment=robust_noise2_latency1"], 741),
+    # an 80 px outlier of the shadow tip mid-slide: steering on it (rejected, but kept for the law) descended 0.4 mm
+    # and the shield, certifying from the same outlier, let the next steps down
+    (["perception=oracle", "controller=servo", "eval.num_targets=100", "eval.seed=5", "eval.benchmark=false",
+      "perception.outlier_prob=0.08"], 4),
+])
+def test_the_innovation_gate_under_noise_and_outliers_does_not_touch(overrides, k):
+    from eyels.closed_loop import compose_config
+    from eyels.runner import make_payload, rerun_episode
+
+    payload, _ = make_payload(compose_config(overrides))
+    r = rerun_episode(payload, k, record=False)
+    assert r.outcome != "contact", r.reason
+    assert r.metrics["min_clearance"] > 0.03

@@ -53,7 +53,7 @@ class ServoConfig:
     # outliers: a keypoint farther than this from where its Jacobian puts it since its last accepted frame is held
     innovation_px: float = num(16.0, 1.0, 1000.0, "px at 1024")  # ... this many px ...
     innovation_frac: float = num(0.5, 0.0, 10.0)  # ... + this × the predicted image motion + noise_sigmas·√2·σ
-    innovation_frames: int = num(3, 1, 100, integer=True)  # ... unless rejected this many frames in a row (a new track)
+    innovation_frames: int = num(2, 1, 100, integer=True)  # ... unless rejected this many frames in a row (a new track)
     # patience (frames)
     shadow_patience: int = num(30, 1, 10_000, integer=True)  # the shadow lost mid-approach
     limit_patience: int = num(4, 1, 10_000, integer=True)  # a joint ignoring its commands (a limit)

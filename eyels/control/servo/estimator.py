@@ -187,9 +187,15 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
     if moved and mem.latency is None:
         mem = replace(mem, latency=mem.waits)
     mem = replace(mem, waits=0, wait_ref=None, lost_frames=0)
-    mem, tip_ok, sh_ok = _innovation_gate(cfg, mem, v, tip_raw, sh_raw, mat(mem.A), mat(mem.B), mem.sigma, obs.size)
+    # (armed once the tip's projective model measures the keypoint noise: a gate that assumed exact keypoints took
+    # noise for the eye's motion)
+    armed = len(mem.tip_samples) >= cfg.tip_model_min_n
+    mem, tip_ok, sh_ok = _innovation_gate(cfg, mem, v, tip_raw, sh_raw, mat(mem.A) if armed else None,
+                                          mat(mem.B) if armed else None, mem.sigma, obs.size)
     if not tip_ok:  # a tip that jumped off its track: no measurement this frame, no motion
         return mem, Command(phase="wait")
+    if not sh_ok:
+        sh_raw = None  # a shadow tip off its track: a dropout this frame (no step on it: it can lie far off)
     eye = np.asarray(mem.eye, dtype=float)
     tip_raw = tip_raw - eye
     sh_raw = None if sh_raw is None else sh_raw - eye
@@ -216,7 +222,7 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
         else:
             if not (noisy and model_ok):
                 A = _broyden(A, dv_done, dpx, cfg.broyden_min_step_mm, sigma if noisy else 0.0, cfg.broyden_noise_k)
-            if sh_raw is not None and sh_ok and mem.prev[1] is not None:
+            if sh_raw is not None and mem.prev[1] is not None:
                 dsh = sh_raw - np.asarray(mem.prev[1])
                 if B is None:
                     mem = replace(mem, probes_b=mem.probes_b + ((tuple(dv_done), tuple(dsh)),))
@@ -228,8 +234,7 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
     if noisy:
         tip, se_tip = (fit_tip.predict(v), min(fit_tip.se(v), sigma)) if model_ok else (tip_raw, sigma)
         if sh_raw is not None:
-            if sh_ok:
-                mem = replace(mem, sh_samples=_appended(mem.sh_samples, v, sh_raw, cfg.max_shadow_samples))
+            mem = replace(mem, sh_samples=_appended(mem.sh_samples, v, sh_raw, cfg.max_shadow_samples))
             est = _shadow_fit(cfg, mem, v, B, sigma, obs.size)
             if est is not None:
                 sh, B_loc, se_sh = est
@@ -237,18 +242,18 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
             else:
                 se_sh = sigma
     A, B, mem = _probed(mem, A, B)
-    # a shadow tip off its track steers this frame but is no light-ray sample and teaches no Jacobian
-    return _features(cfg, obs, mem, joints, v, tip_raw, sh_raw if sh_ok else None, tip, sh, A, B,
-                     fit_tip if model_ok else None, sigma, se_tip, se_sh, act, noisy, careful)
+    return _features(cfg, obs, mem, joints, v, tip_raw, sh_raw, tip, sh, A, B, fit_tip if model_ok else None,
+                     sigma, se_tip, se_sh, act, noisy, careful)
 
 
 def _innovation_gate(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw, A, B, sigma: float, size: int):
     """(memory, tip accepted, shadow accepted): each keypoint against its Jacobian's prediction from its last accepted
     frame, within ``innovation_px`` + ``innovation_frac`` × the predicted motion + ``noise_sigmas``·√2·σ (px). A
     one-frame jump (a segmenter's blob, a glint) must not become a light-ray sample; ``innovation_frames`` rejections
-    in a row start a new track. The tip is rigid on measured joints: a jump of the tip that its shadow shares, or that
-    persists, is the eye moving under the microscope — added to ``mem.eye``, which every keypoint is then taken back by
-    (keypoints in the frame of the marks, which the eye's motion left behind). No Jacobian yet: accepted. The
+    in a row start a new track. The tip is rigid on measured joints: a jump of the tip that persists that long is the eye
+    moving under the microscope — added to ``mem.eye``, which every keypoint is then taken back by (keypoints in the
+    frame of the marks, which the eye's motion left behind); a single frame's is noise or an outlier (with measured
+    noise a shared one-frame jump is not rare enough to move the marks' frame). No Jacobian yet: accepted. The
     references are in that frame."""
     def residual(z, J, ref):
         if z is None or J is None or ref is None:
@@ -262,8 +267,8 @@ def _innovation_gate(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw, A, 
     r_s, g_s = residual(None if sh_raw is None else sh_raw - eye, B, mem.sh_ref)
     tip_ok = r_t is None or float(np.linalg.norm(r_t)) <= g_t
     sh_ok = r_s is None or float(np.linalg.norm(r_s - (0.0 if tip_ok else r_t))) <= g_s
-    if not tip_ok and (r_s is not None and sh_ok or mem.tip_rej + 1 >= cfg.innovation_frames):
-        eye, tip_ok = eye + r_t, True  # the shadow moved with it, or it persists: the eye moved
+    if not tip_ok and mem.tip_rej + 1 >= cfg.innovation_frames:
+        eye, tip_ok = eye + r_t, True  # it persists (with its shadow, or hidden): the eye moved
     elif not sh_ok and mem.sh_rej + 1 >= cfg.innovation_frames:
         sh_ok = True  # a new track of the shadow
     if not tip_ok:
@@ -317,7 +322,7 @@ def _features(cfg, obs, mem, joints, v, tip_raw, sh_raw, tip, sh, A, B, fit_tip,
         if frame is None:  # the shadow's height sensitivity has the wrong sign: probe the shadow again
             B = None
             mem = replace(mem, B=None, probes_b=(), probes_b_issued=0)
-    if sh is not None and sh_raw is not None and frame is not None and u is not None and mem.phase != "endgame":
+    if sh is not None and frame is not None and u is not None and mem.phase != "endgame":
         if (noisy and on_ray(sh - ts, u_t, settle_px, across) and se_sh > cfg.settle_mm * frame[3]
                 and mem.settle < cfg.settle_max_frames):
             # a light-ray sample is only as good as its shadow: hold still and average a few frames first
@@ -372,6 +377,8 @@ def _still_frame(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw) -> Serv
 def _shadow_fit(cfg: ServoConfig, mem: ServoMemory, v, B, sigma: float, size: int):
     """Noisy: the shadow tip at the current readings and its Jacobian from a locally weighted affine fit of the
     recent shadow samples; B regularises it."""
+    if not mem.sh_samples:  # (every shadow tip so far held off its track)
+        return None
     S = np.array(mem.sh_samples)
     prior_std = cfg.shadow_prior_frac * float(np.sqrt(np.mean(B * B))) if B is not None else math.inf
     if B is None and len(S) < 4:
