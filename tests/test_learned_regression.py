@@ -20,7 +20,7 @@ STANDOFF_MM = ServoConfig().standoff_mm  # a retinal target's tip stops this far
 #: benchmark retinal target 3 lands 0.25 mm above the retina (a safe, conservative floor: its light-ray fit ends
 #: high), beyond this test's tolerance (measured: success, clearance 0.2526 mm)
 SKIP = {3}
-#: measured (episode: |dz| floating / clearance retinal, mm): 0: 0.0422, 5: 0.0179, 8: 0.0090 (0.0348, 0.0036, 0.0175
+#: measured (episode: |dz| floating / clearance retinal, mm): 0: 0.0422, 5: 0.0036, 8: 0.0090 (0.0348, 0.0036, 0.0175
 #: before the innovation gate held some shadow tips out of the light-ray fit); 1: 0.1505, 2: 0.1240, 4: 0.1533 — bounds
 #: with margin
 MAX_ABS_DZ_MM = 0.06

@@ -1135,6 +1135,8 @@ def test_an_outlier_shadow_tip_is_held_not_taken_as_a_light_ray_sample():
     # 2 px keypoint noise and a frame of latency: a gate armed before the tip's model measured the noise took noise
     # for the eye's motion (a 0.5 mm offset) and the endgame touched
     (["experiment=robust_noise2_latency1"], 741),
+    # ... and a gate armed on a fit of as few frames as it has parameters (σ ≈ 0 at 10 frames): the same, once
+    (["experiment=robust_noise2_latency1"], 183),
     # an 80 px outlier of the shadow tip mid-slide: steering on it (rejected, but kept for the law) descended 0.4 mm
     # and the shield, certifying from the same outlier, let the next steps down
     (["perception=oracle", "controller=servo", "eval.num_targets=100", "eval.seed=5", "eval.benchmark=false",

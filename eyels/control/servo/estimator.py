@@ -187,9 +187,10 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
     if moved and mem.latency is None:
         mem = replace(mem, latency=mem.waits)
     mem = replace(mem, waits=0, wait_ref=None, lost_frames=0)
-    # (armed once the tip's projective model measures the keypoint noise: a gate that assumed exact keypoints took
+    # (armed once the tip's projective model has measured the keypoint noise on twice the frames it needs to fit: a
+    # gate that assumed exact keypoints, or trusted a fit on as many frames as it has parameters, took
     # noise for the eye's motion)
-    armed = len(mem.tip_samples) >= cfg.tip_model_min_n
+    armed = len(mem.tip_samples) >= 2 * cfg.tip_model_min_n
     mem, tip_ok, sh_ok = _innovation_gate(cfg, mem, v, tip_raw, sh_raw, mat(mem.A) if armed else None,
                                           mat(mem.B) if armed else None, mem.sigma, obs.size)
     if not tip_ok:  # a tip that jumped off its track: no measurement this frame, no motion
