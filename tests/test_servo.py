@@ -1150,3 +1150,17 @@ def test_the_innovation_gate_under_noise_and_outliers_does_not_touch(overrides, 
     r = rerun_episode(payload, k, record=False)
     assert r.outcome != "contact", r.reason
     assert r.metrics["min_clearance"] > 0.03
+
+
+def test_an_outlier_then_a_poorly_predicted_move_is_no_eye_motion():
+    """Fault campaign (oracle, outliers p = 0.074, eval.seed=1085, episode 48): a tip outlier, then the true tip after
+    a slide its Jacobian predicted 20 px off, were taken for the eye's motion and every keypoint shifted by it — the
+    endgame touched. The eye moved only if the rejected jumps agree and a shadow in view moved with them; it lands."""
+    from eyels.closed_loop import compose_config
+    from eyels.runner import make_payload, rerun_episode
+
+    payload, _ = make_payload(compose_config(["perception=oracle", "controller=servo", "perception.outlier_prob=0.074",
+                                              "eval.num_targets=50", "eval.seed=1085", "eval.benchmark=false"]))
+    r = rerun_episode(payload, 48, record=False)
+    assert r.outcome == "success", r.reason
+    assert r.metrics["min_clearance"] > 0.03

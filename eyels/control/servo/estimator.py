@@ -41,6 +41,7 @@ class ServoMemory:
     tip_ref: tuple | None = None  # the last accepted (tip px, v mm): the innovation gate's reference ...
     sh_ref: tuple | None = None  # ... and the shadow tip's
     tip_rej: int = 0  # frames in a row the gate rejected the tip ...
+    tip_jump: tuple | None = None  # ... the last rejected jump (px): jumps that agree are the eye's motion
     sh_rej: int = 0  # ... and the shadow tip
     eye: tuple = (0.0, 0.0)  # the eye's measured image motion since the marks were taken (px): added to the marks
     samples: tuple = ()
@@ -251,11 +252,11 @@ def _innovation_gate(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw, A, 
     """(memory, tip accepted, shadow accepted): each keypoint against its Jacobian's prediction from its last accepted
     frame, within ``innovation_px`` + ``innovation_frac`` × the predicted motion + ``noise_sigmas``·√2·σ (px). A
     one-frame jump (a segmenter's blob, a glint) must not become a light-ray sample; ``innovation_frames`` rejections
-    in a row start a new track. The tip is rigid on measured joints: a jump of the tip that persists that long is the eye
-    moving under the microscope — added to ``mem.eye``, which every keypoint is then taken back by (keypoints in the
-    frame of the marks, which the eye's motion left behind); a single frame's is noise or an outlier (with measured
-    noise a shared one-frame jump is not rare enough to move the marks' frame). No Jacobian yet: accepted. The
-    references are in that frame."""
+    in a row start a new track. The tip is rigid on measured joints: a jump of the tip that persists that long, the
+    rejected jumps agreeing and a shadow in view jumping with it, is the eye moving under the microscope — added to
+    ``mem.eye``, which every keypoint is then taken back by (keypoints in the frame of the marks, which the eye's motion
+    left behind); a single frame's is noise or an outlier, and an outlier followed by a move the Jacobian predicted
+    badly is no eye motion. No Jacobian yet: accepted. The references are in that frame."""
     def residual(z, J, ref):
         if z is None or J is None or ref is None:
             return None, 0.0
@@ -268,14 +269,19 @@ def _innovation_gate(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw, A, 
     r_s, g_s = residual(None if sh_raw is None else sh_raw - eye, B, mem.sh_ref)
     tip_ok = r_t is None or float(np.linalg.norm(r_t)) <= g_t
     sh_ok = r_s is None or float(np.linalg.norm(r_s - (0.0 if tip_ok else r_t))) <= g_s
+    agree = not tip_ok and mem.tip_jump is not None and \
+        float(np.linalg.norm(r_t - np.asarray(mem.tip_jump))) <= scale_px(cfg.innovation_px, size) + 3.0 * sigma \
+        and (r_s is None or float(np.linalg.norm(r_s - r_t)) <= g_s)  # (a shadow in view moved with it)
     if not tip_ok and mem.tip_rej + 1 >= cfg.innovation_frames:
-        eye, tip_ok = eye + r_t, True  # it persists (with its shadow, or hidden): the eye moved
+        # a new track; the eye moved only if the rejected jumps agree (an outlier, then a poorly predicted move, do not)
+        eye, tip_ok = (eye + r_t if agree else eye), True
     elif not sh_ok and mem.sh_rej + 1 >= cfg.innovation_frames:
         sh_ok = True  # a new track of the shadow
     if not tip_ok:
         sh_ok = False  # (no frame without its tip)
     ref = lambda z, ok, old: old if z is None or not ok else (tuple(map(float, z - eye)), tuple(map(float, v)))
     mem = replace(mem, tip_ref=ref(tip_raw, tip_ok, mem.tip_ref), tip_rej=0 if tip_ok else mem.tip_rej + 1,
+                  tip_jump=None if tip_ok or r_t is None else tuple(map(float, r_t)),
                   sh_ref=ref(sh_raw, sh_ok, mem.sh_ref),
                   sh_rej=0 if sh_ok or sh_raw is None else mem.sh_rej + 1, eye=tuple(map(float, eye)))
     return mem, tip_ok, sh_ok
