@@ -34,17 +34,16 @@ def checkpoint_digest(perception: dict) -> str | None:
     return _file_digest(perception, perception.get("checkpoint"))
 
 
-def _file_digest(perception: dict, ckpt) -> str | None:
-    if not ckpt or perception.get("masks", "net") == "truth":
-        return None
-    path = resolve_checkpoint(ckpt)
-    return hashlib.sha1(path.read_bytes()).hexdigest() if path.is_file() else None
-
-
 def content_digest(path) -> str | None:
     """sha1 (hex) of a file's bytes; None if it is missing."""
     p = Path(str(path)).expanduser()
     return hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else None
+
+
+def _file_digest(perception: dict, ckpt) -> str | None:
+    if not ckpt or perception.get("masks", "net") == "truth":
+        return None
+    return content_digest(resolve_checkpoint(ckpt))
 
 
 def run_key(payload: dict) -> str:

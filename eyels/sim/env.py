@@ -293,29 +293,35 @@ class EyeEnv(gym.Env):
         """Step the light probe's joints about its trocar, its beam re-aimed at the same retina point, and take the
         marks again. A step that would bring its tip within ``light_margin_mm`` of the eye wall is refused (False):
         the light stays."""
-        sc = self._scene
-        pose = g.step_pose(light_joints(sc.light), d_r_mm, d_polar_deg, d_azimuth_deg)
-        new = moved_light(sc.light, pose, aim_point(sc.light, sc.eye_radius))
         self._light_steps += 1
-        if float(np.linalg.norm(new.position)) > sc.eye_radius - self.cfg.light_margin_mm or pose.r_mm <= 0.0:
+        new = self._stepped_light(d_r_mm, d_azimuth_deg, d_polar_deg)
+        if new is None:
             return False
         self.set_light(new)
         return True
 
+    def _stepped_light(self, d_r_mm: float, d_azimuth_deg: float, d_polar_deg: float) -> LightProbe | None:
+        """The light probe after a joint step (its beam re-aimed at the same retina point); None if the step would
+        bring its tip within ``light_margin_mm`` of the eye wall."""
+        sc = self._scene
+        pose = g.step_pose(light_joints(sc.light), d_r_mm, d_polar_deg, d_azimuth_deg)
+        new = moved_light(sc.light, pose, aim_point(sc.light, sc.eye_radius))
+        if float(np.linalg.norm(new.position)) > sc.eye_radius - self.cfg.light_margin_mm or pose.r_mm <= 0.0:
+            return None
+        return new
+
     def _disturb_light(self) -> None:
         """The light probe's unseen drift this step, and its one move by an assistant (readings and marks follow)."""
-        d, ep, sc = self.cfg.disturb, self._dist, self._scene
+        d, ep = self.cfg.disturb, self._dist
         if d.light_drift_deg > 0.0:
-            pose = g.step_pose(light_joints(sc.light), 0.0, d.light_drift_deg * ep.light_dir[1],
-                               d.light_drift_deg * ep.light_dir[0])
-            new = moved_light(sc.light, pose, aim_point(sc.light, sc.eye_radius))
-            if float(np.linalg.norm(new.position)) <= sc.eye_radius - self.cfg.light_margin_mm:
-                self._scene = replace(sc, light=new).validated()  # (marks and readings stale: unseen)
-        if d.light_jump_deg > 0.0 and self._steps == ep.jump_step:
+            new = self._stepped_light(0.0, d.light_drift_deg * ep.light_dir[0], d.light_drift_deg * ep.light_dir[1])
+            if new is not None:
+                self._scene = replace(self._scene, light=new).validated()  # (marks and readings stale: unseen)
+        if d.light_jump_deg > 0.0 and self._steps == ep.jump_step:  # (not the controller's move: not counted)
             a, p = d.light_jump_deg * ep.light_dir[0], d.light_jump_deg * ep.light_dir[1]
-            if not self.move_light(0.0, a, p):
-                self.move_light(0.0, -a, -p)
-            self._light_steps -= 1  # (not the controller's move)
+            new = self._stepped_light(0.0, a, p) or self._stepped_light(0.0, -a, -p)
+            if new is not None:
+                self.set_light(new)
 
     @property
     def eye_shift_px(self) -> tuple[float, float]:

@@ -43,7 +43,7 @@ class ServoMemory:
     tip_rej: int = 0  # frames in a row the gate rejected the tip ...
     tip_jump: tuple | None = None  # ... the last rejected jump (px): jumps that agree are the eye's motion
     sh_rej: int = 0  # ... and the shadow tip
-    eye: tuple = (0.0, 0.0)  # the eye's measured image motion since the marks were taken (px): added to the marks
+    eye: tuple = (0.0, 0.0)  # the eye's measured image motion since the marks were taken (px): taken off each keypoint
     samples: tuple = ()
     shadow_seen: bool = False
     near_end: bool = False  # the last visible frame was on the light ray close to the target
@@ -189,8 +189,8 @@ def estimate(cfg: ServoConfig, obs: Observation, mem: ServoMemory) -> tuple[Serv
         mem = replace(mem, latency=mem.waits)
     mem = replace(mem, waits=0, wait_ref=None, lost_frames=0)
     # (armed once the tip's projective model has measured the keypoint noise on twice the frames it needs to fit: a
-    # gate that assumed exact keypoints, or trusted a fit on as many frames as it has parameters, took
-    # noise for the eye's motion)
+    # gate that assumed exact keypoints, or trusted a fit on as many frames as it has parameters, took noise for the
+    # eye's motion)
     armed = len(mem.tip_samples) >= 2 * cfg.tip_model_min_n
     mem, tip_ok, sh_ok = _innovation_gate(cfg, mem, v, tip_raw, sh_raw, mat(mem.A) if armed else None,
                                           mat(mem.B) if armed else None, mem.sigma, obs.size)
@@ -384,8 +384,6 @@ def _still_frame(cfg: ServoConfig, mem: ServoMemory, v, tip_raw, sh_raw) -> Serv
 def _shadow_fit(cfg: ServoConfig, mem: ServoMemory, v, B, sigma: float, size: int):
     """Noisy: the shadow tip at the current readings and its Jacobian from a locally weighted affine fit of the
     recent shadow samples; B regularises it."""
-    if not mem.sh_samples:  # (every shadow tip so far held off its track)
-        return None
     S = np.array(mem.sh_samples)
     prior_std = cfg.shadow_prior_frac * float(np.sqrt(np.mean(B * B))) if B is not None else math.inf
     if B is None and len(S) < 4:
